@@ -1,0 +1,1 @@
+"""Package data of tpsn_jax (shipped clouds and models); no code."""

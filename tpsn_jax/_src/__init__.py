@@ -1,0 +1,1 @@
+"""Implementation modules of tpsn_jax (private: import from ``tpsn_jax``)."""

@@ -1,0 +1,299 @@
+r"""TPS-RPM and bidirectional TPS-RPM: deterministic annealing of soft correspondences.
+
+Both follow the reference ``lfd/registration/tps.py`` (``tps_rpm`` and
+``tps_rpm_bij``) convention by convention:
+
+* **Schedules**: ``n_iter`` outer iterations; the bending coefficient and the
+  temperature are log-spaced from ``*_init`` to ``*_final`` (a single
+  iteration uses the final values).  Each outer iteration runs ``em_iter``
+  E/M steps at its temperature and bend.
+* **Initialisation** ("median alignment"): ``f`` is affine with per-axis
+  scale ``s = extent(y) / extent(x)`` (``max - min`` per axis) and
+  translation ``median(y) - s * median(x)``; ``g`` is its inverse.  An axis
+  along which ``x`` (or ``y``) has no extent gets ``s = 1`` (the reference
+  would divide by zero).
+* **E-step**: ``tps_rpm`` uses :math:`p_{ij} = \exp(-|f(x_i) - y_j|^2 / 2T)`;
+  ``tps_rpm_bij`` uses
+  :math:`p_{ij} = \exp\!\big(-(\tfrac1n |f(x_i) - y_j|^2 + \tfrac1m |x_i - g(y_j)|^2)
+  / (2T(\tfrac1n + \tfrac1m))\big)`; the temperature ``T`` is in squared
+  length units (m^2 for metre clouds).  An optional ``log_prior`` is added
+  (the reference multiplies by ``prior_prob_nm``).  Then the outlier
+  Sinkhorn of :mod:`tpsn_jax._src.assign` with row and column priors
+  ``outlier_prior`` and fraction ``outlier_frac``.
+* **M-step**: forward weights ``w_i = sum_j m_ij`` and targets
+  ``sum_j m_ij y_j / w_i`` (0 where ``w_i = 0``), then ``w_i /= n``;
+  backward the same over columns with ``/ m``; weighted TPS refits of ``f``
+  (centres ``x``) and ``g`` (centres ``y``) with the iteration's bend and
+  ``rot_coef``.
+* **Cost** (the reference registration factory's ``cost``): the three terms
+  of each fit's objective at the last refit (weighted residual, bend term,
+  rotation term), ``f``'s then ``g``'s.
+
+Masks: ``n`` and ``m`` are the numbers of valid points; padded points have
+exactly zero correspondence and zero kernel weight.  Everything is a pure
+function of arrays: ``jit``, ``vmap`` (e.g. over a padded batch of demo
+clouds) and differentiation with respect to coordinates and continuous
+hyper-parameters all work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from tpsn_jax._src import assign, kernels, tps, validate
+from tpsn_jax._src.linalg import loglinspace, masked_extent, masked_median, mm
+
+
+class RPMTrace(NamedTuple):
+    """One row per outer iteration (leading axis ``t``, length ``n_iter``).
+
+    Attributes:
+      temp: ``(t,)`` temperature of the iteration.
+      bend: ``(t,)`` bending coefficient of the iteration.
+      cost: ``(t, 3)`` (one-sided) or ``(t, 6)`` (bidirectional) objective
+        terms after the iteration's last refit, ordered as
+        :attr:`RegistrationResult.cost`.
+      sinkhorn_error: ``(t,)`` column-marginal error of the last Sinkhorn
+        of the iteration (rows are exact).
+    """
+
+    temp: jax.Array
+    bend: jax.Array
+    cost: jax.Array
+    sinkhorn_error: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RegistrationResult:
+    """Result of a TPS-RPM style registration (a pytree).
+
+    Attributes:
+      f: forward warp (source -> target), a :class:`ThinPlateSpline`.
+      g: backward warp (target -> source) for bidirectional methods, else None.
+      corr: ``(n, m)`` soft correspondence (inlier block) of the last E-step.
+      cost: objective terms of the final fits: ``[data_f, bend_f, rot_f]``
+        and, when ``g`` exists, ``[data_g, bend_g, rot_g]`` after them.
+      trace: :class:`RPMTrace` of the annealing.
+    """
+
+    f: tps.ThinPlateSpline
+    g: Optional[tps.ThinPlateSpline]
+    corr: jax.Array
+    cost: jax.Array
+    trace: RPMTrace
+
+    @property
+    def total_cost(self) -> jax.Array:
+        """Sum of :attr:`cost` (the reference's demo-selection score; lower is better)."""
+        return jnp.sum(self.cost, axis=-1)
+
+
+def median_scale_init(x_nd, y_md, x_mask_n, y_mask_m):
+    """The reference's initial affine map: per-axis extent ratio and median alignment.
+
+    Returns:
+      ``(scale_d, trans_d)`` with ``f0(x) = scale * x + trans``.
+    """
+    ext_x = masked_extent(x_nd, x_mask_n)
+    ext_y = masked_extent(y_md, y_mask_m)
+    ok = (ext_x > 0) & (ext_y > 0)
+    scale_d = jnp.where(ok, ext_y / jnp.where(ok, ext_x, jnp.ones_like(ext_x)),
+                        jnp.ones_like(ext_x))
+    trans_d = masked_median(y_md, y_mask_m) - masked_median(x_nd, x_mask_n) * scale_d
+    return scale_d, trans_d
+
+
+def forward_targets(corr_nm, y_md, x_mask_n):
+    """Virtual targets and weights of the reference ``prepare_fit_ThinPlateSpline``.
+
+    Returns:
+      ``(targ_nd, wt_n)``: ``targ_i = sum_j m_ij y_j / w_i`` (0 where
+      ``w_i == 0``) and ``wt_i = w_i / n`` with ``n`` the valid count.
+    """
+    dt = corr_nm.dtype
+    wt_n = jnp.sum(corr_nm, axis=1)
+    pos = wt_n > 0
+    targ_nd = mm(corr_nm, y_md) / jnp.where(pos, wt_n, jnp.ones_like(wt_n))[:, None]
+    targ_nd = jnp.where(pos[:, None], targ_nd, jnp.zeros_like(targ_nd))
+    n_valid = jnp.maximum(jnp.sum(x_mask_n.astype(dt)), 1.0)
+    wt_n = jnp.where(x_mask_n, wt_n, jnp.zeros_like(wt_n)) / n_valid
+    return targ_nd, wt_n
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RPMParams:
+    """Continuous hyper-parameters of TPS-RPM (arrays: vmap, schedule or differentiate)."""
+
+    bend_init: jax.Array
+    bend_final: jax.Array
+    temp_init: jax.Array
+    temp_final: jax.Array
+    rot_d: jax.Array
+    outlier_prior: jax.Array
+    outlier_frac: jax.Array
+
+
+def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters):
+    n, m = log_p_nm.shape
+    dt = log_p_nm.dtype
+    return assign.outlier_sinkhorn_full(
+        log_p_nm, jnp.full((n,), params.outlier_prior, dt), jnp.full((m,), params.outlier_prior, dt),
+        params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
+
+
+def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, *,
+                 n_iter: int, em_iter: int, sinkhorn_iters: int,
+                 bidirectional: bool) -> RegistrationResult:
+    """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated."""
+    n, d = x_nd.shape
+    m = y_md.shape[0]
+    dt = x_nd.dtype
+    bends_t = loglinspace(params.bend_init, params.bend_final, n_iter)
+    temps_t = loglinspace(params.temp_init, params.temp_final, n_iter)
+    n_valid = jnp.sum(x_mask_n.astype(dt))
+    m_valid = jnp.sum(y_mask_m.astype(dt))
+
+    scale_d, trans_d = median_scale_init(x_nd, y_md, x_mask_n, y_mask_m)
+    f0 = tps.affine_spline(x_nd, jnp.diag(scale_d), trans_d)
+    g0 = tps.affine_spline(y_md, jnp.diag(1.0 / scale_d), -trans_d / scale_d)
+    sys_f = tps.prepare_tps_system(x_nd, x_mask_n, params.rot_d)
+    sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d) if bidirectional else None
+    prior = jnp.zeros((n, m), dt) if log_prior_nm is None else log_prior_nm
+
+    def em_step(carry, bend, temp):
+        f, g = carry[0], carry[1]
+        fwd_nm = kernels.pairwise_sqdist(tps.warp_centres(sys_f, f), y_md)
+        if bidirectional:
+            inv_nm = kernels.pairwise_sqdist(x_nd, tps.warp_centres(sys_g, g))
+            num_nm = fwd_nm / n_valid + inv_nm / m_valid
+            log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
+        else:
+            log_p_nm = -fwd_nm / (2.0 * temp)
+        sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters)
+        targ_nd, wt_n = forward_targets(sk.corr_nm, y_md, x_mask_n)
+        w_nd, aff_Dd = tps.solve_tps_system(sys_f, targ_nd, wt_n, bend)
+        f = tps.ThinPlateSpline(x_nd, w_nd, aff_Dd)
+        cost = tps.tps_objective_terms(sys_f, f, targ_nd, wt_n, bend, params.rot_d)
+        if bidirectional:
+            targ_md, wt_m = forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
+            w_md, aff_g = tps.solve_tps_system(sys_g, targ_md, wt_m, bend)
+            g = tps.ThinPlateSpline(y_md, w_md, aff_g)
+            cost = jnp.concatenate(
+                [cost, tps.tps_objective_terms(sys_g, g, targ_md, wt_m, bend, params.rot_d)])
+        return (f, g, sk.corr_nm, cost, sk.col_error)
+
+    def outer(carry, sched):
+        bend, temp = sched
+        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp), carry)
+        f, g, corr, cost, err = carry
+        return carry, RPMTrace(temp, bend, cost, err)
+
+    n_terms = 6 if bidirectional else 3
+    init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
+            jnp.zeros((), dt))
+    (f, g, corr, cost, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t))
+    return RegistrationResult(f, g, corr, cost, trace)
+
+
+_tps_rpm_jit = jax.jit(tps_rpm_core,
+                       static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "bidirectional"))
+
+
+def _default_rot(d: int):
+    return (1e-4, 1e-4, 1e-1) if d == 3 else (1e-4, 1e-4)
+
+
+def _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
+                    temp_final, rot_coef, outlier_prior, outlier_frac, sinkhorn_iters, log_prior,
+                    bidirectional):
+    x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
+    n, d = x_nd.shape
+    m = y_md.shape[0]
+    dt = x_nd.dtype
+    x_mask_n = validate.mask(x_mask, n, "x_mask")
+    y_mask_m = validate.mask(y_mask, m, "y_mask")
+    n_iter = validate.count(n_iter, "n_iter")
+    em_iter = validate.count(em_iter, "em_iter")
+    sinkhorn_iters = validate.count(sinkhorn_iters, "sinkhorn_iters")
+    bend_init, bend_final = validate.schedule(bend_init, bend_final, "bend", dt)
+    temp_init, temp_final = validate.schedule(temp_init, temp_final, "temp", dt)
+    rot_d = validate.rot_coef(_default_rot(d) if rot_coef is None else rot_coef, d, dt)
+    params = RPMParams(bend_init, bend_final, temp_init, temp_final, rot_d,
+                       validate.positive_scalar(outlier_prior, "outlier_prior", dt),
+                       validate.positive_scalar(outlier_frac, "outlier_frac", dt))
+    prior = validate.log_prior(log_prior, n, m, dt)
+    return _tps_rpm_jit(x_nd, y_md, x_mask_n, y_mask_m, params, prior, n_iter=n_iter,
+                        em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, bidirectional=bidirectional)
+
+
+_COMMON_ARGS = r"""
+    Args:
+      x: ``(n, d)`` source (demonstration) cloud, ``d`` in {2, 3}, e.g. metres.
+      y: ``(m, d)`` target (test) cloud in the same units.
+      x_mask: ``(n,)`` bool, False for padded source rows (default all True).
+      y_mask: ``(m,)`` bool, False for padded target rows.
+      n_iter: outer annealing iterations (static).
+      em_iter: E/M steps per outer iteration (static).
+      bend_init, bend_final: bending-coefficient schedule endpoints, ``> 0``
+        (log-spaced).  In 2-D the reference kernel is 4 times ours: pass the
+        reference's values divided by 4 to reproduce it.
+      temp_init, temp_final: temperature schedule endpoints in squared length
+        units (m^2), ``> 0`` (log-spaced).  The reference advises ``temp_init``
+        about a tenth of the largest squared pairwise distance.
+      rot_coef: scalar or ``(d,)`` rotation coefficients (default: the
+        reference's ``(1e-4, 1e-4, 1e-1)`` in 3-D, ``(1e-4, 1e-4)`` in 2-D).
+      outlier_prior: prior mass of the outlier row/column entries, ``> 0``.
+      outlier_frac: outlier marginal fraction, ``> 0``.
+      sinkhorn_iters: Sinkhorn sweeps per E-step (static).
+      log_prior: optional ``(n, m)`` log-prior added to the E-step logits
+        (``-inf`` forbids a pair).
+
+    Returns:
+      A :class:`RegistrationResult`."""
+
+
+def tps_rpm(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
+            bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None, outlier_prior=0.1,
+            outlier_frac=1e-2, sinkhorn_iters=10, log_prior=None) -> RegistrationResult:
+    """TPS-RPM (Chui and Rangarajan), one direction, with the reference's conventions.
+
+    Registers ``x`` onto ``y``: each E-step computes
+    ``p_ij = exp(-|f(x_i) - y_j|^2 / (2 T))`` and balances it with outliers,
+    each M-step refits ``f`` to the soft targets (see the module docstring for
+    every convention).  ``result.g`` is None; ``result.cost`` has 3 terms.
+    """
+    return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
+                           temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
+                           sinkhorn_iters, log_prior, bidirectional=False)
+
+
+def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
+                bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None,
+                outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
+                log_prior=None) -> RegistrationResult:
+    """Bidirectional TPS-RPM: fits ``f: x -> y`` and ``g: y -> x`` together.
+
+    The correspondence probability combines both directions with weights
+    ``1/n`` and ``1/m`` (the reference ``lfd/registration/tps.py``
+    ``tps_rpm_bij``); ``result.cost`` has 6 terms (``f``'s, then ``g``'s).
+
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> x = rng.uniform(size=(30, 3))
+    >>> res = tps_rpm_bij(x, x + 0.01, n_iter=5)
+    >>> res.corr.shape, res.cost.shape
+    ((30, 30), (6,))
+    """
+    return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
+                           temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
+                           sinkhorn_iters, log_prior, bidirectional=True)
+
+
+tps_rpm.__doc__ += _COMMON_ARGS
+tps_rpm_bij.__doc__ += _COMMON_ARGS

@@ -1,0 +1,174 @@
+r"""Soft correspondences: Sinkhorn balancing with an outlier row and column.
+
+Semantics of the reference ``balance_matrix3`` (lfd), computed in the log
+domain so that float32 does not underflow at low temperature.  The
+``(n + 1, m + 1)`` matrix is
+
+.. math:: P = \begin{bmatrix} p_{nm} & \rho^{row}_n \\
+                               (\rho^{col}_m)^T & \sqrt{\textstyle\sum \rho^{row} \sum \rho^{col}}
+              \end{bmatrix}
+
+with target marginals ``a = [1, ..., 1, m * outlier_frac]`` (rows) and
+``b = [1, ..., 1, n * outlier_frac]`` (columns).  Starting from unit row
+scalings ``r = 1``, each sweep sets ``c = b / (P^T r)`` then
+``r = a / (P c)``; the result is the inlier block of ``diag(r) P diag(c)``.
+Because the row update comes last, rows (including the outlier row) match
+``a`` to rounding after the last sweep, while columns are only approximately
+balanced.  With masks, ``n`` and ``m`` are the numbers of valid points, the
+prior sums run over valid points, and padded rows/columns are exactly 0.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from tpsn_jax._src import validate
+
+
+class SinkhornResult(NamedTuple):
+    """Full output of the outlier Sinkhorn.
+
+    Attributes:
+      corr_nm: ``(n, m)`` inlier block of the balanced matrix.
+      row_outlier_n: ``(n,)`` mass of each row in the outlier column.
+      col_outlier_m: ``(m,)`` mass of each column in the outlier row.
+      col_error: sum over all ``m + 1`` columns of ``|column sum - b|``
+        after the last sweep (rows are exact).
+    """
+
+    corr_nm: jax.Array
+    row_outlier_n: jax.Array
+    col_outlier_m: jax.Array
+    col_error: jax.Array
+
+
+def _safe_lse(x, valid, axis):
+    """logsumexp over ``axis`` of entries where ``valid``; 0 where none is valid.
+
+    Padded entries become ``-inf`` (exactly zero mass); a line with no valid
+    entry is replaced by zeros before the reduction so that neither the value
+    nor its gradient is NaN.
+    """
+    neg_inf = jnp.asarray(-jnp.inf, x.dtype)
+    any_valid = jnp.any(valid, axis=axis, keepdims=True)
+    x = jnp.where(valid, x, neg_inf)
+    x = jnp.where(any_valid, x, jnp.zeros_like(x))
+    out = jax.nn.logsumexp(x, axis=axis, keepdims=True)
+    out = jnp.where(any_valid, out, jnp.zeros_like(out))
+    return jnp.squeeze(out, axis=axis)
+
+
+def outlier_sinkhorn_full(log_p_nm, row_prior_n, col_prior_m, outlier_frac, n_iter: int,
+                          row_mask_n, col_mask_m) -> SinkhornResult:
+    """Traceable core of :func:`outlier_sinkhorn` (priors already ``(n,)``/``(m,)``)."""
+    n, m = log_p_nm.shape
+    dt = log_p_nm.dtype
+    neg_inf = jnp.asarray(-jnp.inf, dt)
+    n_valid = jnp.sum(row_mask_n.astype(dt))
+    m_valid = jnp.sum(col_mask_m.astype(dt))
+
+    safe_row_prior = jnp.where(row_mask_n, row_prior_n, jnp.ones_like(row_prior_n))
+    safe_col_prior = jnp.where(col_mask_m, col_prior_m, jnp.ones_like(col_prior_m))
+    log_row_prior = jnp.where(row_mask_n, jnp.log(safe_row_prior), neg_inf)
+    log_col_prior = jnp.where(col_mask_m, jnp.log(safe_col_prior), neg_inf)
+    sum_row = jnp.sum(jnp.where(row_mask_n, row_prior_n, jnp.zeros_like(row_prior_n)))
+    sum_col = jnp.sum(jnp.where(col_mask_m, col_prior_m, jnp.zeros_like(col_prior_m)))
+    log_corner = 0.5 * (jnp.log(sum_row) + jnp.log(sum_col))
+
+    pair_nm = row_mask_n[:, None] & col_mask_m[None, :]
+    log_P = jnp.concatenate([
+        jnp.concatenate([jnp.where(pair_nm, log_p_nm, neg_inf), log_row_prior[:, None]], axis=1),
+        jnp.concatenate([log_col_prior, log_corner[None]])[None, :],
+    ], axis=0)
+    valid_N = jnp.concatenate([row_mask_n, jnp.ones((1,), bool)])
+    valid_M = jnp.concatenate([col_mask_m, jnp.ones((1,), bool)])
+    valid_NM = valid_N[:, None] & valid_M[None, :]
+    log_a_N = jnp.concatenate([jnp.zeros((n,), dt), jnp.log(m_valid * outlier_frac)[None]])
+    log_b_M = jnp.concatenate([jnp.zeros((m,), dt), jnp.log(n_valid * outlier_frac)[None]])
+
+    def sweep(log_r_N, _):
+        lse_M = _safe_lse(log_P + log_r_N[:, None], valid_NM, axis=0)
+        log_c_M = jnp.where(valid_M, log_b_M - lse_M, neg_inf)
+        lse_N = _safe_lse(log_P + log_c_M[None, :], valid_NM, axis=1)
+        log_r_N = jnp.where(valid_N, log_a_N - lse_N, neg_inf)
+        return log_r_N, log_c_M
+
+    log_r0_N = jnp.where(valid_N, jnp.zeros((n + 1,), dt), neg_inf)
+    log_r_N, log_c_tM = jax.lax.scan(sweep, log_r0_N, None, length=n_iter)
+    log_c_M = log_c_tM[-1]
+    log_full = log_P + log_r_N[:, None] + log_c_M[None, :]
+    full_NM = jnp.where(valid_NM, jnp.exp(jnp.where(valid_NM, log_full, jnp.zeros_like(log_full))),
+                        jnp.zeros_like(log_full))
+    col_sum_M = jnp.sum(full_NM, axis=0)
+    b_M = jnp.exp(log_b_M)
+    col_error = jnp.sum(jnp.where(valid_M, jnp.abs(col_sum_M - b_M), jnp.zeros_like(b_M)))
+    return SinkhornResult(full_NM[:n, :m], full_NM[:n, m], full_NM[n, :m], col_error)
+
+
+def outlier_sinkhorn(log_p, *, row_prior, col_prior, outlier_frac, n_iter=10, row_mask=None,
+                     col_mask=None) -> jax.Array:
+    r"""Balances correspondence probabilities with an outlier row and column.
+
+    The reference ``balance_matrix3`` (see module docstring) in the log domain:
+    ``log_p`` are log-probabilities (for TPS-RPM ``-d^2 / (2 T)``), so very
+    low temperatures do not underflow before balancing.
+
+    Args:
+      log_p: ``(n, m)`` log-probabilities, rows = source points, columns =
+        target points.
+      row_prior: scalar or ``(n,)`` outlier prior of each row (the outlier
+        column), ``> 0``.
+      col_prior: scalar or ``(m,)`` outlier prior of each column, ``> 0``.
+      outlier_frac: ``> 0``; the outlier row/column marginals are
+        ``m * outlier_frac`` and ``n * outlier_frac``.
+      n_iter: number of column-then-row sweeps (static, ``>= 1``).
+      row_mask: ``(n,)`` bool, False for padded rows (default all True).
+      col_mask: ``(m,)`` bool, False for padded columns.
+
+    Returns:
+      ``(n, m)`` inlier block; rows of the full matrix sum to 1 (exactly, up
+      to rounding), padded rows and columns are exactly 0.
+
+    >>> import numpy as np
+    >>> corr = outlier_sinkhorn(jnp.zeros((3, 4)), row_prior=0.1, col_prior=0.1,
+    ...                         outlier_frac=0.01)
+    >>> corr.shape
+    (3, 4)
+    """
+    arr = validate._as_array(log_p, "log_p")
+    if arr.ndim != 2 or 0 in arr.shape:
+        raise ValueError(f"log_p must be a non-empty (n, m) array, got shape {tuple(arr.shape)}")
+    dt = validate.float_dtype(arr, "log_p")
+    log_p_nm = jnp.asarray(arr, dt)
+    if validate.is_concrete(log_p_nm):
+        host = jnp.asarray(log_p_nm)
+        if bool(jnp.any(jnp.isnan(host))) or bool(jnp.any(host == jnp.inf)):
+            raise ValueError("log_p must not contain NaN or +inf")
+    n, m = log_p_nm.shape
+    n_iter = validate.count(n_iter, "n_iter")
+    row_mask_n = validate.mask(row_mask, n, "row_mask")
+    col_mask_m = validate.mask(col_mask, m, "col_mask")
+    row_prior_n = _prior(row_prior, n, dt, "row_prior")
+    col_prior_m = _prior(col_prior, m, dt, "col_prior")
+    frac = validate.positive_scalar(outlier_frac, "outlier_frac", dt)
+    return _sinkhorn_jit(log_p_nm, row_prior_n, col_prior_m, frac, n_iter, row_mask_n,
+                         col_mask_m).corr_nm
+
+
+def _prior(value, n: int, dtype, name: str) -> jax.Array:
+    arr = validate._as_array(value, name)
+    if arr.ndim == 0:
+        out = validate.positive_scalar(arr, name, dtype)
+        return jnp.full((n,), out, dtype)
+    if tuple(arr.shape) != (n,):
+        raise ValueError(f"{name} must be a scalar or have shape ({n},), got {tuple(arr.shape)}")
+    out = jnp.asarray(arr, dtype)
+    if validate.is_concrete(out) and not bool(jnp.all(out > 0) & jnp.all(jnp.isfinite(out))):
+        raise ValueError(f"{name} must be finite and > 0")
+    return out
+
+
+_sinkhorn_jit = jax.jit(outlier_sinkhorn_full, static_argnames=("n_iter",))

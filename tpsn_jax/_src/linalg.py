@@ -1,0 +1,75 @@
+"""Small numerical helpers shared by every stage.
+
+All matrix products in the registration core go through :func:`mm` and
+:func:`einsum`, which request ``Precision.HIGHEST``: on GPUs float32 matmuls
+otherwise default to TF32 (about 1e-3 relative error), enough to change which
+demonstration a registration cost selects.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+HIGHEST = jax.lax.Precision.HIGHEST
+
+mm = functools.partial(jnp.matmul, precision=HIGHEST)
+einsum = functools.partial(jnp.einsum, precision=HIGHEST)
+
+
+def homogeneous(p_nd: jax.Array) -> jax.Array:
+    """Prepends a column of ones: ``(n, d) -> (n, d + 1)``."""
+    ones_n1 = jnp.ones(p_nd.shape[:-1] + (1,), p_nd.dtype)
+    return jnp.concatenate([ones_n1, p_nd], axis=-1)
+
+
+def loglinspace(start: jax.Array, stop: jax.Array, num: int) -> jax.Array:
+    """``num`` values from ``start`` to ``stop`` with a constant ratio.
+
+    Like the reference ``loglinspace``: a single value is ``[stop]``.
+
+    Args:
+      start: first value, > 0.
+      stop: last value, > 0.
+      num: number of values (static).
+
+    Returns:
+      ``(num,)`` array in the dtype of ``start``/``stop``.
+
+    >>> import numpy as np
+    >>> np.asarray(loglinspace(jnp.float32(1.0), jnp.float32(100.0), 3)).round(4).tolist()
+    [1.0, 10.0, 100.0]
+    """
+    start = jnp.asarray(start)
+    stop = jnp.asarray(stop)
+    if num == 1:
+        return jnp.reshape(stop, (1,))
+    frac_t = jnp.linspace(0.0, 1.0, num, dtype=jnp.result_type(start, stop))
+    return jnp.exp(jnp.log(start) + frac_t * (jnp.log(stop) - jnp.log(start)))
+
+
+def masked_median(v_n: jax.Array, mask_n: jax.Array) -> jax.Array:
+    """Median of the entries of ``v_n`` (last axis) where ``mask_n`` is True.
+
+    Same convention as ``numpy.median``: the mean of the two middle values for
+    an even count.  Works on ``(n,)`` or ``(n, d)`` (per column) inputs.
+    """
+    if v_n.ndim == 2:
+        return jax.vmap(masked_median, in_axes=(1, None))(v_n, mask_n)
+    big = jnp.asarray(jnp.finfo(v_n.dtype).max, v_n.dtype)
+    sorted_n = jnp.sort(jnp.where(mask_n, v_n, big))
+    count = jnp.maximum(jnp.sum(mask_n.astype(jnp.int32)), 1)
+    lo = sorted_n[(count - 1) // 2]
+    hi = sorted_n[count // 2]
+    return 0.5 * (lo + hi)
+
+
+def masked_extent(p_nd: jax.Array, mask_n: jax.Array) -> jax.Array:
+    """Per-axis ``max - min`` over the rows where ``mask_n`` is True: ``(d,)``."""
+    big = jnp.asarray(jnp.finfo(p_nd.dtype).max, p_nd.dtype)
+    m = mask_n[:, None]
+    hi_d = jnp.max(jnp.where(m, p_nd, -big), axis=0)
+    lo_d = jnp.min(jnp.where(m, p_nd, big), axis=0)
+    return jnp.where(jnp.any(mask_n), hi_d - lo_d, jnp.zeros_like(hi_d))

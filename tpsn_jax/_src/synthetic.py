@@ -1,0 +1,82 @@
+"""Synthetic scenes with a known ground-truth warp (demo data, tests, benchmarks).
+
+All functions are deterministic given ``seed`` and return float64 NumPy arrays
+in metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def smooth_warp(points, *, amplitude=0.03, length=0.15, seed=0, centre=None):
+    """A smooth non-rigid warp: a small rotation plus Gaussian-RBF displacements.
+
+    Args:
+      points: ``(n, d)`` points (metres).
+      amplitude: displacement size of each RBF bump (metres).
+      length: RBF length scale (metres).
+      seed: random seed of the bump centres and directions.
+      centre: ``(d,)`` rotation centre (default: the points' mean).
+
+    Returns:
+      ``(n, d)`` warped points.
+    """
+    pts = np.asarray(points, float)
+    n, d = pts.shape
+    rng = np.random.default_rng(seed)
+    c = pts.mean(axis=0) if centre is None else np.asarray(centre, float)
+    angle = rng.uniform(-0.15, 0.15)
+    rot = np.eye(d)
+    rot[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+    out = (pts - c) @ rot.T + c + rng.uniform(-0.02, 0.02, size=d)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    for _ in range(4):
+        bump = rng.uniform(lo, hi)
+        direction = rng.normal(size=d)
+        direction *= amplitude / np.linalg.norm(direction)
+        out += np.exp(-np.sum((pts - bump) ** 2, axis=1) / (2 * length**2))[:, None] * direction
+    return out
+
+
+def rope_on_table(n_rope=90, n_table=60, seed=0):
+    """A rope-like curve lying on a rectangular table patch (3-D, metres).
+
+    Returns:
+      ``(n_rope + n_table, 3)`` points: an S-shaped tube centreline 2 cm above
+      the table, and table points on a jittered grid around it.
+    """
+    rng = np.random.default_rng(seed)
+    s = np.linspace(0.0, 1.0, n_rope)
+    rope = np.stack([0.5 + 0.3 * (s - 0.5), 0.12 * np.sin(2 * np.pi * s), 0.02 + 0 * s], axis=1)
+    rope += rng.normal(scale=0.002, size=rope.shape)
+    side = int(np.ceil(np.sqrt(n_table)))
+    gx, gy = np.meshgrid(np.linspace(0.3, 0.7, side), np.linspace(-0.2, 0.2, side))
+    table = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)[:n_table]
+    table[:, :2] += rng.uniform(-0.01, 0.01, size=(len(table), 2))
+    return np.concatenate([rope, table], axis=0)
+
+
+def perturbed_copy(points, *, warp_seed=1, noise=0.002, outlier_frac=0.1, missing_frac=0.1,
+                   seed=0):
+    """A test scene: warp ``points``, add noise, drop some points, add outliers.
+
+    Returns:
+      ``(target, kept_index, warped)``: the target cloud (kept warped points
+      in a shuffled order, then outliers), the source index of each kept
+      target point (``-1`` for outliers), and the noiseless warp of every
+      source point (the ground truth).
+    """
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(points, float)
+    warped = smooth_warp(pts, seed=warp_seed)
+    n = len(pts)
+    kept = np.sort(rng.permutation(n)[: n - int(round(missing_frac * n))])
+    target = warped[kept] + rng.normal(scale=noise, size=(len(kept), pts.shape[1]))
+    n_out = int(round(outlier_frac * len(kept)))
+    lo, hi = warped.min(axis=0), warped.max(axis=0)
+    outliers = rng.uniform(lo, hi, size=(n_out, pts.shape[1]))
+    order = rng.permutation(len(kept) + n_out)
+    cloud = np.concatenate([target, outliers])[order]
+    index = np.concatenate([kept, -np.ones(n_out, int)])[order]
+    return cloud, index, warped
