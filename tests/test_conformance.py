@@ -1,0 +1,235 @@
+"""STYLE invariances every stage joins: jit == eager, vmap == loop, padded ==
+unpadded, dtype kept, reverse-mode gradients checked against finite
+differences in x64 (finite, zero on padded rows), and no recompilation for new
+values of the same shapes.  The whole file runs twice: float32 with default
+promotion, and x64 with strict dtype promotion and rank promotion errors."""
+
+import contextlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import tpsn_jax as tj
+from tpsn_jax._src import anneal, assign, tps
+
+
+@contextlib.contextmanager
+def x64_strict():
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(jax.enable_x64(True))
+        stack.enter_context(jax.numpy_dtype_promotion("strict"))
+        stack.enter_context(jax.numpy_rank_promotion("raise"))
+        yield
+
+
+@pytest.fixture(params=["float32", "x64-strict"])
+def mode(request):
+    if request.param == "float32":
+        yield np.float32
+        return
+    with x64_strict():
+        yield np.float64
+
+
+def _clouds(dt, n=14, m=12, d=3, b=None, seed=0):
+    rng = np.random.default_rng(seed)
+    shape_x = (n, d) if b is None else (b, n, d)
+    shape_y = (m, d) if b is None else (b, m, d)
+    x = rng.uniform(0, 0.3, size=shape_x) + 0.5
+    y = rng.uniform(0, 0.3, size=shape_y) + 0.5
+    return x.astype(dt), y.astype(dt)
+
+
+def _pad(a, rows, fill=0.37):
+    out = np.full((rows,) + a.shape[1:], fill, a.dtype)
+    out[: len(a)] = a
+    return out
+
+
+# ---- the stages, as functions of arrays -----------------------------------------------
+
+def fit_stage(x, y, wt, mask=None, bend=0.01, rot=0.02):
+    f = tj.fit_tps(x, y, bend_coef=bend, rot_coef=rot, weights=wt, mask=mask)
+    return f(x[:5])
+
+
+def sinkhorn_stage(log_p, row_mask=None, col_mask=None, prior=0.1, frac=0.05):
+    return tj.outlier_sinkhorn(log_p, row_prior=prior, col_prior=prior, outlier_frac=frac,
+                               n_iter=5, row_mask=row_mask, col_mask=col_mask)
+
+
+def rpm_stage(bidirectional):
+    fn = tj.tps_rpm_bij if bidirectional else tj.tps_rpm
+
+    def stage(x, y, x_mask=None, y_mask=None, temp_init=0.02, bend_init=0.1, prior=0.1):
+        res = fn(x, y, x_mask=x_mask, y_mask=y_mask, n_iter=5, temp_init=temp_init,
+                 temp_final=1e-3, bend_init=bend_init, bend_final=1e-2, outlier_prior=prior)
+        return res.f(x[:5]), res.cost
+    return stage
+
+
+RPM_STAGES = [pytest.param(False, id="tps_rpm"), pytest.param(True, id="tps_rpm_bij")]
+
+
+def _close(a, b, dt, scale=1.0):
+    tol = 2e-5 if dt == np.float32 else 1e-9
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=tol * scale,
+                                   atol=tol * scale)
+
+
+# ---- jit == eager, dtype kept ---------------------------------------------------------
+
+def test_fit_jit_equals_eager_and_keeps_dtype(mode):
+    x, y = _clouds(mode, m=14)
+    wt = np.linspace(0.5, 1, 14).astype(mode)
+    eager = fit_stage(x, y, wt)
+    assert eager.dtype == mode
+    _close(jax.jit(fit_stage)(x, y, wt), eager, mode)
+
+
+def test_sinkhorn_jit_equals_eager_and_keeps_dtype(mode):
+    x, y = _clouds(mode)
+    log_p = -np.asarray(tj.pairwise_sqdist(x, y)) / mode(0.02)
+    eager = sinkhorn_stage(log_p)
+    assert eager.dtype == mode
+    _close(jax.jit(sinkhorn_stage)(log_p), eager, mode)
+
+
+@pytest.mark.parametrize("bidirectional", RPM_STAGES)
+def test_rpm_jit_equals_eager_and_keeps_dtype(bidirectional, mode):
+    stage = rpm_stage(bidirectional)
+    x, y = _clouds(mode)
+    eager = stage(x, y)
+    assert eager[0].dtype == mode and eager[1].dtype == mode
+    _close(jax.jit(stage)(x, y), eager, mode, scale=10)
+
+
+# ---- vmap == loop ---------------------------------------------------------------------
+
+def test_fit_vmap_equals_loop(mode):
+    x, y = _clouds(mode, m=14, b=3)
+    wt = np.ones((3, 14), mode)
+    looped = jnp.stack([fit_stage(*a) for a in zip(x, y, wt)])
+    _close(jax.vmap(fit_stage)(x, y, wt), looped, mode)
+
+
+@pytest.mark.parametrize("bidirectional", RPM_STAGES)
+def test_rpm_vmap_over_clouds_and_hyperparameters_equals_loop(bidirectional, mode):
+    stage = rpm_stage(bidirectional)
+    x, y = _clouds(mode, b=3)
+    temps = np.array([0.01, 0.02, 0.04], mode)
+    looped = [stage(x[i], y[i], temp_init=temps[i]) for i in range(3)]
+    looped = jax.tree.map(lambda *a: jnp.stack(a), *looped)
+    got = jax.vmap(lambda a, b, t: stage(a, b, temp_init=t))(x, y, temps)
+    _close(got, looped, mode, scale=10)
+
+
+# ---- padded == unpadded ---------------------------------------------------------------
+
+def test_fit_padding_is_invisible(mode):
+    x, y = _clouds(mode, m=14)
+    wt = np.linspace(0.5, 1, 14).astype(mode)
+    mask = np.arange(20) < 14
+    f_pad = tj.fit_tps(_pad(x, 20), _pad(y, 20), bend_coef=0.01, rot_coef=0.02,
+                       weights=_pad(wt, 20, 1.0), mask=mask)
+    assert np.all(np.asarray(f_pad.w_nd)[14:] == 0)
+    _close(f_pad(x[:5]), fit_stage(x, y, wt), mode)
+
+
+def test_sinkhorn_padding_is_invisible(mode):
+    x, y = _clouds(mode)
+    log_p = -np.asarray(tj.pairwise_sqdist(x, y)) / mode(0.02)
+    padded = np.zeros((17, 15), mode)
+    padded[:14, :12] = log_p
+    got = sinkhorn_stage(padded, np.arange(17) < 14, np.arange(15) < 12)
+    assert np.all(np.asarray(got)[14:] == 0) and np.all(np.asarray(got)[:, 12:] == 0)
+    _close(got[:14, :12], sinkhorn_stage(log_p), mode)
+
+
+@pytest.mark.parametrize("bidirectional", RPM_STAGES)
+def test_rpm_padding_is_invisible(bidirectional, mode):
+    fn = tj.tps_rpm_bij if bidirectional else tj.tps_rpm
+    x, y = _clouds(mode)
+    kw = dict(n_iter=5, temp_init=0.02, temp_final=1e-3, bend_final=1e-2)
+    plain = fn(x, y, **kw)
+    pad = fn(_pad(x, 19), _pad(y, 16, 0.41), x_mask=np.arange(19) < 14,
+             y_mask=np.arange(16) < 12, **kw)
+    assert np.all(np.asarray(pad.corr)[14:] == 0) and np.all(np.asarray(pad.corr)[:, 12:] == 0)
+    assert np.all(np.asarray(pad.f.w_nd)[14:] == 0)
+    if bidirectional:
+        assert np.all(np.asarray(pad.g.w_nd)[12:] == 0)
+    _close(pad.f(x), plain.f(x), mode, scale=10)
+    _close(pad.corr[:14, :12], plain.corr, mode, scale=10)
+    _close(pad.cost, plain.cost, mode, scale=10)
+
+
+def test_a_single_point_among_padding_stays_finite(mode):
+    x, y = _clouds(mode)
+    mask = np.zeros(14, bool)
+    mask[3] = True
+    res = tj.tps_rpm_bij(x, y, x_mask=mask, n_iter=3, temp_final=1e-3, bend_final=1e-2)
+    assert np.all(np.isfinite(np.asarray(res.f(x)))) and np.all(np.isfinite(np.asarray(res.cost)))
+
+
+# ---- gradients (finite differences need x64) ------------------------------------------
+
+@pytest.fixture
+def x64():
+    with x64_strict():
+        yield np.float64
+
+
+def test_fit_gradients(x64):
+    x, y = _clouds(x64, m=14)
+    wt = np.linspace(0.5, 1, 14)
+    fn = lambda x, y, wt, bend, rot: fit_stage(x, y, wt, bend=bend, rot=rot)
+    check_grads(fn, (x, y, wt, 0.01, 0.02), order=1, modes=["rev"], atol=1e-5, rtol=1e-5, eps=1e-6)
+
+
+def test_sinkhorn_gradients(x64):
+    x, y = _clouds(x64)
+    log_p = -np.asarray(tj.pairwise_sqdist(x, y)) / 0.02
+    fn = lambda lp, prior, frac: sinkhorn_stage(lp, prior=prior, frac=frac)
+    check_grads(fn, (log_p, 0.1, 0.05), order=1, modes=["rev"], atol=1e-5, rtol=1e-5, eps=1e-6)
+
+
+@pytest.mark.parametrize("bidirectional", RPM_STAGES)
+def test_rpm_gradients_wrt_points_and_hyperparameters(bidirectional, x64):
+    stage = rpm_stage(bidirectional)
+    x, y = _clouds(x64, n=10, m=9)
+    fn = lambda x, y, t, b, p: stage(x, y, temp_init=t, bend_init=b, prior=p)
+    check_grads(fn, (x, y, 0.02, 0.1, 0.1), order=1, modes=["rev"], atol=1e-5, rtol=1e-5, eps=1e-6)
+
+
+@pytest.mark.parametrize("bidirectional", RPM_STAGES)
+def test_rpm_gradients_are_zero_on_padded_rows(bidirectional, mode):
+    stage = rpm_stage(bidirectional)
+    x, y = _clouds(mode)
+    xp, yp = _pad(x, 18), _pad(y, 15)
+    xm, ym = np.arange(18) < 14, np.arange(15) < 12
+    loss = lambda a, b: jnp.sum(stage(a, b, xm, ym)[0] ** 2) + jnp.sum(stage(a, b, xm, ym)[1])
+    gx, gy = jax.grad(loss, argnums=(0, 1))(xp, yp)
+    assert np.all(np.isfinite(np.asarray(gx))) and np.all(np.isfinite(np.asarray(gy)))
+    assert np.all(np.asarray(gx)[14:] == 0) and np.all(np.asarray(gy)[12:] == 0)
+
+
+# ---- no recompilation for new values --------------------------------------------------
+
+def test_new_values_of_the_same_shapes_do_not_recompile(mode):
+    x, y = _clouds(mode)
+    kw = dict(n_iter=4, temp_final=1e-3, bend_final=1e-2)
+    tj.tps_rpm_bij(x, y, **kw)
+    tj.fit_tps(x, x, bend_coef=0.1)
+    tj.outlier_sinkhorn(np.zeros((3, 4), mode), row_prior=0.1, col_prior=0.1, outlier_frac=0.1)
+    sizes = (anneal._tps_rpm_jit._cache_size(), tps._fit_tps_jit._cache_size(),
+             assign._sinkhorn_jit._cache_size())
+    tj.tps_rpm_bij(x + 0.01, y * 1.1, temp_init=0.05, bend_init=0.3, rot_coef=0.2,
+                   outlier_prior=0.2, outlier_frac=0.02, **kw)
+    tj.fit_tps(x + 0.2, x, bend_coef=0.3, rot_coef=0.5)
+    tj.outlier_sinkhorn(np.ones((3, 4), mode), row_prior=0.2, col_prior=0.3, outlier_frac=0.2)
+    assert (anneal._tps_rpm_jit._cache_size(), tps._fit_tps_jit._cache_size(),
+            assign._sinkhorn_jit._cache_size()) == sizes
