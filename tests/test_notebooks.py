@@ -1,0 +1,20 @@
+"""Every notebook runs top to bottom (toy sizes, seeded)."""
+
+import pathlib
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_runs(path, tmp_path):
+    nb = nbformat.read(path, as_version=4)
+    for cell in nb.cells:  # committed notebooks have their outputs stripped
+        assert cell.get("outputs", []) == [] and cell.get("execution_count") is None
+    NotebookClient(nb, timeout=200, kernel_name="python3",
+                   resources={"metadata": {"path": str(tmp_path)}}).execute()
+    errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not errors
