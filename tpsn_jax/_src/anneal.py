@@ -168,9 +168,9 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
 
     def em_step(carry, bend, temp):
         f, g = carry[0], carry[1]
-        fwd_nm = kernels.pairwise_sqdist(tps.warp_centres(sys_f, f), y_md)
+        fwd_nm = kernels.pairwise_sqdist(tps.apply_functionals(sys_f, f.w_nd, f.aff_Dd), y_md)
         if bidirectional:
-            inv_nm = kernels.pairwise_sqdist(x_nd, tps.warp_centres(sys_g, g))
+            inv_nm = kernels.pairwise_sqdist(x_nd, tps.apply_functionals(sys_g, g.w_nd, g.aff_Dd))
             num_nm = fwd_nm / n_valid + inv_nm / m_valid
             log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
         else:

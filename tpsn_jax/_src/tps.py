@@ -139,19 +139,20 @@ def affine_spline(ctrl_nd: jax.Array, linear_dd: Optional[jax.Array] = None,
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class TPSSystem:
-    """Everything of the TPS linear system that depends only on the centres.
+    """Everything of the spline's linear system that depends only on the centres.
 
-    Built once per source cloud by :func:`prepare_tps_system` and reused by
-    every refit of an annealing loop (the targets, weights and bending
-    coefficient change, the centres do not).
+    Built once per source cloud by :func:`prepare_tps_system` (or, with
+    derivative functionals, by the TPSN fit) and reused by every refit of an
+    annealing loop: the targets, weights and bending coefficient change, the
+    centres do not.  Rows ("functionals") are the data the spline is fit to:
+    point evaluations, and for TPSN also directional derivatives.
     """
 
-    ctrl_nd: jax.Array  # centres
-    k_nn: jax.Array  # kernel matrix, 0 in rows/columns of masked centres
-    p_nD: jax.Array  # [1, (x - mean) / std], 0 in masked rows
-    zr_nD: jax.Array  # Z R' of the module docstring
-    rot_D: jax.Array  # R' (rotation coefficients in scaled coordinates)
-    a0_DD: jax.Array  # identity map in scaled coordinates, (d + 1, d)
+    k_NN: jax.Array  # Gram matrix of the functionals, 0 in rows/columns of masked ones
+    p_raw_ND: jax.Array  # affine part of each functional: [1, x] or [0, u], 0 if masked
+    p_ND: jax.Array  # the same in centred / scaled coordinates
+    zr_ND: jax.Array  # Z R' of the module docstring
+    a0_Dd: jax.Array  # identity map in scaled coordinates, (d + 1, d)
     centre_d: jax.Array
     scale_d: jax.Array
     delta: jax.Array  # side-condition relaxation
@@ -161,10 +162,13 @@ def _rel_tol(dtype) -> float:
     return 100.0 * float(jnp.finfo(dtype).eps)
 
 
-def prepare_tps_system(x_nd: jax.Array, mask_n: jax.Array, rot_d: jax.Array,
-                       kind: str = "tps") -> TPSSystem:
-    """Precomputes the centre-only part of the weighted TPS system (traceable)."""
-    n, d = x_nd.shape
+def centre_and_scale(x_nd: jax.Array, mask_n: jax.Array):
+    """Masked mean and per-axis spread of a cloud, with degenerate axes flagged.
+
+    Returns:
+      ``(centre_d, scale_d, degenerate_d)``; ``scale`` is the RMS deviation per
+      axis, replaced by 1 on axes whose spread is below 100 eps of the largest.
+    """
     dt = x_nd.dtype
     tol = _rel_tol(dt)
     mf_n = mask_n.astype(dt)
@@ -174,44 +178,67 @@ def prepare_tps_system(x_nd: jax.Array, mask_n: jax.Array, rot_d: jax.Array,
     std_d = jnp.sqrt(jnp.sum(dev_nd * dev_nd, axis=0) / count)
     degenerate_d = std_d <= tol * jnp.maximum(jnp.max(std_d), jnp.finfo(dt).tiny)
     scale_d = jnp.where(degenerate_d, jnp.ones_like(std_d), std_d)
-    scaled_nd = jnp.where(degenerate_d[None, :], jnp.zeros_like(dev_nd), dev_nd / scale_d[None, :])
-    p_nD = homogeneous(scaled_nd) * mf_n[:, None]
+    return centre_d, scale_d, degenerate_d
 
-    pair_nn = mask_n[:, None] & mask_n[None, :]
-    k_full = kernels.kernel_matrix(x_nd, x_nd, kind)
-    k_nn = jnp.where(pair_nn, k_full, jnp.zeros_like(k_full))
 
+def point_affine_rows(x_nd, mask_n, centre_d, scale_d, degenerate_d):
+    """Affine rows of point evaluations: raw ``[1, x]`` and scaled ``[1, (x - c) / s]``."""
+    mf_n = mask_n.astype(x_nd.dtype)[:, None]
+    scaled_nd = (x_nd - centre_d[None, :]) / scale_d[None, :]
+    scaled_nd = jnp.where(degenerate_d[None, :], jnp.zeros_like(scaled_nd), scaled_nd)
+    return homogeneous(x_nd) * mf_n, homogeneous(scaled_nd) * mf_n
+
+
+def build_system(k_NN, p_raw_ND, p_ND, mask_N, rot_d, centre_d, scale_d) -> TPSSystem:
+    """Assembles a :class:`TPSSystem` from the Gram matrix and affine rows (traceable).
+
+    ``k_NN`` must already be 0 in rows/columns of masked functionals and the
+    affine rows 0 in masked rows.
+    """
+    big_n, big_d = p_ND.shape
+    dt = k_NN.dtype
+    tol = _rel_tol(dt)
+    mf_N = mask_N.astype(dt)
     rot_D = jnp.concatenate([jnp.zeros((1,), dt), rot_d / (scale_d * scale_d)])
-    a0_DD = jnp.concatenate([centre_d[None, :], jnp.diag(scale_d)], axis=0)
-
-    eps_k = tol * jnp.maximum(jnp.max(jnp.abs(k_nn)), 1.0)
+    a0_Dd = jnp.concatenate([centre_d[None, :], jnp.diag(scale_d)], axis=0)
+    eps_k = tol * jnp.maximum(jnp.max(jnp.abs(k_NN)), 1.0)
     delta = jnp.asarray(tol, dt)
-    D = d + 1
-    k_reg = k_nn + jnp.diag(eps_k + (1.0 - mf_n))
-    b0 = jnp.block([[k_reg, p_nD], [p_nD.T, -delta * jnp.eye(D, dtype=dt)]])
-    rhs = jnp.concatenate([jnp.zeros((n, D), dt), jnp.eye(D, dtype=dt)], axis=0)
-    z_nD = jnp.linalg.solve(b0, rhs)[:n]
-    zr_nD = z_nD * rot_D[None, :]
-    return TPSSystem(x_nd, k_nn, p_nD, zr_nD, rot_D, a0_DD, centre_d, scale_d, delta)
+    k_reg = k_NN + jnp.diag(eps_k + (1.0 - mf_N))
+    b0 = jnp.block([[k_reg, p_ND], [p_ND.T, -delta * jnp.eye(big_d, dtype=dt)]])
+    rhs = jnp.concatenate([jnp.zeros((big_n, big_d), dt), jnp.eye(big_d, dtype=dt)], axis=0)
+    z_ND = jnp.linalg.solve(b0, rhs)[:big_n]
+    return TPSSystem(k_NN, p_raw_ND, p_ND, z_ND * rot_D[None, :], a0_Dd, centre_d, scale_d,
+                     delta)
+
+
+def prepare_tps_system(x_nd: jax.Array, mask_n: jax.Array, rot_d: jax.Array) -> TPSSystem:
+    """Precomputes the centre-only part of the weighted TPS system (traceable)."""
+    centre_d, scale_d, degenerate_d = centre_and_scale(x_nd, mask_n)
+    p_raw, p_scaled = point_affine_rows(x_nd, mask_n, centre_d, scale_d, degenerate_d)
+    pair_nn = mask_n[:, None] & mask_n[None, :]
+    k_full = kernels.kernel_matrix(x_nd, x_nd, "tps")
+    k_nn = jnp.where(pair_nn, k_full, jnp.zeros_like(k_full))
+    return build_system(k_nn, p_raw, p_scaled, mask_n, rot_d, centre_d, scale_d)
 
 
 def solve_tps_system(system: TPSSystem, y_nd: jax.Array, wt_n: jax.Array,
                      bend: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Solves for kernel weights ``(n, d)`` and the affine part ``(d + 1, d)``.
+    """Solves for kernel weights ``(N, d)`` and the affine part ``(d + 1, d)``.
 
-    ``wt_n`` must already be 0 on masked centres.
+    ``y_nd`` holds one target per functional (points, then derivative
+    targets for TPSN); ``wt_n`` must already be 0 on masked functionals.
     """
     n, d = y_nd.shape
     dt = y_nd.dtype
     D = d + 1
     s = system
     top = jnp.concatenate(
-        [wt_n[:, None] * s.k_nn + bend * jnp.eye(n, dtype=dt), wt_n[:, None] * s.p_nD + s.zr_nD],
+        [wt_n[:, None] * s.k_NN + bend * jnp.eye(n, dtype=dt), wt_n[:, None] * s.p_ND + s.zr_ND],
         axis=1)
-    bottom = jnp.concatenate([s.p_nD.T, -s.delta * jnp.eye(D, dtype=dt)], axis=1)
+    bottom = jnp.concatenate([s.p_ND.T, -s.delta * jnp.eye(D, dtype=dt)], axis=1)
     lhs = jnp.concatenate([top, bottom], axis=0)
-    a0_Dd = s.a0_DD
-    rhs = jnp.concatenate([wt_n[:, None] * y_nd + mm(s.zr_nD, a0_Dd), -s.delta * a0_Dd], axis=0)
+    a0_Dd = s.a0_Dd
+    rhs = jnp.concatenate([wt_n[:, None] * y_nd + mm(s.zr_ND, a0_Dd), -s.delta * a0_Dd], axis=0)
     sol = jnp.linalg.solve(lhs, rhs)
     w_nd, a_scaled_Dd = sol[:n], sol[n:]
     lin_dd = a_scaled_Dd[1:] / s.scale_d[:, None]
@@ -228,12 +255,24 @@ def fit_tps_masked(x_nd: jax.Array, y_nd: jax.Array, wt_n: jax.Array, mask_n: ja
     return ThinPlateSpline(x_nd, w_nd, aff_Dd)
 
 
-def warp_centres(system: TPSSystem, f: ThinPlateSpline) -> jax.Array:
-    """``f`` evaluated at the system's centres with the precomputed kernel matrix.
+def apply_functionals(system: TPSSystem, w_Nd: jax.Array, aff_Dd: jax.Array) -> jax.Array:
+    """The system's functionals applied to the spline with coefficients ``w_Nd``, ``aff_Dd``.
 
-    Rows of masked centres are not meaningful (their kernel row is zeroed).
+    For a TPS these are the values at the centres; for a TPSN also the
+    directional derivatives ``J(s_k) u_k``.  Rows of masked functionals are 0.
     """
-    return mm(system.k_nn, f.w_nd) + mm(homogeneous(system.ctrl_nd), f.aff_Dd)
+    return mm(system.k_NN, w_Nd) + mm(system.p_raw_ND, aff_Dd)
+
+
+def objective_terms(system: TPSSystem, w_Nd, aff_Dd, y_Nd, wt_N, bend, rot_d) -> jax.Array:
+    """Weighted residual, bend term ``bend * c^T K c`` and rotation term (``(3,)``)."""
+    d = y_Nd.shape[-1]
+    res = apply_functionals(system, w_Nd, aff_Dd) - y_Nd
+    data = jnp.sum(wt_N[:, None] * res * res)
+    bend_term = bend * jnp.sum(w_Nd * mm(system.k_NN, w_Nd))
+    lin_dev = aff_Dd[1:] - jnp.eye(d, dtype=y_Nd.dtype)
+    rot_term = jnp.sum(rot_d[:, None] * lin_dev * lin_dev)
+    return jnp.stack([data, bend_term, rot_term])
 
 
 def tps_objective_terms(system: TPSSystem, f: ThinPlateSpline, y_nd: jax.Array,
@@ -246,13 +285,7 @@ def tps_objective_terms(system: TPSSystem, f: ThinPlateSpline, y_nd: jax.Array,
       :math:`\sum_a r_a \sum_g (B_{ga} - \delta_{ga})^2` (the reference's
       ``ThinPlateSpline.get_objective``).
     """
-    d = y_nd.shape[-1]
-    res_nd = warp_centres(system, f) - y_nd
-    data = jnp.sum(wt_n[:, None] * res_nd * res_nd)
-    bend_term = bend * jnp.sum(f.w_nd * mm(system.k_nn, f.w_nd))
-    lin_dev = f.aff_Dd[1:] - jnp.eye(d, dtype=y_nd.dtype)
-    rot_term = jnp.sum(rot_d[:, None] * lin_dev * lin_dev)
-    return jnp.stack([data, bend_term, rot_term])
+    return objective_terms(system, f.w_nd, f.aff_Dd, y_nd, wt_n, bend, rot_d)
 
 
 def rot_vector(rot_coef, d: int, dtype) -> jax.Array:
