@@ -151,3 +151,113 @@ def tps_fit_kkt(x, y, bend, rot, wt, kernel=None):
     sol = np.linalg.lstsq(kkt, np.vstack([rhs, np.zeros((d + 1, d))]), rcond=None)[0]
     theta = sol[: 1 + d + n]
     return theta[d + 1:], theta[1:d + 1], theta[0]
+
+
+def _cubic_grad(u):
+    r = np.linalg.norm(u)
+    return 3 * r * u
+
+
+def _cubic_hess(u):
+    r = np.linalg.norm(u)
+    if r == 0:
+        return np.zeros((len(u), len(u)))
+    return 3 * (r * np.eye(len(u)) + np.outer(u, u) / r)
+
+
+def tpsn_gram(x, s, u):
+    """Gram matrix of point evaluations at x and derivatives at s along u (r^3 kernel)."""
+    n, k = len(x), len(s)
+    g = np.zeros((n + k, n + k))
+    for i in range(n):
+        for j in range(n):
+            g[i, j] = np.linalg.norm(x[i] - x[j]) ** 3
+        for j in range(k):
+            g[i, n + j] = u[j] @ _cubic_grad(s[j] - x[i])  # d/ds phi(x - s) along u = -grad
+            g[n + j, i] = g[i, n + j]
+    for a in range(k):
+        for b in range(k):
+            g[n + a, n + b] = -u[a] @ _cubic_hess(s[a] - s[b]) @ u[b]
+    return g
+
+
+def tpsn_fit_kkt(x, y, s, u, v, bend, normal_coef, wt, nwt):
+    """Direct KKT solve of the TPSN objective; returns an evaluation function and J.
+
+    Unknowns per output: c (n + k kernel coefficients), a = [trans; lin_ag].
+    """
+    n, d = x.shape
+    k = len(s)
+    S = tpsn_gram(x, s, u)
+    Paff = np.vstack([np.hstack([np.ones((n, 1)), x]), np.hstack([np.zeros((k, 1)), u])])
+    Q = np.hstack([S, Paff])  # functionals applied to the spline
+    W = np.concatenate([wt, normal_coef * nwt])
+    T = np.vstack([y, v])
+    nv = n + k + d + 1
+    H = 2 * Q.T @ (W[:, None] * Q)
+    H[: n + k, : n + k] += 2 * bend * S
+    rhs = 2 * Q.T @ (W[:, None] * T)
+    A = np.hstack([Paff.T, np.zeros((d + 1, d + 1))])
+    kkt = np.block([[H, A.T], [A, np.zeros((d + 1, d + 1))]])
+    sol = np.linalg.lstsq(kkt, np.vstack([rhs, np.zeros((d + 1, d))]), rcond=None)[0][:nv]
+    c, aff = sol[: n + k], sol[n + k:]
+
+    def evaluate(p):
+        out = np.zeros((len(p), d))
+        for m, q in enumerate(p):
+            row = [np.linalg.norm(q - xi) ** 3 for xi in x]
+            row += [u[j] @ _cubic_grad(s[j] - q) for j in range(k)]
+            out[m] = np.array(row) @ c + np.r_[1.0, q] @ aff
+        return out
+
+    def jacobian(p):
+        out = np.zeros((len(p), d, d))
+        for m, q in enumerate(p):
+            jac = aff[1:].T.copy()
+            for i in range(n):
+                jac += np.outer(c[i], _cubic_grad(q - x[i]))
+            for j in range(k):
+                jac += np.outer(c[n + j], -_cubic_hess(q - s[j]) @ u[j])
+            out[m] = jac
+        return out
+
+    return evaluate, jacobian, c, aff
+
+
+def tpsn_rpm_reference(x, y, xs, xu, ys, yv, *, n_iter, bend_init, bend_final, temp_init,
+                       temp_final, normal_temp_init, normal_temp_final, beta_init, beta_final,
+                       rot=0.0, outlier_prior=0.1, outlier_frac=1e-2, normal_outlier_prior=0.1,
+                       normal_outlier_frac=1e-2, sinkhorn_iters=10):
+    """Algorithm 2 (TPSN-RPM, em_iter = 1) in float64 NumPy, written from the paper.
+
+    Rotation regularisation is not supported here (rot must be 0).
+    Returns dict(evaluate, jacobian, corr, normal_corr).
+    """
+    assert np.all(np.asarray(rot) == 0)
+    n, d = x.shape
+    m, k, kk = len(y), len(xs), len(ys)
+    scale = (y.max(0) - y.min(0)) / (x.max(0) - x.min(0))
+    trans = np.median(y, 0) - np.median(x, 0) * scale
+    evaluate = lambda p: p * scale + trans
+    jacobian = lambda p: np.tile(np.diag(scale), (len(p), 1, 1))
+    for bend, temp, ntemp, beta in zip(loglin(bend_init, bend_final, n_iter),
+                                       loglin(temp_init, temp_final, n_iter),
+                                       loglin(normal_temp_init, normal_temp_final, n_iter),
+                                       loglin(beta_init, beta_final, n_iter)):
+        prob = np.exp(-cdist(evaluate(x), y, "sqeuclidean") / (2 * temp))
+        corr, _ = balance_outliers(prob, sinkhorn_iters, outlier_prior * np.ones(n),
+                                   outlier_prior * np.ones(m), outlier_frac)
+        ju = np.einsum("kga,ka->kg", jacobian(xs), xu)
+        alpha = np.linalg.norm(ju, axis=1)
+        uhat = ju / alpha[:, None]
+        prior = np.exp(-cdist(evaluate(xs), ys, "sqeuclidean") / (2 * temp))
+        qprob = prior * np.exp(-cdist(uhat, yv, "sqeuclidean") / (2 * ntemp))
+        q, _ = balance_outliers(qprob, sinkhorn_iters, normal_outlier_prior * np.ones(k),
+                                normal_outlier_prior * np.ones(kk), normal_outlier_frac)
+        wt = corr.sum(1)
+        targ = corr @ y / wt[:, None]
+        qw = q.sum(1)
+        vhat = q @ yv / qw[:, None]
+        evaluate, jacobian, _, _ = tpsn_fit_kkt(x, targ, xs, xu, alpha[:, None] * vhat, bend, 1.0,
+                                                wt / n, beta * qw / (k * alpha ** 2))
+    return dict(evaluate=evaluate, jacobian=jacobian, corr=corr, normal_corr=q)

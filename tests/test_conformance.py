@@ -233,3 +233,108 @@ def test_new_values_of_the_same_shapes_do_not_recompile(mode):
     tj.outlier_sinkhorn(np.ones((3, 4), mode), row_prior=0.2, col_prior=0.3, outlier_frac=0.2)
     assert (anneal._tps_rpm_jit._cache_size(), tps._fit_tps_jit._cache_size(),
             assign._sinkhorn_jit._cache_size()) == sizes
+
+
+# ---- the normal-aware stages ----------------------------------------------------------
+
+def _normals(dt, k=6, kk=5, d=3, seed=1):
+    rng = np.random.default_rng(seed)
+    xs = (rng.uniform(0, 0.3, size=(k, d)) + 0.5).astype(dt)
+    ys = (rng.uniform(0, 0.3, size=(kk, d)) + 0.5).astype(dt)
+    xu = rng.normal(size=(k, d))
+    yv = rng.normal(size=(kk, d))
+    xu = (xu / np.linalg.norm(xu, axis=1, keepdims=True)).astype(dt)
+    yv = (yv / np.linalg.norm(yv, axis=1, keepdims=True)).astype(dt)
+    return xs, xu, ys, yv
+
+
+def normal_stage(name):
+    def stage(x, y, xs, xu, ys, yv, masks=(None, None, None, None), temp_init=0.02, beta=1e-3):
+        xm, ym, xnm, ynm = masks
+        common = dict(x_mask=xm, y_mask=ym, x_normal_mask=xnm, y_normal_mask=ynm, n_iter=4,
+                      temp_init=temp_init, temp_final=1e-3, bend_final=1e-2)
+        if name == "tpsn_rpm":
+            res = tj.tpsn_rpm(x, y, xs, xu, ys, yv, beta_init=beta / 10, beta_final=beta, **common)
+        elif name == "tps_rpm_then_tpsn":
+            res = tj.tps_rpm_then_tpsn(x, y, xs, xu, ys, yv, beta=beta, **common)
+        else:
+            res = tj.tps_rpma(x, y, xs, xu, ys, yv, eps=beta * 20, **common)
+        return res.f(x[:5]), res.cost, res.normal_corr
+    return stage
+
+
+NORMAL_STAGES = ["tpsn_rpm", "tps_rpm_then_tpsn", "tps_rpma"]
+
+
+@pytest.mark.parametrize("name", NORMAL_STAGES)
+def test_normal_stages_jit_vmap_and_dtype(name, mode):
+    stage = normal_stage(name)
+    x, y = _clouds(mode)
+    nrm = _normals(mode)
+    eager = stage(x, y, *nrm)
+    assert all(a.dtype == mode for a in eager)
+    _close(jax.jit(stage)(x, y, *nrm), eager, mode, scale=10)
+    xb, yb = _clouds(mode, b=2)
+    temps = np.array([0.01, 0.03], mode)
+    looped = jax.tree.map(lambda *a: jnp.stack(a),
+                          *[stage(xb[i], yb[i], *nrm, temp_init=temps[i]) for i in range(2)])
+    got = jax.vmap(lambda a, b, t: stage(a, b, *nrm, temp_init=t))(xb, yb, temps)
+    _close(got, looped, mode, scale=10)
+
+
+@pytest.mark.parametrize("name", NORMAL_STAGES)
+def test_normal_stages_padding_is_invisible(name, mode):
+    stage = normal_stage(name)
+    x, y = _clouds(mode)
+    xs, xu, ys, yv = _normals(mode)
+    plain = stage(x, y, xs, xu, ys, yv)
+    masks = (np.arange(17) < 14, np.arange(15) < 12, np.arange(8) < 6, np.arange(9) < 5)
+    unit = np.zeros((1, 3), mode) + np.array([0, 0, 1], mode)
+    padded = stage(_pad(x, 17), _pad(y, 15), _pad(xs, 8), np.concatenate([xu, unit, unit]),
+                   _pad(ys, 9), np.concatenate([yv] + [unit] * 4), masks)
+    assert np.all(np.asarray(padded[2])[6:] == 0) and np.all(np.asarray(padded[2])[:, 5:] == 0)
+    _close(padded[0], plain[0], mode, scale=10)
+    _close(padded[1], plain[1], mode, scale=10)
+    _close(padded[2][:6, :5], plain[2], mode, scale=10)
+
+
+@pytest.mark.parametrize("name", NORMAL_STAGES)
+def test_normal_stage_gradients(name, x64):
+    stage = normal_stage(name)
+    x, y = _clouds(x64, n=9, m=8)
+    xs, xu, ys, yv = _normals(x64, k=4, kk=4)
+    fn = lambda x, xs, xu, yv, t, b: stage(x, y, xs, xu, ys, yv, temp_init=t, beta=b)[:2]
+    check_grads(fn, (x, xs, xu, yv, 0.02, 1e-3), order=1, modes=["rev"], atol=1e-5, rtol=1e-5,
+                eps=1e-6)
+
+
+def test_fit_tpsn_gradients_and_padding(x64):
+    x, y = _clouds(x64, m=14)
+    xs, xu, _, _ = _normals(x64)
+    rng = np.random.default_rng(3)
+    v = xu + 0.2 * rng.normal(size=xu.shape)
+    fn = lambda x, y, xs, xu, v, bend: tj.fit_tpsn(x, y, xs, xu, v, bend_coef=bend)(x[:4])
+    check_grads(fn, (x, y, xs, xu, v, 0.01), order=1, modes=["rev"], atol=1e-5, rtol=1e-5,
+                eps=1e-6)
+    f = tj.fit_tpsn(_pad(x, 18), _pad(y, 18), _pad(xs, 9), np.concatenate([xu, np.eye(3)]),
+                    _pad(v, 9), bend_coef=0.01, mask=np.arange(18) < 14,
+                    normal_mask=np.arange(9) < 6)
+    assert np.all(np.asarray(f.w_nd)[14:] == 0) and np.all(np.asarray(f.v_kd)[6:] == 0)
+    _close(f(x[:4]), fn(x, y, xs, xu, v, 0.01), np.float64)
+
+
+def test_normal_stages_do_not_recompile_for_new_values(mode):
+    from tpsn_jax._src import normal_anneal, normals
+    x, y = _clouds(mode)
+    nrm = _normals(mode)
+    for name in NORMAL_STAGES:
+        normal_stage(name)(x, y, *nrm)
+    tj.fit_tpsn(x, x, nrm[0], nrm[1], nrm[1], bend_coef=0.1)
+    jits = (normal_anneal._tpsn_rpm_jit, normal_anneal._then_jit, normal_anneal._rpma_jit,
+            normals._fit_tpsn_jit)
+    sizes = [j._cache_size() for j in jits]
+    for name in NORMAL_STAGES:
+        normal_stage(name)(x * 1.01, y, *nrm, temp_init=0.05, beta=3e-3)
+    tj.fit_tpsn(x, x * 1.1, nrm[0], nrm[1], nrm[3][:1].repeat(6, 0), bend_coef=0.3,
+                normal_coef=0.2)
+    assert [j._cache_size() for j in jits] == sizes

@@ -15,6 +15,12 @@ from tpsn_jax._src.kernels import kernel_matrix as kernel_matrix
 from tpsn_jax._src.kernels import kernel_value as kernel_value
 from tpsn_jax._src.kernels import pairwise_sqdist as pairwise_sqdist
 from tpsn_jax._src.linalg import loglinspace as loglinspace
+from tpsn_jax._src.normal_anneal import TPSNTrace as TPSNTrace
+from tpsn_jax._src.normal_anneal import tps_rpm_then_tpsn as tps_rpm_then_tpsn
+from tpsn_jax._src.normal_anneal import tps_rpma as tps_rpma
+from tpsn_jax._src.normal_anneal import tpsn_rpm as tpsn_rpm
+from tpsn_jax._src.normals import TPSNSpline as TPSNSpline
+from tpsn_jax._src.normals import fit_tpsn as fit_tpsn
 from tpsn_jax._src.tps import ThinPlateSpline as ThinPlateSpline
 from tpsn_jax._src.tps import affine_spline as affine_spline
 from tpsn_jax._src.tps import fit_tps as fit_tps

@@ -77,8 +77,11 @@ class RegistrationResult:
       g: backward warp (target -> source) for bidirectional methods, else None.
       corr: ``(n, m)`` soft correspondence (inlier block) of the last E-step.
       cost: objective terms of the final fits: ``[data_f, bend_f, rot_f]``
-        and, when ``g`` exists, ``[data_g, bend_g, rot_g]`` after them.
-      trace: :class:`RPMTrace` of the annealing.
+        and, when ``g`` exists, ``[data_g, bend_g, rot_g]`` after them.  The
+        normal methods document their own terms.
+      trace: :class:`RPMTrace` of the annealing (or the normal methods' trace).
+      normal_corr: ``(k, k')`` soft correspondence between source and target
+        normals for the methods that have one, else None.
     """
 
     f: tps.ThinPlateSpline
@@ -86,6 +89,7 @@ class RegistrationResult:
     corr: jax.Array
     cost: jax.Array
     trace: RPMTrace
+    normal_corr: Optional[jax.Array] = None
 
     @property
     def total_cost(self) -> jax.Array:
@@ -205,31 +209,45 @@ _tps_rpm_jit = jax.jit(tps_rpm_core,
                        static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "bidirectional"))
 
 
-def _default_rot(d: int):
+def default_rot(d: int):
     return (1e-4, 1e-4, 1e-1) if d == 3 else (1e-4, 1e-4)
 
 
-def _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
-                    temp_final, rot_coef, outlier_prior, outlier_frac, sinkhorn_iters, log_prior,
-                    bidirectional):
+def validate_rpm_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
+                      temp_final, rot_coef, outlier_prior, outlier_frac, sinkhorn_iters):
+    """Eager checks of the arguments shared by every RPM entry point.
+
+    Returns:
+      ``(x_nd, y_md, x_mask_n, y_mask_m, params, counts)`` with ``counts`` the
+      static ``dict(n_iter=, em_iter=, sinkhorn_iters=)``.
+    """
     x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
     n, d = x_nd.shape
     m = y_md.shape[0]
     dt = x_nd.dtype
     x_mask_n = validate.mask(x_mask, n, "x_mask")
     y_mask_m = validate.mask(y_mask, m, "y_mask")
-    n_iter = validate.count(n_iter, "n_iter")
-    em_iter = validate.count(em_iter, "em_iter")
-    sinkhorn_iters = validate.count(sinkhorn_iters, "sinkhorn_iters")
+    counts = dict(n_iter=validate.count(n_iter, "n_iter"),
+                  em_iter=validate.count(em_iter, "em_iter"),
+                  sinkhorn_iters=validate.count(sinkhorn_iters, "sinkhorn_iters"))
     bend_init, bend_final = validate.schedule(bend_init, bend_final, "bend", dt)
     temp_init, temp_final = validate.schedule(temp_init, temp_final, "temp", dt)
-    rot_d = validate.rot_coef(_default_rot(d) if rot_coef is None else rot_coef, d, dt)
+    rot_d = validate.rot_coef(default_rot(d) if rot_coef is None else rot_coef, d, dt)
     params = RPMParams(bend_init, bend_final, temp_init, temp_final, rot_d,
                        validate.positive_scalar(outlier_prior, "outlier_prior", dt),
                        validate.positive_scalar(outlier_frac, "outlier_frac", dt))
-    prior = validate.log_prior(log_prior, n, m, dt)
-    return _tps_rpm_jit(x_nd, y_md, x_mask_n, y_mask_m, params, prior, n_iter=n_iter,
-                        em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, bidirectional=bidirectional)
+    return x_nd, y_md, x_mask_n, y_mask_m, params, counts
+
+
+def _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
+                    temp_final, rot_coef, outlier_prior, outlier_frac, sinkhorn_iters, log_prior,
+                    bidirectional):
+    x_nd, y_md, x_mask_n, y_mask_m, params, counts = validate_rpm_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
+        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
+    prior = validate.log_prior(log_prior, x_nd.shape[0], y_md.shape[0], x_nd.dtype)
+    return _tps_rpm_jit(x_nd, y_md, x_mask_n, y_mask_m, params, prior,
+                        bidirectional=bidirectional, **counts)
 
 
 _COMMON_ARGS = r"""

@@ -58,7 +58,7 @@ def _check_finite(arr, name: str) -> None:
         raise ValueError(f"{name} contains NaN or inf")
 
 
-def cloud(value, name: str, dtype=None, dims=(2, 3)) -> jax.Array:
+def cloud(value, name: str, dtype=None, dims=(2, 3), allow_empty: bool = False) -> jax.Array:
     """Checks and converts an ``(n, d)`` point cloud."""
     arr = _as_array(value, name)
     if arr.ndim != 2:
@@ -66,7 +66,7 @@ def cloud(value, name: str, dtype=None, dims=(2, 3)) -> jax.Array:
     n, d = arr.shape
     if d not in dims:
         raise ValueError(f"{name} must be (n, d) with d in {dims}, got shape {tuple(arr.shape)}")
-    if n == 0:
+    if n == 0 and not allow_empty:
         raise ValueError(f"{name} is empty: got shape {tuple(arr.shape)}")
     dt = float_dtype(arr, name) if dtype is None else dtype
     out = jnp.asarray(arr, dt)
@@ -90,7 +90,7 @@ def cloud_pair(x, x_name: str, y, y_name: str, same_length: bool = False):
     return x_arr.astype(dt), y_arr.astype(dt)
 
 
-def mask(value, n: int, name: str) -> jax.Array:
+def mask(value, n: int, name: str, allow_all_false: bool = False) -> jax.Array:
     """Checks an ``(n,)`` boolean mask (None means all True)."""
     if value is None:
         return jnp.ones((n,), bool)
@@ -100,12 +100,13 @@ def mask(value, n: int, name: str) -> jax.Array:
     if not (arr.dtype == jnp.bool_ or jnp.issubdtype(arr.dtype, jnp.integer)):
         raise TypeError(f"{name} must be boolean, got dtype {arr.dtype}")
     out = jnp.asarray(arr).astype(bool)
-    if is_concrete(out) and not bool(np.any(np.asarray(out))):
+    if (not allow_all_false and n > 0 and is_concrete(out)
+            and not bool(np.any(np.asarray(out)))):
         raise ValueError(f"{name} is all False: at least one point must be kept")
     return out
 
 
-def weights(value, n: int, dtype, name: str) -> jax.Array:
+def weights(value, n: int, dtype, name: str, allow_all_zero: bool = False) -> jax.Array:
     """Checks ``(n,)`` non-negative finite weights (None means all ones)."""
     if value is None:
         return jnp.ones((n,), dtype)
@@ -120,7 +121,7 @@ def weights(value, n: int, dtype, name: str) -> jax.Array:
             raise ValueError(f"{name} contains NaN or inf")
         if np.any(host < 0):
             raise ValueError(f"{name} must be >= 0, got min {host.min()}")
-        if not np.any(host > 0):
+        if not allow_all_zero and n > 0 and not np.any(host > 0):
             raise ValueError(f"{name} are all 0: at least one point needs weight")
     return out
 
@@ -196,4 +197,19 @@ def log_prior(value, n: int, m: int, dtype, name: str = "log_prior") -> Optional
         host = np.asarray(out)
         if np.any(np.isnan(host)) or np.any(host == np.inf):
             raise ValueError(f"{name} must not contain NaN or +inf")
+    return out
+
+
+def directions(value, shape, dtype, name: str, nonzero: bool = True) -> jax.Array:
+    """Checks ``(k, d)`` direction vectors (normals): finite, and non-zero if asked."""
+    arr = _as_array(value, name)
+    if tuple(arr.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
+    float_dtype(arr, name)
+    out = jnp.asarray(arr, dtype)
+    _check_finite(out, name)
+    if nonzero and is_concrete(out) and shape[0] > 0:
+        norms = np.linalg.norm(np.asarray(out), axis=-1)
+        if np.any(norms == 0):
+            raise ValueError(f"{name} has zero-length vectors at rows {np.flatnonzero(norms == 0)[:5].tolist()}")
     return out

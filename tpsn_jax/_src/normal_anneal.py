@@ -1,0 +1,363 @@
+r"""TPSN-RPM (paper Algorithm 2) and the two normal-aware baselines of Table I.
+
+**TPSN-RPM** registers points and normals with two soft correspondence
+matrices.  Each E/M step at temperature ``T``, bend ``lambda``, normal
+temperature ``T_N`` and normal weight ``beta``:
+
+1. ``M`` exactly as in :func:`~tpsn_jax.tps_rpm`:
+   ``m_ij ∝ exp(-|f(x_i) - y_j|^2 / 2T)``, balanced with outliers.
+2. Normalisation coefficients from the current warp (eq. 13):
+   ``alpha_k = |J_f(s_k) u_k|``, ``û_k = J_f(s_k) u_k / alpha_k``.
+3. ``Q`` (eq. 16-17): ``q_kl ∝ pi_kl exp(-|v_l - û_k|^2 / 2T_N)`` with the site
+   prior ``pi_kl = exp(-|t_l - f(s_k)|^2 / 2T)`` at the *point* temperature,
+   balanced with its own outlier prior and fraction.  With
+   ``sign_invariant=True`` (PCA normals whose sign is arbitrary) the distance
+   is ``min(|v_l - û_k|^2, |v_l + û_k|^2)`` and each ``v_l`` enters the targets
+   with the sign closer to ``û_k``.
+4. The weighted TPSN refit (eq. 18-19): point targets
+   ``ŷ_i = sum_j m_ij y_j / w_i``, weights ``w_i / n``; normal targets
+   ``v̂_k = sum_l q_kl v_l / w̃_k`` fit to ``J_f(s_k) u_k / alpha_k`` with weight
+   ``beta w̃_k / k`` (``k`` the number of valid normals).  Dividing by ``alpha_k``
+   keeps the problem least squares: it is fit as the equivalent
+   ``|alpha_k v̂_k - J_f(s_k) u_k|^2`` with weight ``beta w̃_k / (k alpha_k^2)``.
+
+Annealing (Algorithm 2): ``n_iter`` outer iterations, ``T``, ``lambda`` and
+``T_N`` log-spaced downwards, ``beta`` log-spaced upwards, ``em_iter`` E/M steps
+each.  Temperatures enter as ``exp(-d^2 / 2T)``, the convention of the
+reference TPS-RPM (the paper writes ``exp(-d^2 / T)``: its ``T`` is twice ours).
+The initial warp is the median/scale affine map of :func:`~tpsn_jax.tps_rpm`.
+``beta`` has units of length^2 (an angle cost ``|v - u|^2`` of 1 weighs like a
+squared point error of ``beta``).
+
+**TPS-RPM then TPSN** runs :func:`~tpsn_jax.tps_rpm`, reuses its point
+correspondences for the normals (``q_kl = m_{i(k) j(l)}`` with ``i(k)`` the
+source point nearest to site ``k``, ``j(l)`` the target point nearest to site
+``l``; exact when sites coincide with points), and makes one TPSN fit with the
+final bend and ``beta``.
+
+**TPS-RPMA** adds artificial points ``s_k + eps u_k`` and ``t_l + eps v_l`` to
+the clouds and runs plain TPS-RPM on the augmented clouds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from tpsn_jax._src import anneal, assign, kernels, normals, tps, validate
+from tpsn_jax._src.linalg import einsum, loglinspace, mm
+
+
+class TPSNTrace(NamedTuple):
+    """One row per outer iteration of TPSN-RPM.
+
+    Attributes:
+      temp, bend, normal_temp, beta: ``(t,)`` schedules.
+      cost: ``(t, 4)`` terms after the iteration's last refit, ordered as
+        the result's ``cost``: point residual, normal residual (with beta),
+        bend term, rotation term.
+      sinkhorn_error: ``(t,)`` column error of the point Sinkhorn.
+      normal_sinkhorn_error: ``(t,)`` column error of the normal Sinkhorn.
+    """
+
+    temp: jax.Array
+    bend: jax.Array
+    normal_temp: jax.Array
+    beta: jax.Array
+    cost: jax.Array
+    sinkhorn_error: jax.Array
+    normal_sinkhorn_error: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NormalParams:
+    """Continuous normal hyper-parameters (arrays)."""
+
+    normal_temp_init: jax.Array
+    normal_temp_final: jax.Array
+    beta_init: jax.Array
+    beta_final: jax.Array
+    normal_outlier_prior: jax.Array
+    normal_outlier_frac: jax.Array
+
+
+def directional_jacobian(f, sites_kd, dirs_kd):
+    """``J_f(s_k) u_k`` for any spline with a ``.jacobian``: ``(k, d)``."""
+    return einsum("kga,ka->kg", f.jacobian(sites_kd), dirs_kd)
+
+
+def normal_targets(f, x_sites_kd, x_dirs_kd, y_sites_ld, y_dirs_ld, temp, normal_temp, nparams,
+                   x_nmask_k, y_nmask_l, sinkhorn_iters, sign_invariant):
+    """The Q-update of TPSN-RPM and the normal targets it implies.
+
+    Returns:
+      ``(q_kl, vhat_kd, qwt_k, alpha_k, col_error)``.
+    """
+    k = x_sites_kd.shape[0]
+    dt = x_sites_kd.dtype
+    tiny = jnp.finfo(dt).tiny
+    ju_kd = directional_jacobian(f, x_sites_kd, x_dirs_kd)
+    alpha_k = jnp.sqrt(jnp.sum(ju_kd * ju_kd, axis=1))
+    alpha_k = jnp.where(alpha_k > tiny, alpha_k, jnp.ones_like(alpha_k))
+    uhat_kd = ju_kd / alpha_k[:, None]
+    log_prior_kl = -kernels.pairwise_sqdist(f(x_sites_kd), y_sites_ld) / (2.0 * temp)
+    dist_kl = kernels.pairwise_sqdist(uhat_kd, y_dirs_ld)
+    if sign_invariant:
+        dist_kl = jnp.minimum(dist_kl, kernels.pairwise_sqdist(-uhat_kd, y_dirs_ld))
+    logits = log_prior_kl - dist_kl / (2.0 * normal_temp)
+    l = y_sites_ld.shape[0]
+    sk = assign.outlier_sinkhorn_full(
+        logits, jnp.full((k,), nparams.normal_outlier_prior, dt),
+        jnp.full((l,), nparams.normal_outlier_prior, dt), nparams.normal_outlier_frac,
+        sinkhorn_iters, x_nmask_k, y_nmask_l)
+    q_kl = sk.corr_nm
+    vhat_kd, qwt_k = _oriented_targets(q_kl, uhat_kd, y_dirs_ld, sign_invariant)
+    return q_kl, vhat_kd, qwt_k, alpha_k, sk.col_error
+
+
+def _oriented_targets(q_kl, uhat_kd, y_dirs_ld, sign_invariant):
+    qwt_k = jnp.sum(q_kl, axis=1)
+    if sign_invariant:
+        sign_kl = jnp.where(mm(uhat_kd, y_dirs_ld.T) >= 0, 1.0, -1.0).astype(q_kl.dtype)
+        num_kd = mm(q_kl * sign_kl, y_dirs_ld)
+    else:
+        num_kd = mm(q_kl, y_dirs_ld)
+    pos = qwt_k > 0
+    vhat_kd = num_kd / jnp.where(pos, qwt_k, jnp.ones_like(qwt_k))[:, None]
+    return jnp.where(pos[:, None], vhat_kd, jnp.zeros_like(vhat_kd)), qwt_k
+
+
+def _normal_fit_weights(qwt_k, alpha_k, beta, x_nmask_k):
+    dt = qwt_k.dtype
+    count = jnp.maximum(jnp.sum(x_nmask_k.astype(dt)), 1.0)
+    return jnp.where(x_nmask_k, beta * qwt_k / (count * alpha_k * alpha_k), jnp.zeros_like(qwt_k))
+
+
+def _tpsn_cost(system, f, targ_nd, wt_n, vt_kd, nwt_k, bend, rot_d):
+    n = targ_nd.shape[0]
+    c_Nd = jnp.concatenate([f.w_nd, f.v_kd])
+    vals = tps.apply_functionals(system, c_Nd, f.aff_Dd)
+    res_n, res_k = vals[:n] - targ_nd, vals[n:] - vt_kd
+    terms = tps.objective_terms(system, c_Nd, f.aff_Dd, jnp.concatenate([targ_nd, vt_kd]),
+                                jnp.concatenate([wt_n, nwt_k]), bend, rot_d)
+    return jnp.stack([jnp.sum(wt_n[:, None] * res_n * res_n),
+                      jnp.sum(nwt_k[:, None] * res_k * res_k), terms[1], terms[2]])
+
+
+def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_nmask_k,
+                  y_nmask_l, params: anneal.RPMParams, nparams: NormalParams, *, n_iter: int,
+                  em_iter: int, sinkhorn_iters: int,
+                  sign_invariant: bool) -> anneal.RegistrationResult:
+    """Traceable TPSN-RPM; arguments already validated."""
+    n, d = x_nd.shape
+    k = xs_kd.shape[0]
+    dt = x_nd.dtype
+    bends_t = loglinspace(params.bend_init, params.bend_final, n_iter)
+    temps_t = loglinspace(params.temp_init, params.temp_final, n_iter)
+    ntemps_t = loglinspace(nparams.normal_temp_init, nparams.normal_temp_final, n_iter)
+    betas_t = loglinspace(nparams.beta_init, nparams.beta_final, n_iter)
+    scale_d, trans_d = anneal.median_scale_init(x_nd, y_md, x_mask_n, y_mask_m)
+    f0 = normals.affine_tpsn(x_nd, xs_kd, xu_kd, jnp.diag(scale_d), trans_d)
+    system = normals.prepare_tpsn_system(x_nd, x_mask_n, xs_kd, xu_kd, x_nmask_k, params.rot_d)
+
+    def em_step(carry, bend, temp, ntemp, beta):
+        f = carry[0]
+        c_Nd = jnp.concatenate([f.w_nd, f.v_kd])
+        fx_nd = tps.apply_functionals(system, c_Nd, f.aff_Dd)[:n]
+        log_p = -kernels.pairwise_sqdist(fx_nd, y_md) / (2.0 * temp)
+        sk = assign.outlier_sinkhorn_full(log_p, jnp.full((n,), params.outlier_prior, dt),
+                                          jnp.full((y_md.shape[0],), params.outlier_prior, dt),
+                                          params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
+        targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, x_mask_n)
+        q_kl, vhat_kd, qwt_k, alpha_k, nerr = normal_targets(
+            f, xs_kd, xu_kd, ys_ld, yv_ld, temp, ntemp, nparams, x_nmask_k, y_nmask_l,
+            sinkhorn_iters, sign_invariant)
+        vt_kd = alpha_k[:, None] * vhat_kd
+        nwt_k = _normal_fit_weights(qwt_k, alpha_k, beta, x_nmask_k)
+        f = normals.solve_tpsn(system, x_nd, xs_kd, xu_kd, targ_nd, wt_n, vt_kd, nwt_k, bend)
+        cost = _tpsn_cost(system, f, targ_nd, wt_n, vt_kd, nwt_k, bend, params.rot_d)
+        return (f, sk.corr_nm, q_kl, cost, sk.col_error, nerr)
+
+    def outer(carry, sched):
+        bend, temp, ntemp, beta = sched
+        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, ntemp, beta),
+                                  carry)
+        return carry, TPSNTrace(temp, bend, ntemp, beta, carry[3], carry[4], carry[5])
+
+    init = (f0, jnp.zeros((n, y_md.shape[0]), dt), jnp.zeros((k, ys_ld.shape[0]), dt),
+            jnp.zeros((4,), dt), jnp.zeros((), dt), jnp.zeros((), dt))
+    (f, corr, q, cost, _, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t, ntemps_t, betas_t))
+    return anneal.RegistrationResult(f, None, corr, cost, trace, q)
+
+
+def _nearest_valid(p_kd, cloud_nd, mask_n):
+    d2 = kernels.pairwise_sqdist(p_kd, cloud_nd)
+    d2 = jnp.where(mask_n[None, :], d2, jnp.full_like(d2, jnp.inf))
+    return jnp.argmin(d2, axis=1)
+
+
+def tps_rpm_then_tpsn_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_nmask_k,
+                           y_nmask_l, params: anneal.RPMParams, beta, *, n_iter: int, em_iter: int,
+                           sinkhorn_iters: int, sign_invariant: bool) -> anneal.RegistrationResult:
+    """Traceable "TPS-RPM then TPSN" baseline."""
+    rpm = anneal.tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params, None, n_iter=n_iter,
+                              em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, bidirectional=False)
+    corr_nm = rpm.corr
+    ix_k = _nearest_valid(xs_kd, x_nd, x_mask_n)
+    iy_l = _nearest_valid(ys_ld, y_md, y_mask_m)
+    q_kl = corr_nm[ix_k][:, iy_l]
+    q_kl = jnp.where(x_nmask_k[:, None] & y_nmask_l[None, :], q_kl, jnp.zeros_like(q_kl))
+    ju_kd = directional_jacobian(rpm.f, xs_kd, xu_kd)
+    tiny = jnp.finfo(x_nd.dtype).tiny
+    alpha_k = jnp.sqrt(jnp.sum(ju_kd * ju_kd, axis=1))
+    alpha_k = jnp.where(alpha_k > tiny, alpha_k, jnp.ones_like(alpha_k))
+    vhat_kd, qwt_k = _oriented_targets(q_kl, ju_kd / alpha_k[:, None], yv_ld, sign_invariant)
+    targ_nd, wt_n = anneal.forward_targets(corr_nm, y_md, x_mask_n)
+    vt_kd = alpha_k[:, None] * vhat_kd
+    nwt_k = _normal_fit_weights(qwt_k, alpha_k, beta, x_nmask_k)
+    system = normals.prepare_tpsn_system(x_nd, x_mask_n, xs_kd, xu_kd, x_nmask_k, params.rot_d)
+    f = normals.solve_tpsn(system, x_nd, xs_kd, xu_kd, targ_nd, wt_n, vt_kd, nwt_k,
+                           params.bend_final)
+    cost = _tpsn_cost(system, f, targ_nd, wt_n, vt_kd, nwt_k, params.bend_final, params.rot_d)
+    return anneal.RegistrationResult(f, None, corr_nm, cost, rpm.trace, q_kl)
+
+
+def tps_rpma_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_nmask_k,
+                  y_nmask_l, params: anneal.RPMParams, eps, *, n_iter: int, em_iter: int,
+                  sinkhorn_iters: int) -> anneal.RegistrationResult:
+    """Traceable TPS-RPMA baseline (artificial points along the normals)."""
+    n, m, k = x_nd.shape[0], y_md.shape[0], xs_kd.shape[0]
+    x_aug = jnp.concatenate([x_nd, xs_kd + eps * xu_kd])
+    y_aug = jnp.concatenate([y_md, ys_ld + eps * yv_ld])
+    rpm = anneal.tps_rpm_core(x_aug, y_aug, jnp.concatenate([x_mask_n, x_nmask_k]),
+                              jnp.concatenate([y_mask_m, y_nmask_l]), params, None, n_iter=n_iter,
+                              em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, bidirectional=False)
+    return anneal.RegistrationResult(rpm.f, None, rpm.corr[:n, :m], rpm.cost, rpm.trace,
+                                     rpm.corr[n:, m:])
+
+
+_tpsn_rpm_jit = jax.jit(tpsn_rpm_core,
+                        static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "sign_invariant"))
+_then_jit = jax.jit(tps_rpm_then_tpsn_core,
+                    static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "sign_invariant"))
+_rpma_jit = jax.jit(tps_rpma_core, static_argnames=("n_iter", "em_iter", "sinkhorn_iters"))
+
+
+def _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals, x_normal_mask,
+                      y_normal_mask):
+    d = x_nd.shape[1]
+    dt = x_nd.dtype
+    out = []
+    for sites, dirs, nmask, side in ((x_sites, x_normals, x_normal_mask, "x"),
+                                     (y_sites, y_normals, y_normal_mask, "y")):
+        s = validate.cloud(sites, f"{side}_sites", dtype=dt)
+        if s.shape[1] != d:
+            raise ValueError(f"{side}_sites must be (k, {d}) like x, got {tuple(s.shape)}")
+        u = validate.directions(dirs, s.shape, dt, f"{side}_normals")
+        mk = validate.mask(nmask, s.shape[0], f"{side}_normal_mask")
+        out += [s, u, mk]
+    return out
+
+
+_NORMAL_ARGS = r"""
+    Args:
+      x: ``(n, d)`` source (demonstration) points, ``d`` in {2, 3}.
+      y: ``(m, d)`` target (test) points.
+      x_sites: ``(k, d)`` source normal sites ``s_k``.
+      x_normals: ``(k, d)`` source normals ``u_k`` (unit length expected).
+      y_sites: ``(k', d)`` target normal sites ``t_l``.
+      y_normals: ``(k', d)`` target normals ``v_l``.
+      x_mask, y_mask, x_normal_mask, y_normal_mask: bool masks (False = padding).
+      n_iter, em_iter, sinkhorn_iters: static counts, as in :func:`~tpsn_jax.tps_rpm`.
+      bend_init, bend_final, temp_init, temp_final, rot_coef, outlier_prior,
+        outlier_frac: point hyper-parameters, as in :func:`~tpsn_jax.tps_rpm`."""
+
+
+def tpsn_rpm(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mask=None,
+             x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
+             bend_final=1e-4, temp_init=0.01, temp_final=1e-4, normal_temp_init=0.5,
+             normal_temp_final=0.02, beta_init=1e-4, beta_final=1e-2, rot_coef=1e-4,
+             outlier_prior=0.1, outlier_frac=1e-2, normal_outlier_prior=0.1,
+             normal_outlier_frac=1e-2, sinkhorn_iters=10,
+             sign_invariant=False) -> anneal.RegistrationResult:
+    """TPSN-RPM: joint registration of points and normals (paper Algorithm 2).
+
+    See the module docstring for every step.  ``result.f`` is a
+    :class:`~tpsn_jax.TPSNSpline`, ``result.corr`` the ``(n, m)`` point and
+    ``result.normal_corr`` the ``(k, k')`` normal correspondences,
+    ``result.cost`` = [point residual, beta * normal residual, bend term,
+    rotation term] of the last refit, ``result.trace`` a :class:`TPSNTrace`.
+    The default ``rot_coef`` is a uniform 1e-4: the stiff z coefficient of the
+    TPS-RPM default would resist exactly the tilts that normals reveal.
+    Normal temperatures are in units of ``|v - u|^2`` (unitless, at most 4
+    for unit normals); ``beta`` in length^2 (see the module docstring).
+    """
+    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
+        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
+    xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
+                                               x_normal_mask, y_normal_mask)
+    dt = x_nd.dtype
+    ntemp_init, ntemp_final = validate.schedule(normal_temp_init, normal_temp_final,
+                                                "normal_temp", dt)
+    beta_init = validate.positive_scalar(beta_init, "beta_init", dt)
+    beta_final = validate.positive_scalar(beta_final, "beta_final", dt)
+    if validate.is_concrete(beta_init) and validate.is_concrete(beta_final) and (
+            float(beta_init) > float(beta_final)):
+        raise ValueError(f"beta_init must be <= beta_final (beta increases), got "
+                         f"beta_init={float(beta_init)} > beta_final={float(beta_final)}")
+    nparams = NormalParams(ntemp_init, ntemp_final, beta_init, beta_final,
+                           validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt),
+                           validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt))
+    return _tpsn_rpm_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, nparams,
+                         sign_invariant=bool(sign_invariant), **counts)
+
+
+def tps_rpm_then_tpsn(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mask=None,
+                      x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
+                      bend_final=1e-4, temp_init=0.01, temp_final=1e-4, beta=1e-3,
+                      rot_coef=None, outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
+                      sign_invariant=False) -> anneal.RegistrationResult:
+    """Baseline "TPS-RPM and TPSN": TPS-RPM's correspondences reused for one TPSN fit.
+
+    ``beta`` (length^2) weighs the normal term of the final fit as in
+    :func:`tpsn_rpm`; ``result.trace`` is the TPS-RPM trace and
+    ``result.cost`` the TPSN fit's four terms.
+    """
+    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
+        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
+    xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
+                                               x_normal_mask, y_normal_mask)
+    beta = validate.positive_scalar(beta, "beta", x_nd.dtype)
+    return _then_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, beta,
+                     sign_invariant=bool(sign_invariant), **counts)
+
+
+def tps_rpma(x, y, x_sites, x_normals, y_sites, y_normals, *, eps, x_mask=None, y_mask=None,
+             x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
+             bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None, outlier_prior=0.1,
+             outlier_frac=1e-2, sinkhorn_iters=10) -> anneal.RegistrationResult:
+    """Baseline TPS-RPMA: TPS-RPM on clouds augmented with points ``s + eps u``.
+
+    ``eps > 0`` is the offset of the artificial points along the normals
+    (length units).  ``result.f`` is a :class:`~tpsn_jax.ThinPlateSpline`
+    centred at the ``n + k`` augmented source points; ``result.corr`` is the
+    ``(n, m)`` block between original points and ``result.normal_corr`` the
+    ``(k, k')`` block between artificial points.
+    """
+    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
+        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
+    xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
+                                               x_normal_mask, y_normal_mask)
+    eps = validate.positive_scalar(eps, "eps", x_nd.dtype)
+    return _rpma_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, eps, **counts)
+
+
+for _fn in (tpsn_rpm, tps_rpm_then_tpsn, tps_rpma):
+    _fn.__doc__ += _NORMAL_ARGS
