@@ -211,7 +211,9 @@ def test_rpm_gradients_are_zero_on_padded_rows(bidirectional, mode):
     x, y = _clouds(mode)
     xp, yp = _pad(x, 18), _pad(y, 15)
     xm, ym = np.arange(18) < 14, np.arange(15) < 12
-    loss = lambda a, b: jnp.sum(stage(a, b, xm, ym)[0] ** 2) + jnp.sum(stage(a, b, xm, ym)[1])
+    def loss(a, b):
+        warped, cost = stage(a, b, xm, ym)
+        return jnp.sum(warped ** 2) + jnp.sum(cost)
     gx, gy = jax.grad(loss, argnums=(0, 1))(xp, yp)
     assert np.all(np.isfinite(np.asarray(gx))) and np.all(np.isfinite(np.asarray(gy)))
     assert np.all(np.asarray(gx)[14:] == 0) and np.all(np.asarray(gy)[12:] == 0)

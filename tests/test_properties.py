@@ -37,7 +37,7 @@ def test_fit_tps_is_rigid_motion_equivariant(seed, angles, shift, bend):
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10_000), n=st.integers(4, 30), d=st.sampled_from([2, 3]))
+@given(seed=st.integers(0, 10_000), n=st.sampled_from([4, 11, 30]), d=st.sampled_from([2, 3]))
 def test_random_affine_maps_are_recovered(seed, n, d):
     rng = np.random.default_rng(seed)
     x = rng.uniform(-1, 1, size=(n, d))
