@@ -9,6 +9,15 @@ from tpsn_jax._src.anneal import RPMTrace as RPMTrace
 from tpsn_jax._src.anneal import tps_rpm as tps_rpm
 from tpsn_jax._src.anneal import tps_rpm_bij as tps_rpm_bij
 from tpsn_jax._src.assign import outlier_sinkhorn as outlier_sinkhorn
+from tpsn_jax._src.dtw import DTWResult as DTWResult
+from tpsn_jax._src.dtw import alignment_index as alignment_index
+from tpsn_jax._src.dtw import dtw as dtw
+from tpsn_jax._src.dtw import soft_dtw as soft_dtw
+from tpsn_jax._src.dtw import trajectory_cost_matrix as trajectory_cost_matrix
+from tpsn_jax._src.impedance import ImpedanceResult as ImpedanceResult
+from tpsn_jax._src.impedance import impedance_torque as impedance_torque
+from tpsn_jax._src.impedance import joint_space_gains as joint_space_gains
+from tpsn_jax._src.impedance import learn_impedance as learn_impedance
 from tpsn_jax._src.kernels import kernel_grad as kernel_grad
 from tpsn_jax._src.kernels import kernel_hessian as kernel_hessian
 from tpsn_jax._src.kernels import kernel_matrix as kernel_matrix
@@ -22,6 +31,17 @@ from tpsn_jax._src.normal_anneal import tpsn_rpm as tpsn_rpm
 from tpsn_jax._src.normals import TPSNSpline as TPSNSpline
 from tpsn_jax._src.normals import fit_tpsn as fit_tpsn
 from tpsn_jax._src.tps import ThinPlateSpline as ThinPlateSpline
+from tpsn_jax._src.trajectory import AffineMap as AffineMap
+from tpsn_jax._src.trajectory import Composition as Composition
+from tpsn_jax._src.trajectory import compose as compose
+from tpsn_jax._src.trajectory import nearest_rotation as nearest_rotation
+from tpsn_jax._src.trajectory import warp_jacobian as warp_jacobian
+from tpsn_jax._src.trajectory import warp_points as warp_points
+from tpsn_jax._src.trajectory import warp_poses as warp_poses
+from tpsn_jax._src.trajectory import warp_vectors as warp_vectors
+from tpsn_jax._src.transfer import TransferConfig as TransferConfig
+from tpsn_jax._src.transfer import TransferResult as TransferResult
+from tpsn_jax._src.transfer import transfer_demos as transfer_demos
 from tpsn_jax._src.tps import affine_spline as affine_spline
 from tpsn_jax._src.tps import fit_tps as fit_tps
 

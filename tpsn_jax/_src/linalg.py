@@ -73,3 +73,19 @@ def masked_extent(p_nd: jax.Array, mask_n: jax.Array) -> jax.Array:
     hi_d = jnp.max(jnp.where(m, p_nd, -big), axis=0)
     lo_d = jnp.min(jnp.where(m, p_nd, big), axis=0)
     return jnp.where(jnp.any(mask_n), hi_d - lo_d, jnp.zeros_like(hi_d))
+
+
+def softmin(x: jax.Array, temp, axis: int = -1) -> jax.Array:
+    """Temperature-scaled soft minimum ``-temp * log(sum(exp(-x / temp)))`` over ``axis``.
+
+    Non-finite entries (``+inf``: forbidden) are excluded; where every entry
+    is excluded the result is ``+inf`` with zero gradient.  Tends to ``min``
+    as ``temp -> 0``.
+    """
+    finite = jnp.isfinite(x)
+    any_finite = jnp.any(finite, axis=axis, keepdims=True)
+    use = jnp.where(any_finite, finite, jnp.ones_like(finite))
+    safe = jnp.where(use & finite, x, jnp.zeros_like(x))
+    lse = jax.nn.logsumexp(-safe / temp, axis=axis, keepdims=True, where=use)
+    out = jnp.where(any_finite, -temp * lse, jnp.full_like(lse, jnp.inf))
+    return jnp.squeeze(out, axis=axis)

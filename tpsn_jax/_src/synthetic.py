@@ -80,3 +80,50 @@ def perturbed_copy(points, *, warp_seed=1, noise=0.002, outlier_frac=0.1, missin
     cloud = np.concatenate([target, outliers])[order]
     index = np.concatenate([kept, -np.ones(n_out, int)])[order]
     return cloud, index, warped
+
+
+def _rot_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def demo_set(n_demos=5, t_len=1000, dt=0.01, n_points=150, seed=0):
+    """Demonstrations of a wiping motion over a table scene, with natural variation.
+
+    Each demo: the scene (a rope on a table) slightly warped, a gripper that
+    descends, wipes along the rope pressing down and rises again (speed and
+    timing vary), pointing down (tool z axis = -world z), and the force the
+    gripper exerts (pressing during the wipe).
+
+    Returns:
+      dict with ``clouds (K, n, 3)``, ``poses (K, T, 4, 4)``, ``forces (K, T, 3)``,
+      ``torques (K, T, 3)``, ``test_cloud (m, 3)``, ``dt``.
+    """
+    rng = np.random.default_rng(seed)
+    base = rope_on_table(n_rope=n_points * 3 // 5, n_table=n_points - n_points * 3 // 5, seed=seed)
+    clouds, poses, forces = [], [], []
+    down = np.diag([1.0, -1.0, -1.0])
+    for k in range(n_demos):
+        cloud = smooth_warp(base, amplitude=0.01, seed=100 + k)
+        speed = rng.uniform(0.85, 1.15)
+        s = np.clip(np.linspace(0.0, 1.0, t_len) * speed, 0.0, 1.0)
+        phase = np.clip((s - 0.2) / 0.6, 0.0, 1.0)  # wipe between 20 % and 80 %
+        height = 0.02 + 0.1 * (np.abs(s - 0.5) > 0.3) * np.minimum(np.abs(np.abs(s - 0.5) - 0.3) * 5, 1)
+        x = 0.35 + 0.3 * phase + rng.normal(scale=0.003)
+        y = 0.12 * np.sin(2 * np.pi * phase) + rng.normal(scale=0.003)
+        pos = np.stack([x, y, height], axis=1)
+        yaw = 0.2 * np.sin(2 * np.pi * phase) + rng.normal(scale=0.02)
+        rot = np.stack([_rot_z(a) @ down for a in yaw])
+        pose = np.tile(np.eye(4), (t_len, 1, 1))
+        pose[:, :3, :3] = rot
+        pose[:, :3, 3] = pos
+        press = (np.abs(s - 0.5) <= 0.3) * rng.uniform(4.0, 6.0)
+        force = np.stack([0.5 * press * rng.normal(scale=0.1, size=t_len), 0.0 * s, -press], 1)
+        clouds.append(cloud)
+        poses.append(pose)
+        forces.append(force)
+    test_cloud, _, _ = perturbed_copy(base, warp_seed=7, outlier_frac=0.0, missing_frac=0.05,
+                                      seed=seed + 1)
+    forces = np.asarray(forces)
+    return dict(clouds=np.asarray(clouds), poses=np.asarray(poses), forces=forces,
+                torques=np.zeros_like(forces), test_cloud=test_cloud, dt=dt)

@@ -1,0 +1,222 @@
+r"""Dynamic time warping of trajectories, hard and soft, as fixed-shape JAX programs.
+
+The accumulated cost
+
+.. math:: D_{ij} = C_{ij} + \min(D_{i-1,j},\; D_{i,j-1},\; D_{i-1,j-1}),
+          \qquad D_{00} = C_{00},
+
+is computed along anti-diagonals (``T1 + T2 - 1`` vectorised steps), so the
+cost is ``O(T1 T2)`` work, ``O(T1 + T2)`` sequential steps and
+``O(T1 (T1 + T2))`` memory for the stored choices.  Sequences may be padded:
+``len_a``/``len_b`` give the valid lengths, and the alignment ends at
+``(len_a - 1, len_b - 1)``.  An optional Sakoe-Chiba band keeps
+``|i / len_a - j / len_b| <= band`` (as a fraction of the sequence, so it
+scales to unequal lengths); cells outside are forbidden.
+
+Soft-DTW replaces the ``min`` by ``softmin_gamma(x) = -gamma log sum exp(-x / gamma)``
+(the same temperature-scaled softmin as the soft assignments), which is
+differentiable; as ``gamma -> 0`` it tends to DTW.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from tpsn_jax._src.linalg import softmin
+
+
+class DTWResult(NamedTuple):
+    """Hard DTW alignment (fixed shapes, usable under ``jit``).
+
+    Attributes:
+      cost: total accumulated cost ``D[len_a - 1, len_b - 1]``.
+      path_a: ``(T1 + T2 - 1,)`` indices into sequence a, start to end,
+        padded after ``length`` with the last cell.
+      path_b: ``(T1 + T2 - 1,)`` indices into sequence b, same layout.
+      length: number of valid path cells.
+    """
+
+    cost: jax.Array
+    path_a: jax.Array
+    path_b: jax.Array
+    length: jax.Array
+
+
+def trajectory_cost_matrix(a: dict, b: dict, weights: Optional[dict] = None) -> jax.Array:
+    r"""Pairwise cost between two trajectories from weighted feature differences.
+
+    ``cost[i, j] = sum_k w_k |a_k[i] - b_k[j]|`` over the features present in
+    both (the reference's multi-demo alignment: position, rotation, velocity,
+    force, torque).  Rotations use the chordal distance ``|R_i - R_j|_F``.
+    The norms have zero derivative at 0 (safe square roots).
+
+    Args:
+      a, b: dicts of arrays with leading time axes ``(T1, ...)``/``(T2, ...)``,
+        keys among ``"position"``, ``"rotation"`` (``(T, 3, 3)``),
+        ``"velocity"``, ``"force"``, ``"torque"`` (``(T, 3)``), or any other
+        name (compared the same way).
+      weights: dict of non-negative weights per key (default: the
+        reference's ``position 1, rotation 0.1, velocity 1, force 1, torque 1``;
+        unknown keys weigh 1).
+
+    Returns:
+      ``(T1, T2)`` cost matrix.
+    """
+    defaults = dict(position=1.0, rotation=0.1, velocity=1.0, force=1.0, torque=1.0)
+    weights = dict(defaults, **(weights or {}))
+    total = None
+    for key in sorted(set(a) & set(b)):
+        xa = jnp.asarray(a[key])
+        xb = jnp.asarray(b[key])
+        fa = xa.reshape(xa.shape[0], -1)
+        fb = xb.reshape(xb.shape[0], -1)
+        diff = fa[:, None, :] - fb[None, :, :]
+        d2 = jnp.sum(diff * diff, axis=-1)
+        pos = d2 > 0
+        dist = jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, jnp.ones_like(d2))), jnp.zeros_like(d2))
+        term = weights.get(key, 1.0) * dist
+        total = term if total is None else total + term
+    if total is None:
+        raise ValueError(f"a and b share no feature: {sorted(a)} vs {sorted(b)}")
+    return total
+
+
+def _band_mask(t1, t2, len_a, len_b, band):
+    i = jnp.arange(t1)[:, None]
+    j = jnp.arange(t2)[None, :]
+    valid = (i < len_a) & (j < len_b)
+    if band is None:
+        return valid
+    fa = i / jnp.maximum(len_a - 1, 1)
+    fb = j / jnp.maximum(len_b - 1, 1)
+    return valid & (jnp.abs(fa - fb) <= band)
+
+
+def _skew(cost_ab, fill):
+    """``(T1, T2) -> (T1 + T2 - 1, T1)``: row k holds the anti-diagonal i + j = k, by i."""
+    t1, t2 = cost_ab.shape
+    k = jnp.arange(t1 + t2 - 1)[:, None]
+    i = jnp.arange(t1)[None, :]
+    j = k - i
+    ok = (j >= 0) & (j < t2)
+    vals = cost_ab[i, jnp.clip(j, 0, t2 - 1)]
+    return jnp.where(ok, vals, fill)
+
+
+def _accumulate(cost_ab, allowed, combine):
+    """Anti-diagonal recursion; ``combine(left, up, diag) -> (value, choice)``."""
+    t1, t2 = cost_ab.shape
+    dt = cost_ab.dtype
+    big = jnp.asarray(jnp.inf, dt)
+    c_ki = _skew(jnp.where(allowed, cost_ab, big), big)
+    inf_i = jnp.full((t1,), big)
+
+    def step(carry, inputs):
+        prev1, prev2 = carry  # diagonals k-1 and k-2
+        c_i, k = inputs
+        up = jnp.concatenate([inf_i[:1], prev1[:-1]])  # (i-1, j) on diagonal k-1
+        left = prev1  # (i, j-1) on diagonal k-1
+        diag = jnp.concatenate([inf_i[:1], prev2[:-1]])  # (i-1, j-1) on diagonal k-2
+        best, choice = combine(left, up, diag)
+        first = (k == 0) & (jnp.arange(t1) == 0)
+        cur = jnp.where(first, c_i, c_i + best)
+        cur = jnp.where(jnp.isfinite(c_i), cur, big)
+        return (cur, prev1), (cur, choice)
+
+    ks = jnp.arange(t1 + t2 - 1)
+    _, (acc_ki, choice_ki) = jax.lax.scan(step, (inf_i, inf_i), (c_ki, ks))
+    return acc_ki, choice_ki
+
+
+def _hard_combine(left, up, diag):
+    stacked = jnp.stack([diag, up, left])  # choice 0: diagonal, 1: up (i-1), 2: left (j-1)
+    choice = jnp.argmin(stacked, axis=0).astype(jnp.int8)
+    return jnp.min(stacked, axis=0), choice
+
+
+def dtw(cost_ab, *, len_a=None, len_b=None, band=None) -> DTWResult:
+    """Hard dynamic time warping on a cost matrix.
+
+    Args:
+      cost_ab: ``(T1, T2)`` non-negative pairwise costs (see
+        :func:`trajectory_cost_matrix`).
+      len_a, len_b: valid lengths (default ``T1``, ``T2``); may be traced.
+      band: Sakoe-Chiba half-width as a fraction of the sequences (static
+        None or a value in (0, 1]).
+
+    Returns:
+      :class:`DTWResult` with the optimal cost and path.
+    """
+    cost_ab = jnp.asarray(cost_ab)
+    if cost_ab.ndim != 2:
+        raise ValueError(f"cost_ab must be (T1, T2), got {cost_ab.shape}")
+    t1, t2 = cost_ab.shape
+    len_a = t1 if len_a is None else len_a
+    len_b = t2 if len_b is None else len_b
+    allowed = _band_mask(t1, t2, len_a, len_b, band)
+    acc_ki, choice_ki = _accumulate(cost_ab, allowed, _hard_combine)
+    end_i, end_j = len_a - 1, len_b - 1
+    total = acc_ki[end_i + end_j, end_i]
+
+    def back(carry, _):
+        i, j, done = carry
+        c = choice_ki[i + j, i]
+        at_start = (i == 0) & (j == 0)
+        ni = jnp.where(at_start | (c == 2), i, i - 1)
+        nj = jnp.where(at_start | (c == 1), j, j - 1)
+        new_done = done | at_start
+        return (jnp.where(done, i, ni), jnp.where(done, j, nj), new_done), (i, j, done)
+
+    steps = t1 + t2 - 1
+    _, (bi, bj, bdone) = jax.lax.scan(back, (jnp.asarray(end_i), jnp.asarray(end_j),
+                                             jnp.asarray(False)), None, length=steps)
+    length = jnp.sum(~bdone)
+    idx = jnp.clip(length - 1 - jnp.arange(steps), 0, steps - 1)
+    last = jnp.arange(steps) >= length
+    path_a = jnp.where(last, end_i, bi[idx])
+    path_b = jnp.where(last, end_j, bj[idx])
+    return DTWResult(total, path_a, path_b, length)
+
+
+def soft_dtw(cost_ab, gamma, *, len_a=None, len_b=None, band=None) -> jax.Array:
+    """Soft-DTW value (differentiable in ``cost_ab`` and ``gamma``).
+
+    Args:
+      cost_ab: ``(T1, T2)`` costs.
+      gamma: temperature ``> 0``; ``gamma -> 0`` recovers :func:`dtw`'s cost.
+      len_a, len_b, band: as in :func:`dtw`.
+
+    Returns:
+      Scalar soft accumulated cost.
+    """
+    cost_ab = jnp.asarray(cost_ab)
+    t1, t2 = cost_ab.shape
+    len_a = t1 if len_a is None else len_a
+    len_b = t2 if len_b is None else len_b
+    allowed = _band_mask(t1, t2, len_a, len_b, band)
+
+    def combine(left, up, diag):
+        stacked = jnp.stack([diag, up, left])
+        return softmin(stacked, gamma, axis=0), jnp.zeros(left.shape, jnp.int8)
+
+    acc_ki, _ = _accumulate(cost_ab, allowed, combine)
+    return acc_ki[len_a - 1 + len_b - 1, len_a - 1]
+
+
+def alignment_index(result: DTWResult, t_ref: int) -> jax.Array:
+    """For each step ``i`` of sequence a (the reference), the matched index of b.
+
+    Where several cells of the path share ``i``, the first matched ``j`` is
+    used.  Returns ``(T1,)`` indices (steps past ``len_a`` repeat the last).
+    """
+    steps = result.path_a.shape[0]
+    valid = jnp.arange(steps) < result.length
+    big = jnp.iinfo(jnp.int32).max
+    # first j for each i: min over path cells with that i
+    hits = (result.path_a[None, :] == jnp.arange(t_ref)[:, None]) & valid[None, :]
+    first = jnp.min(jnp.where(hits, result.path_b[None, :].astype(jnp.int32), big), axis=1)
+    last_b = result.path_b[jnp.maximum(result.length - 1, 0)]
+    return jnp.where(first == big, last_b, first)
