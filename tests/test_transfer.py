@@ -36,16 +36,17 @@ def test_pipeline_outputs(demos):
 
 
 def test_batched_pipeline_equals_the_stages_run_one_by_one(demos):
-    res = _run(demos)
-    for k in range(demos["poses"].shape[0]):
-        reg = tj.tps_rpm_bij(demos["clouds"][k], demos["test_cloud"], n_iter=8)
-        np.testing.assert_allclose(res.registration_cost[k], reg.total_cost, rtol=1e-4)
-        warped = tj.warp_poses(reg.f, demos["poses"][k])
-        np.testing.assert_allclose(res.warped_poses[k], warped, atol=1e-4)
-        forces = tj.warp_vectors(reg.f, demos["poses"][k][:, :3, 3], demos["forces"][k])
-        # float32: batched and single registrations differ by rounding, amplified by annealing
-        np.testing.assert_allclose(res.aligned_forces[k], np.asarray(forces)[res.alignment[k]],
-                                   atol=5e-3)
+    with jax.enable_x64(True):  # float64, so that rounding is not amplified by the annealing
+        d = {k: (v.astype(np.float64) if isinstance(v, np.ndarray) else v) for k, v in demos.items()}
+        res = _run(d)
+        for k in range(d["poses"].shape[0]):
+            reg = tj.tps_rpm_bij(d["clouds"][k], d["test_cloud"], n_iter=8)
+            np.testing.assert_allclose(res.registration_cost[k], reg.total_cost, rtol=1e-9)
+            warped = tj.warp_poses(reg.f, d["poses"][k])
+            np.testing.assert_allclose(res.warped_poses[k], warped, atol=1e-9)
+            forces = tj.warp_vectors(reg.f, d["poses"][k][:, :3, 3], d["forces"][k])
+            np.testing.assert_allclose(res.aligned_forces[k], np.asarray(forces)[res.alignment[k]],
+                                       atol=1e-8)
 
 
 def test_identical_demos_align_trivially(demos):
