@@ -106,6 +106,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--batches", default=None, help="comma-separated batch sizes")
     args = parser.parse_args()
     repeat = 3 if args.quick else 10
     device = jax.devices()[0]
@@ -116,7 +117,9 @@ def main():
     with jax.enable_x64(True):
         single.append(bench_single(150, np.float64, repeat))
     ref = bench_reference(150, 3 if args.quick else 5)
-    batches = [bench_batch(150, b, max(2, repeat // 3)) for b in ((4,) if args.quick else (1, 4, 16))]
+    sizes = ((4,) if args.quick else (1, 4, 16)) if args.batches is None else tuple(
+        int(b) for b in args.batches.split(","))
+    batches = [bench_batch(150, b, max(2, repeat // 3)) for b in sizes]
     agree = agreement(range(2 if args.quick else 5))
     result = dict(info=info, single=single, numpy_reference=ref, batched=batches,
                   f32_vs_f64_rel=agree)

@@ -25,9 +25,15 @@ import jax.numpy as jnp
 import numpy as np
 
 
+try:  # the public alias moved between jax releases
+    _TRACER = jax.core.Tracer
+except AttributeError:  # pragma: no cover - newer jax
+    from jax._src.core import Tracer as _TRACER
+
+
 def is_concrete(value) -> bool:
     """True when ``value`` holds data (not a tracer of a caller's transform)."""
-    return not isinstance(value, jax.core.Tracer)
+    return not isinstance(value, _TRACER)
 
 
 def float_dtype(array, name: str):
