@@ -24,6 +24,9 @@ from tpsn_jax._src.kernels import kernel_matrix as kernel_matrix
 from tpsn_jax._src.kernels import kernel_value as kernel_value
 from tpsn_jax._src.kernels import pairwise_sqdist as pairwise_sqdist
 from tpsn_jax._src.linalg import loglinspace as loglinspace
+from tpsn_jax._src.multidemo import MultiDemoResult as MultiDemoResult
+from tpsn_jax._src.multidemo import MultiDemoTrace as MultiDemoTrace
+from tpsn_jax._src.multidemo import trajectory_aware_registration as trajectory_aware_registration
 from tpsn_jax._src.normal_anneal import TPSNTrace as TPSNTrace
 from tpsn_jax._src.normal_anneal import tps_rpm_then_tpsn as tps_rpm_then_tpsn
 from tpsn_jax._src.normal_anneal import tps_rpma as tps_rpma

@@ -1,0 +1,375 @@
+r"""Trajectory-aware registration of several demonstrations (seed 001 §3.3).
+
+K thin plate splines ``f^1 .. f^K`` (demo ``k``'s cloud to the test cloud) are
+optimised jointly:
+
+.. math:: \min_{f^1..f^K} \sum_k \big[ \rho\, d_{L_2}(P', P^k, f^k)
+          + \lambda \operatorname{tr}(W_k^T K_k W_k) \big]
+          + \eta \sum_t w_t \operatorname{tr}\operatorname{Cov}_k f^k(q^k_t)
+          \qquad (3.3)
+
+* **Registration term** (no hard correspondences; two choices):
+
+  - ``"soft_chamfer"`` (default): the symmetric soft-assignment energy at the
+    fixed temperature ``T = 2 s^2`` of each step: the mean over warped demo
+    points of ``softmin_T_j |f(x_i) - y_j|^2`` plus the mean over test points
+    of ``softmin_T_i |f(x_i) - y_j|^2`` (squared length).  It is the free
+    energy of TPS-RPM's row- and column-normalised assignments, so the
+    TPS-RPM initialisation starts near one of its stationary points, and the
+    two directions keep the warp from collapsing onto part of the target.
+  - ``"gmm_l2"``: the L2 distance between the Gaussian mixtures of the warped
+    demo cloud and the test cloud (Jian and Vemuri, the document's ``d_L2``),
+    bandwidth ``s``, scaled by ``(4 pi s^2)^{d/2}`` to be dimensionless
+    (in ``[0, 2]``):
+    ``mean G(f(x_i) - f(x_j)) - 2 mean G(f(x_i) - y_j) + mean G(y_i - y_j)``,
+    ``G(r) = exp(-|r|^2 / 4 s^2)``; robust to outliers (an L2E estimator).
+
+  In both, the bandwidth ``s`` is annealed from coarse to fine inside the
+  scan, as TPS-RPM's temperature.  On our two experiments the soft chamfer
+  kept the TPS-RPM initialisation better (``benchmarks/RESULTS.md``).
+* **Bending term**: ``lambda tr(W^T K W)`` with the TPS kernel of
+  :mod:`tpsn_jax._src.tps`.
+* **Variance term**: ``w_t tr Cov`` of the K warped gripper positions at each
+  time step of the (DTW-aligned) trajectories; ``Cov`` is the ML covariance
+  over demos, and ``w_t = (1/K) sum_k exp(-d_kt^2 / sigma^2)`` (eq. 3.4) with
+  ``d_kt`` the distance from demo ``k``'s gripper at ``t`` to its own cloud.
+
+**Parametrisation**: each warp is ``f(x) = K(x) w + [1, x] a`` with
+``w = m * (I - P (P^T P)^{-1} P^T) g`` (``m`` the cloud mask), the orthogonal
+projection of a free ``g`` onto the side conditions ``P^T w = 0`` with zero
+weight on padded centres, so every iterate is a valid spline.
+
+**Solver**: one fixed-count ``lax.scan`` over the optax updates of all K
+warps at once (any ``optax.GradientTransformation``; L-BFGS's line search
+receives the objective), the bandwidth annealed geometrically inside the
+scan; initialised from K independent bidirectional TPS-RPM registrations
+(batched).  ``mode="ablated"`` drops the variance term;
+``mode="single_demo"`` transfers only the demo with the lowest TPS-RPM cost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tpsn_jax._src import anneal, dtw, kernels, tps, validate
+from tpsn_jax._src.linalg import homogeneous, loglinspace, mm
+
+MODES = ("trajectory_aware", "ablated", "single_demo")
+
+
+class MultiDemoTrace(NamedTuple):
+    """One row per optimiser step (the objective at the step's starting point).
+
+    Attributes:
+      bandwidth: ``(s,)`` mixture bandwidth ``s`` of the step.
+      registration: ``(s,)`` sum over demos of ``rho * d_L2``.
+      bending: ``(s,)`` sum over demos of ``lambda tr(W^T K W)``.
+      variance: ``(s,)`` ``eta * sum_t w_t tr Cov``.
+      total: ``(s,)`` the objective.
+    """
+
+    bandwidth: jax.Array
+    registration: jax.Array
+    bending: jax.Array
+    variance: jax.Array
+    total: jax.Array
+
+
+class MultiDemoResult(NamedTuple):
+    """Result of :func:`trajectory_aware_registration`.
+
+    Attributes:
+      warps: the K :class:`~tpsn_jax.ThinPlateSpline` (leading axis K).
+      warped_trajectories: ``(K, T, d)`` ``f^k(q^k_t)`` on the common timeline.
+      mean_trajectory: ``(T, d)`` eq. (3.5) (or the single demo's, in that mode).
+      weights: ``(T,)`` the variance weights ``w_t`` (eq. 3.4).
+      aligned_trajectories: ``(K, T, d)`` demo trajectories after DTW to demo 1.
+      init_cost: ``(K,)`` TPS-RPM cost of each demo's initial registration.
+      chosen: index of the demo used by ``single_demo`` (lowest init cost).
+      trace: :class:`MultiDemoTrace` (zeros of length ``n_steps`` for
+        ``single_demo``, which runs no optimisation).
+    """
+
+    warps: tps.ThinPlateSpline
+    warped_trajectories: jax.Array
+    mean_trajectory: jax.Array
+    weights: jax.Array
+    aligned_trajectories: jax.Array
+    init_cost: jax.Array
+    chosen: jax.Array
+    trace: MultiDemoTrace
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MultiDemoParams:
+    """Continuous hyper-parameters (arrays: sweep them with vmap)."""
+
+    reg_coef: jax.Array
+    bend_coef: jax.Array
+    var_coef: jax.Array
+    bandwidth_init: jax.Array
+    bandwidth_final: jax.Array
+    weight_sigma: jax.Array
+
+
+def gmm_l2(a_nd, a_mask, b_md, b_mask, bandwidth):
+    """Scaled L2 distance between the Gaussian mixtures of two masked clouds (in [0, 2])."""
+    dt = a_nd.dtype
+    inv = 1.0 / (4.0 * bandwidth * bandwidth)
+
+    def mean_kernel(p, pm, q, qm):
+        g = jnp.exp(-kernels.pairwise_sqdist(p, q) * inv)
+        w = (pm[:, None] & qm[None, :]).astype(dt)
+        return jnp.sum(g * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+    return (mean_kernel(a_nd, a_mask, a_nd, a_mask) - 2.0 * mean_kernel(a_nd, a_mask, b_md, b_mask)
+            + mean_kernel(b_md, b_mask, b_md, b_mask))
+
+
+def soft_chamfer(a_nd, a_mask, b_md, b_mask, bandwidth):
+    """Symmetric soft-assignment energy: mean over each cloud of the softmin squared distance
+    to the other, at temperature ``2 s^2`` (length^2)."""
+    from tpsn_jax._src.linalg import softmin
+
+    d2 = kernels.pairwise_sqdist(a_nd, b_md)
+    d2 = jnp.where(a_mask[:, None] & b_mask[None, :], d2, jnp.full_like(d2, jnp.inf))
+    temp = 2.0 * bandwidth * bandwidth
+    fwd = softmin(d2, temp, axis=1)
+    bwd = softmin(d2, temp, axis=0)
+    fwd = jnp.where(a_mask, fwd, jnp.zeros_like(fwd))
+    bwd = jnp.where(b_mask, bwd, jnp.zeros_like(bwd))
+    dt = a_nd.dtype
+    return (jnp.sum(fwd) / jnp.maximum(jnp.sum(a_mask.astype(dt)), 1.0)
+            + jnp.sum(bwd) / jnp.maximum(jnp.sum(b_mask.astype(dt)), 1.0))
+
+
+def variance_weights(traj_ktd, clouds_knd, cloud_masks_kn, step_mask_t, sigma):
+    """Eq. (3.4): ``w_t = (1/K) sum_k exp(-d_kt^2 / sigma^2)``, 0 on invalid steps: ``(T,)``."""
+    def min_d2(traj, cloud, mask):
+        d2 = kernels.pairwise_sqdist(traj, cloud)
+        return jnp.min(jnp.where(mask[None, :], d2, jnp.full_like(d2, jnp.inf)), axis=1)
+
+    d2_kt = jax.vmap(min_d2)(traj_ktd, clouds_knd, cloud_masks_kn)
+    w_t = jnp.mean(jnp.exp(-d2_kt / (sigma * sigma)), axis=0)
+    return jnp.where(step_mask_t, w_t, jnp.zeros_like(w_t))
+
+
+def _projector(x_nd, mask_n):
+    """``m * (I - P (P^T P)^{-1} P^T)`` on kernel weights, in centred coordinates: ``(n, n)``."""
+    centre, scale, degenerate = tps.centre_and_scale(x_nd, mask_n)
+    _, p_nD = tps.point_affine_rows(x_nd, mask_n, centre, scale, degenerate)
+    gram = mm(p_nD.T, p_nD)
+    reg = gram + jnp.asarray(100.0 * jnp.finfo(x_nd.dtype).eps, x_nd.dtype) * jnp.eye(
+        gram.shape[0], dtype=x_nd.dtype)
+    proj = jnp.eye(x_nd.shape[0], dtype=x_nd.dtype) - mm(p_nD, jnp.linalg.solve(reg, p_nD.T))
+    return proj * mask_n.astype(x_nd.dtype)[:, None]
+
+
+def align_to_first(traj_ktd, lengths_k):
+    """DTW-aligns every trajectory to the first (positions, Euclidean cost).
+
+    Returns:
+      ``(aligned_ktd, step_mask_t)``: trajectories resampled on demo 1's
+      timeline and the mask of its valid steps.
+    """
+    t_len = traj_ktd.shape[1]
+
+    def one(traj, length):
+        cost = dtw.trajectory_cost_matrix({"position": traj_ktd[0]}, {"position": traj})
+        res = dtw.dtw(cost, len_a=lengths_k[0], len_b=length)
+        return traj[dtw.alignment_index(res, t_len)]
+
+    aligned = jax.vmap(one)(traj_ktd, lengths_k)
+    return aligned, jnp.arange(t_len) < lengths_k[0]
+
+
+def make_objective(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_mask_m,
+                   params: MultiDemoParams, mode: str, registration: str):
+    """The terms of objective (3.3) as a function of the K warps' parameters.
+
+    Returns:
+      ``(terms, weights_of)``: ``terms((g_knd, aff_kDd), bandwidth)`` gives
+      ``(registration, bending, variance, warped_trajectories_ktd)``, and
+      ``weights_of(g_knd)`` the projected kernel weights.
+    """
+    dt = clouds_knd.dtype
+    proj_knn = jax.vmap(_projector)(clouds_knd, cloud_masks_kn)
+    k_knn = jax.vmap(lambda x, m: jnp.where(m[:, None] & m[None, :], kernels.kernel_matrix(x, x),
+                                            0.0))(clouds_knd, cloud_masks_kn)
+    hom_knD = jax.vmap(homogeneous)(clouds_knd)
+    k_ktn = jax.vmap(lambda q, x: kernels.kernel_matrix(q, x))(aligned_ktd, clouds_knd)
+    hom_ktD = jax.vmap(homogeneous)(aligned_ktd)
+    use_var = mode == "trajectory_aware"
+    hp = jax.lax.Precision.HIGHEST
+
+    def weights_of(g_knd):
+        return jnp.einsum("kij,kjd->kid", proj_knn, g_knd, precision=hp)
+
+    def terms(theta, bandwidth):
+        g, aff = theta
+        w = weights_of(g)
+        warped_cloud = (jnp.einsum("kij,kjd->kid", k_knn, w, precision=hp)
+                        + jnp.einsum("kiD,kDd->kid", hom_knD, aff, precision=hp))
+        reg = jax.vmap(REGISTRATION_TERMS[registration], in_axes=(0, 0, None, None, None))(
+            warped_cloud, cloud_masks_kn, test_md, test_mask_m, bandwidth)
+        bend = jnp.einsum("kid,kij,kjd->k", w, k_knn, w, precision=hp)
+        warped_traj = (jnp.einsum("ktn,knd->ktd", k_ktn, w, precision=hp)
+                       + jnp.einsum("ktD,kDd->ktd", hom_ktD, aff, precision=hp))
+        dev = warped_traj - jnp.mean(warped_traj, axis=0, keepdims=True)
+        var_t = jnp.sum(jnp.mean(dev * dev, axis=0), axis=-1)
+        reg_term = params.reg_coef * jnp.sum(reg)
+        bend_term = params.bend_coef * jnp.sum(bend)
+        var_term = params.var_coef * jnp.sum(w_t * var_t) if use_var else jnp.zeros((), dt)
+        return reg_term, bend_term, var_term, warped_traj
+
+    return terms, weights_of
+
+
+def multidemo_core(clouds_knd, cloud_masks_kn, traj_ktd, lengths_k, test_md, test_mask_m, rpm,
+                   params: MultiDemoParams, optimizer, *, n_steps: int, n_iter: int, mode: str,
+                   registration: str = "soft_chamfer"):
+    """Traceable trajectory-aware registration; arguments already validated."""
+    n_demo, n, d = clouds_knd.shape
+    dt = clouds_knd.dtype
+    aligned, step_mask = align_to_first(traj_ktd, lengths_k)
+    w_t = variance_weights(aligned, clouds_knd, cloud_masks_kn, step_mask, params.weight_sigma)
+
+    def init_one(x, xm):
+        res = anneal.tps_rpm_core(x, test_md, xm, test_mask_m, rpm, None, n_iter=n_iter,
+                                  em_iter=1, sinkhorn_iters=10, bidirectional=True)
+        return res.f, res.total_cost
+
+    f0, init_cost = jax.vmap(init_one)(clouds_knd, cloud_masks_kn)
+    chosen = jnp.argmin(init_cost)
+    terms, weights_of = make_objective(clouds_knd, cloud_masks_kn, aligned, w_t, test_md,
+                                       test_mask_m, params, mode, registration)
+    bandwidths = loglinspace(params.bandwidth_init, params.bandwidth_final, n_steps)
+
+    def loss(theta, bandwidth):
+        reg_term, bend_term, var_term, _ = terms(theta, bandwidth)
+        return reg_term + bend_term + var_term
+
+    theta0 = (f0.w_nd, f0.aff_Dd)
+    if mode == "single_demo":
+        theta = theta0
+        trace = MultiDemoTrace(*(jnp.zeros((n_steps,), dt) for _ in range(5)))
+    else:
+        tx = optax.with_extra_args_support(optimizer)
+        state0 = tx.init(theta0)
+
+        def with_terms(th, bandwidth):
+            reg_term, bend_term, var_term, _ = terms(th, bandwidth)
+            return reg_term + bend_term + var_term, (reg_term, bend_term, var_term)
+
+        def step(carry, bandwidth):
+            theta, state = carry
+            (value, parts), grad = jax.value_and_grad(with_terms, has_aux=True)(theta, bandwidth)
+            updates, state = tx.update(grad, state, theta, value=value, grad=grad,
+                                       value_fn=lambda th: loss(th, bandwidth))
+            theta = optax.apply_updates(theta, updates)
+            return (theta, state), MultiDemoTrace(bandwidth, *parts, value)
+
+        (theta, _), trace = jax.lax.scan(step, (theta0, state0), bandwidths)
+    g, aff = theta
+    w = weights_of(g)
+    warps = tps.ThinPlateSpline(clouds_knd, w, aff)
+    _, _, _, warped_traj = terms((g, aff), bandwidths[-1])
+    if mode == "single_demo":
+        mean = warped_traj[chosen]
+    else:
+        mean = jnp.mean(warped_traj, axis=0)
+    return MultiDemoResult(warps, warped_traj, mean, w_t, aligned, init_cost, chosen, trace)
+
+
+REGISTRATION_TERMS = {"gmm_l2": gmm_l2, "soft_chamfer": soft_chamfer}
+_DEFAULT_OPTIMIZER = optax.adam(3e-3)
+
+_multidemo_jit = jax.jit(multidemo_core, static_argnames=("optimizer", "n_steps", "n_iter", "mode",
+                                                         "registration"))
+
+
+def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
+                                  demo_cloud_masks=None, demo_lengths=None, test_mask=None,
+                                  mode="trajectory_aware", optimizer=None, n_steps=200,
+                                  reg_coef=1.0, bend_coef=1e-4, var_coef=1.0,
+                                  bandwidth_init=0.05, bandwidth_final=0.01, weight_sigma=0.1,
+                                  init_n_iter=20, init_bend=(0.1, 1e-4), init_temp=(0.01, 1e-4),
+                                  init_rot_coef=None,
+                                  registration="soft_chamfer") -> MultiDemoResult:
+    r"""Jointly registers K demonstrations to a test scene so their warped trajectories agree.
+
+    See the module docstring for the objective, parametrisation and solver.
+
+    Args:
+      demo_clouds: ``(K, n, d)`` demonstration clouds (padded; ``demo_cloud_masks``).
+      demo_trajectories: ``(K, T, d)`` gripper positions in each demo's scene
+        (padded in time; ``demo_lengths``); they are DTW-aligned to demo 1.
+      test_cloud: ``(m, d)`` test cloud.
+      demo_cloud_masks: ``(K, n)`` bool.
+      demo_lengths: ``(K,)`` valid trajectory lengths (default ``T``).
+      test_mask: ``(m,)`` bool.
+      mode: ``"trajectory_aware"``, ``"ablated"`` (no variance term) or
+        ``"single_demo"`` (the demo with the lowest TPS-RPM cost, alone).
+      optimizer: an ``optax.GradientTransformation`` (default
+        ``optax.adam(3e-3)``).  It is a static argument: build it once and
+        reuse the same object, or every call recompiles.
+      n_steps: optimiser steps (static).
+      reg_coef: ``rho``, weight of the registration term.
+      bend_coef: ``lambda``.
+      var_coef: ``eta`` (with ``"soft_chamfer"`` both terms are squared
+        lengths and ``eta`` is unitless; a 1 cm spread at a weight-1 step
+        costs ``eta * 1e-4`` m^2).
+      bandwidth_init, bandwidth_final: mixture bandwidth ``s`` (length),
+        log-spaced over the steps.
+      weight_sigma: ``sigma`` of eq. (3.4) (length).
+      init_n_iter, init_bend, init_temp, init_rot_coef: the initial TPS-RPM
+        registrations (iterations, bend and temperature schedules, rotation
+        coefficients; see :func:`~tpsn_jax.tps_rpm_bij`).
+      registration: ``"soft_chamfer"`` (default) or ``"gmm_l2"`` (see the
+        module docstring).
+
+    Returns:
+      :class:`MultiDemoResult`.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    clouds = validate._as_array(demo_clouds, "demo_clouds")
+    if clouds.ndim != 3 or clouds.shape[-1] not in (2, 3) or clouds.shape[0] < 1:
+        raise ValueError(f"demo_clouds must be (K, n, d) with d in (2, 3), got {tuple(clouds.shape)}")
+    n_demo, n, d = clouds.shape
+    x0, y_md, _, test_mask_m, rpm, counts = anneal.validate_rpm_args(
+        clouds[0], test_cloud, None, test_mask, init_n_iter, 1, init_bend[0], init_bend[1],
+        init_temp[0], init_temp[1], init_rot_coef, 0.1, 1e-2, 10)
+    dt = x0.dtype
+    clouds = jnp.asarray(clouds, dt)
+    validate._check_finite(clouds, "demo_clouds")
+    traj = jnp.asarray(validate._as_array(demo_trajectories, "demo_trajectories"), dt)
+    if traj.ndim != 3 or traj.shape[0] != n_demo or traj.shape[2] != d:
+        raise ValueError(f"demo_trajectories must be ({n_demo}, T, {d}), got {tuple(traj.shape)}")
+    validate._check_finite(traj, "demo_trajectories")
+    t_len = traj.shape[1]
+    masks = (jnp.ones((n_demo, n), bool) if demo_cloud_masks is None
+             else jnp.asarray(demo_cloud_masks, bool))
+    if masks.shape != (n_demo, n):
+        raise ValueError(f"demo_cloud_masks must be ({n_demo}, {n}), got {masks.shape}")
+    lengths = (jnp.full((n_demo,), t_len, jnp.int32) if demo_lengths is None
+               else jnp.asarray(demo_lengths, jnp.int32))
+    if lengths.shape != (n_demo,):
+        raise ValueError(f"demo_lengths must be ({n_demo},), got {lengths.shape}")
+    n_steps = validate.count(n_steps, "n_steps")
+    params = MultiDemoParams(
+        validate.scalar(reg_coef, "reg_coef", dt, allow_zero=True),
+        validate.positive_scalar(bend_coef, "bend_coef", dt),
+        validate.scalar(var_coef, "var_coef", dt, allow_zero=True),
+        *validate.schedule(bandwidth_init, bandwidth_final, "bandwidth", dt),
+        validate.positive_scalar(weight_sigma, "weight_sigma", dt))
+    optimizer = _DEFAULT_OPTIMIZER if optimizer is None else optimizer
+    return _multidemo_jit(clouds, masks, traj, lengths, y_md, test_mask_m, rpm, params, optimizer,
+                          n_steps=n_steps, n_iter=counts["n_iter"], mode=mode,
+                          registration=registration)
