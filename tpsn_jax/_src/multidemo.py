@@ -297,7 +297,7 @@ _multidemo_jit = jax.jit(multidemo_core, static_argnames=("optimizer", "n_steps"
 def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
                                   demo_cloud_masks=None, demo_lengths=None, test_mask=None,
                                   mode="trajectory_aware", optimizer=None, n_steps=200,
-                                  reg_coef=1.0, bend_coef=1e-4, var_coef=1.0,
+                                  reg_coef=1.0, bend_coef=1e-4, var_coef=0.3,
                                   bandwidth_init=0.05, bandwidth_final=0.01, weight_sigma=0.1,
                                   init_n_iter=20, init_bend=(0.1, 1e-4), init_temp=(0.01, 1e-4),
                                   init_rot_coef=None,

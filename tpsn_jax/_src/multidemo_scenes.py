@@ -79,7 +79,9 @@ def pick_trajectory(target_xy, t_len=60, grasp_step=40):
     above = np.array([target_xy[0], target_xy[1], 0.28])
     grasp = np.array([target_xy[0], target_xy[1], GRASP_HEIGHT])
     lift = np.array([target_xy[0], target_xy[1], 0.35])
-    keys = [(0, start), (20, above), (grasp_step, grasp), (t_len - 1, lift)]
+    if not 1 < grasp_step < t_len - 1:
+        raise ValueError(f"grasp_step must lie inside the trajectory, got {grasp_step} of {t_len}")
+    keys = [(0, start), (grasp_step // 2, above), (grasp_step, grasp), (t_len - 1, lift)]
     traj = np.zeros((t_len, 3))
     for (t0, a), (t1, b) in zip(keys, keys[1:]):
         s = np.linspace(0, 1, t1 - t0 + 1)[:, None]
@@ -138,8 +140,9 @@ def towel_cloud(tape_x, spacing=0.05, tape_points=9):
 def fold_trajectory(tape_x, t_len=50):
     """Grasp the right edge, lift, carry it over and put it down on the tape."""
     lx, _ = TOWEL
-    keys = [(0, np.array([lx, 0.0, 0.0])), (15, np.array([lx, 0.0, 0.15])),
-            (35, np.array([tape_x, 0.0, 0.15])), (t_len - 1, np.array([tape_x, 0.0, 0.02]))]
+    lift, carry = int(round(0.3 * (t_len - 1))), int(round(0.7 * (t_len - 1)))
+    keys = [(0, np.array([lx, 0.0, 0.0])), (lift, np.array([lx, 0.0, 0.15])),
+            (carry, np.array([tape_x, 0.0, 0.15])), (t_len - 1, np.array([tape_x, 0.0, 0.02]))]
     traj = np.zeros((t_len, 3))
     for (t0, a), (t1, b) in zip(keys, keys[1:]):
         s = np.linspace(0, 1, t1 - t0 + 1)[:, None]
