@@ -4,6 +4,8 @@ Every stage is a pure function of arrays and pytrees: ``jit``, ``vmap`` and
 ``grad`` apply.  Public names are re-exported here one by one.
 """
 
+from tpsn_jax import _xla_flags  # noqa: F401  (must run before jax initialises)
+
 from tpsn_jax._src.anneal import RegistrationResult as RegistrationResult
 from tpsn_jax._src.anneal import RPMTrace as RPMTrace
 from tpsn_jax._src.anneal import tps_rpm as tps_rpm
@@ -49,3 +51,4 @@ from tpsn_jax._src.tps import affine_spline as affine_spline
 from tpsn_jax._src.tps import fit_tps as fit_tps
 
 __version__ = "0.1.0"
+
