@@ -32,8 +32,9 @@ squared point error of ``beta``).
 **TPS-RPM then TPSN** runs :func:`~tpsn_jax.tps_rpm`, reuses its point
 correspondences for the normals (``q_kl = m_{i(k) j(l)}`` with ``i(k)`` the
 source point nearest to site ``k``, ``j(l)`` the target point nearest to site
-``l``; exact when sites coincide with points), and makes one TPSN fit with the
-final bend and ``beta``.
+``l``; exact when sites coincide with points; among the normals of two
+matched sites only pairs with agreeing directions, see ``normal_gate``), and
+makes one TPSN fit with the final bend and ``beta``.
 
 **TPS-RPMA** adds artificial points ``s_k + eps u_k`` and ``t_l + eps v_l`` to
 the clouds and runs plain TPS-RPM on the augmented clouds.
@@ -201,8 +202,9 @@ def _nearest_valid(p_kd, cloud_nd, mask_n):
 
 
 def tps_rpm_then_tpsn_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_nmask_k,
-                           y_nmask_l, params: anneal.RPMParams, beta, *, n_iter: int, em_iter: int,
-                           sinkhorn_iters: int, sign_invariant: bool) -> anneal.RegistrationResult:
+                           y_nmask_l, params: anneal.RPMParams, beta, normal_gate, *, n_iter: int,
+                           em_iter: int, sinkhorn_iters: int,
+                           sign_invariant: bool) -> anneal.RegistrationResult:
     """Traceable "TPS-RPM then TPSN" baseline."""
     rpm = anneal.tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params, None, n_iter=n_iter,
                               em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, bidirectional=False)
@@ -210,7 +212,11 @@ def tps_rpm_then_tpsn_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_m
     ix_k = _nearest_valid(xs_kd, x_nd, x_mask_n)
     iy_l = _nearest_valid(ys_ld, y_md, y_mask_m)
     q_kl = corr_nm[ix_k][:, iy_l]
-    q_kl = jnp.where(x_nmask_k[:, None] & y_nmask_l[None, :], q_kl, jnp.zeros_like(q_kl))
+    cos_kl = mm(xu_kd, yv_ld.T)
+    if sign_invariant:
+        cos_kl = jnp.abs(cos_kl)
+    q_kl = jnp.where(x_nmask_k[:, None] & y_nmask_l[None, :] & (cos_kl >= normal_gate), q_kl,
+                     jnp.zeros_like(q_kl))
     ju_kd = directional_jacobian(rpm.f, xs_kd, xu_kd)
     tiny = jnp.finfo(x_nd.dtype).tiny
     alpha_k = jnp.sqrt(jnp.sum(ju_kd * ju_kd, axis=1))
@@ -320,13 +326,18 @@ def tpsn_rpm(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mas
 def tps_rpm_then_tpsn(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mask=None,
                       x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
                       bend_final=1e-4, temp_init=0.01, temp_final=1e-4, beta=1e-3,
-                      rot_coef=None, outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
-                      sign_invariant=False) -> anneal.RegistrationResult:
+                      normal_gate=0.5, rot_coef=None, outlier_prior=0.1, outlier_frac=1e-2,
+                      sinkhorn_iters=10, sign_invariant=False) -> anneal.RegistrationResult:
     """Baseline "TPS-RPM and TPSN": TPS-RPM's correspondences reused for one TPSN fit.
 
     ``beta`` (length^2) weighs the normal term of the final fit as in
     :func:`tpsn_rpm`; ``result.trace`` is the TPS-RPM trace and
-    ``result.cost`` the TPSN fit's four terms.
+    ``result.cost`` the TPSN fit's four terms.  Where a site carries several
+    normals (the corners of a box), the reused correspondence of two sites is
+    given to the pairs of their normals whose directions agree,
+    ``u_k . v_l >= normal_gate`` (``|u . v|`` with ``sign_invariant``), in the
+    scene frame; ``normal_gate=-1`` reuses it for every pair (which averages
+    orthogonal normals into one target).
     """
     x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
@@ -334,7 +345,8 @@ def tps_rpm_then_tpsn(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=No
     xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
                                                x_normal_mask, y_normal_mask)
     beta = validate.positive_scalar(beta, "beta", x_nd.dtype)
-    return _then_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, beta,
+    gate = validate.scalar(normal_gate, "normal_gate", x_nd.dtype, positive=False)
+    return _then_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, beta, gate,
                      sign_invariant=bool(sign_invariant), **counts)
 
 

@@ -1,0 +1,109 @@
+"""The MJX insertion task: model, demo, IK, rollouts (small batches, one physics compile)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tpsn_jax.sim import episodes, insertion, model
+
+pytestmark = pytest.mark.timeout(600)
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return insertion.demonstration()
+
+
+@pytest.fixture(scope="module")
+def rollout(demo):
+    """One compiled batch of 3 episodes, reused by every physics test."""
+    def run(poses_b, offsets_b):
+        out, _, ik_err = insertion.execute_jit(jnp.asarray(poses_b, jnp.float32),
+                                               jnp.asarray(offsets_b, jnp.float32),
+                                               grasp_step=demo.grasp_step)
+        return jax.tree.map(np.asarray, out), np.asarray(ik_err)
+    return run
+
+
+def test_shipped_model_matches_the_generator_and_compiles_for_mjx():
+    from mujoco import mjx
+
+    assert model.model_path().read_text() == model.build_mjcf()
+    m = model.load_model()
+    assert (m.nq, m.nv, m.nu, m.neq) == (14, 13, 7, 1)
+    mjx.put_model(m)
+
+
+def test_observations_follow_fig4(demo):
+    points, sites, normals, hole = insertion.scene_observation(0.1)
+    assert points.shape == (28, 3) and sites.shape == normals.shape == (84, 3)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
+    # every site is a point and carries three orthogonal normals
+    for p in points:
+        at = np.all(np.isclose(sites, p), axis=1)
+        assert at.sum() == 3
+        n = normals[at]
+        np.testing.assert_allclose(n @ n.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(hole, np.asarray(model.RIGHT_PAD_CENTRE) - [0.1, 0, 0])
+    moved = points[:, 1] < -0.2  # right pad points shift by the offset, the rest do not
+    np.testing.assert_allclose(points[moved], demo.points[moved] - [0.1, 0, 0])
+    np.testing.assert_allclose(points[~moved], demo.points[~moved])
+
+
+def test_demo_is_a_rotation_trajectory_with_a_180_degree_roll(demo):
+    rot = demo.poses[:, :3, :3]
+    np.testing.assert_allclose(np.swapaxes(rot, 1, 2) @ rot, np.tile(np.eye(3), (len(rot), 1, 1)),
+                               atol=1e-9)
+    np.testing.assert_allclose(rot[0], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rot[-1], np.diag([1.0, -1.0, -1.0]), atol=1e-9)
+
+
+def test_ik_reaches_targets_within_limits(demo):
+    poses = jnp.asarray(demo.poses, jnp.float32)
+    q, perr, rerr = jax.jit(insertion.inverse_kinematics)(poses)
+    assert float(jnp.max(perr)) < 1e-3 and float(jnp.max(rerr)) < 1e-2
+    lo, hi = insertion.joint_limits()
+    q = np.asarray(q)
+    assert np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)
+    # an unreachable target (2 m away) is approached, never leaves the limits
+    far = poses.at[:, 0, 3].add(2.0)
+    q_far, perr_far, _ = jax.jit(insertion.inverse_kinematics)(far)
+    assert float(jnp.min(perr_far)) > 0.5
+    assert np.all(np.asarray(q_far) >= lo - 1e-6) and np.all(np.asarray(q_far) <= hi + 1e-6)
+
+
+def test_demo_succeeds_unwarped_demo_fails_when_the_pad_moves_and_wrong_trajectory_fails(demo,
+                                                                                           rollout):
+    wrong = demo.poses.copy()
+    wrong[:, 1, 3] += 0.05  # misses the needle
+    out, ik_err = rollout(np.stack([demo.poses, demo.poses, wrong]),
+                          [[0, 0, 0], [-0.15, 0, 0], [0, 0, 0]])
+    assert out.success.tolist() == [True, False, False]
+    assert out.depth[0] > insertion.MIN_DEPTH and out.lateral[0] < insertion.LATERAL_TOL
+    assert out.grasped.tolist() == [True, True, False]
+    assert out.lateral[1] > 0.1  # went where the hole used to be
+    assert np.all(out.finite) and np.all(ik_err < 1e-3)
+
+
+def test_batched_equals_looped_and_divergence_is_a_failure(demo, rollout):
+    bad = demo.poses.copy()
+    bad[30:, 0, 3] = np.nan  # a corrupted trajectory
+    mixed, _ = rollout(np.stack([bad, demo.poses, demo.poses]), [[0, 0, 0]] * 3)
+    same, _ = rollout(np.stack([demo.poses] * 3), [[0, 0, 0]] * 3)
+    assert not mixed.success[0] and not mixed.finite[0]
+    assert np.all(np.isfinite(mixed.needle_pos)) and np.all(np.isfinite(mixed.depth))
+    for field in ("success", "depth", "lateral", "angle", "needle_pos"):
+        np.testing.assert_allclose(getattr(mixed, field)[1:], getattr(same, field)[1:], atol=1e-6)
+
+
+def test_registration_transfers_the_demo_to_a_moved_pad(demo):
+    (ys, ss, vs), holes = episodes.test_observations([0.1])
+    obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
+    f = episodes.register("tps_rpm", obs, (ys[0], ss[0], vs[0]))
+    hole = np.asarray(model.RIGHT_PAD_CENTRE, np.float32)
+    np.testing.assert_allclose(np.asarray(f(hole[None]))[0], hole + holes[0], atol=5e-3)
+    needle = np.asarray(model.NEEDLE_START, np.float32)
+    np.testing.assert_allclose(np.asarray(f(needle[None]))[0], needle, atol=5e-3)
+    with pytest.raises(ValueError, match="method"):
+        episodes.register("icp", obs, obs)
