@@ -1,5 +1,11 @@
 """The ``tpsn-jax`` command.
 
+``tpsn-jax insertion [--quick] [--out DIR] [--device cpu|gpu]`` is the main job:
+the simulated PR2 needle-insertion experiment of the TPSN paper (Table I and
+Fig. 5) as a batched hyper-parameter grid search over the four registration
+methods, with progress bars; it prints both tables and writes every output to
+``--out``.
+
 ``tpsn-jax demo`` registers the shipped demonstration scene (a rope on a table)
 onto a perturbed test scene with bidirectional TPS-RPM, prints a summary and
 writes a PNG.  ``--data`` takes any ``.npz`` with ``source`` and ``target``
@@ -10,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.resources
+import os
 import sys
 import time
 
@@ -18,7 +25,9 @@ import numpy as np
 
 def default_demo_path():
     """Path of the shipped demo scene (package data)."""
-    return importlib.resources.files("tpsn_jax.assets").joinpath("demo_scene.npz")
+    from tpsn_jax._src.assets import asset_path
+
+    return asset_path("demo_scene.npz")
 
 
 def _demo(args) -> int:
@@ -77,6 +86,29 @@ class _nullctx:
         return False
 
 
+def _insertion(args) -> int:
+    import jax
+
+    if args.device:
+        jax.config.update("jax_platforms", "cuda" if args.device == "gpu" else "cpu")
+    from tqdm.auto import tqdm
+
+    from tpsn_jax.sim import experiment
+
+    mode = "toy" if args.toy else ("quick" if args.quick else "full")
+    label = {"toy": "TOY grid (test size)", "quick": "QUICK mode: reduced grid, 5 offsets, 2 seeds",
+             "full": "full grid, 9 offsets, 4 seeds"}[mode]
+    print(f"tpsn-jax insertion: {label}; results in {args.out}")
+    t0 = time.perf_counter()
+    tables = experiment.run(mode, args.out, progress=tqdm)
+    print(f"\nfinished in {time.perf_counter() - t0:.0f} s on {experiment.machine_name()}\n")
+    for table in tables.values():
+        print(experiment.table_markdown(table))
+        print()
+    print(f"outputs: {', '.join(sorted(os.listdir(args.out)))}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="tpsn-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -86,9 +118,18 @@ def main(argv=None) -> int:
     demo.add_argument("--n-iter", type=int, default=20, help="annealing iterations")
     demo.add_argument("--repeat", type=int, default=5, help="timed repetitions")
     demo.add_argument("--x64", action="store_true", help="compute in float64")
+    ins = sub.add_parser("insertion", help="the PR2 needle-insertion grid search (Table I, Fig. 5)")
+    ins.add_argument("--quick", action="store_true",
+                     help="reduced grid and offsets (under 10 minutes on 2 CPU cores)")
+    ins.add_argument("--out", default="insertion_results", help="output folder")
+    ins.add_argument("--device", choices=("cpu", "gpu"), default=None,
+                     help="JAX platform (default: JAX's choice)")
+    ins.add_argument("--toy", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.command == "demo":
         return _demo(args)
+    if args.command == "insertion":
+        return _insertion(args)
     return 2  # pragma: no cover
 
 

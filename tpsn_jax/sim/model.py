@@ -37,10 +37,11 @@ Design choices (and why):
 
 from __future__ import annotations
 
-import importlib.resources
 import json
 import os
 from typing import Optional
+
+from tpsn_jax._src.assets import asset_path
 
 TORSO_LIFT = 0.25
 SHOULDER_PAN = (-0.05, 0.0, 0.790675 + TORSO_LIFT)  # torso_lift_link origin; pan joint adds y
@@ -72,8 +73,7 @@ HOME_QPOS = (-0.4, 1.0, 0.0, -2.05, 0.0, -0.1, 0.0)
 
 def kinematics_facts() -> dict:
     """The shipped PR2 right-arm facts (``assets/pr2_arm_kinematics.json``)."""
-    path = importlib.resources.files("tpsn_jax.assets").joinpath("pr2_arm_kinematics.json")
-    return json.loads(path.read_text())
+    return json.loads(asset_path("pr2_arm_kinematics.json").read_text())
 
 
 def _vec(v):
@@ -200,7 +200,7 @@ def build_mjcf(facts: Optional[dict] = None) -> str:
 
 def model_path():
     """Path of the shipped ``assets/pr2_insertion.xml``."""
-    return importlib.resources.files("tpsn_jax.assets").joinpath("pr2_insertion.xml")
+    return asset_path("pr2_insertion.xml")
 
 
 def load_model():
