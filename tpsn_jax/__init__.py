@@ -11,6 +11,7 @@ from tpsn_jax._src.anneal import RPMTrace as RPMTrace
 from tpsn_jax._src.anneal import tps_rpm as tps_rpm
 from tpsn_jax._src.anneal import tps_rpm_bij as tps_rpm_bij
 from tpsn_jax._src.assign import outlier_sinkhorn as outlier_sinkhorn
+from tpsn_jax._src.checks import checked as checked
 from tpsn_jax._src.dtw import DTWResult as DTWResult
 from tpsn_jax._src.dtw import alignment_index as alignment_index
 from tpsn_jax._src.dtw import dtw as dtw

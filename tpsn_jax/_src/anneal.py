@@ -239,15 +239,76 @@ def validate_rpm_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fin
     return x_nd, y_md, x_mask_n, y_mask_m, params, counts
 
 
+def normalizing_similarity(x_nd, y_md, x_mask_n, y_mask_m):
+    """Centre and scale of the union of two masked clouds: ``(c_d, s)``, ``s`` the RMS radius."""
+    dt = x_nd.dtype
+    pts = jnp.concatenate([x_nd, y_md])
+    mask = jnp.concatenate([x_mask_n, y_mask_m]).astype(dt)
+    count = jnp.maximum(jnp.sum(mask), 1.0)
+    centre = jnp.sum(mask[:, None] * pts, axis=0) / count
+    dev = (pts - centre[None, :]) * mask[:, None]
+    scale = jnp.sqrt(jnp.sum(dev * dev) / count)
+    scale = jnp.where(scale > 0, scale, jnp.ones_like(scale))
+    return centre, scale
+
+
+def denormalize_spline(f: tps.ThinPlateSpline, centre, scale) -> tps.ThinPlateSpline:
+    """The spline ``p -> s f((p - c) / s) + c`` expressed on the original centres (exact).
+
+    ``-r`` (3-D) is homogeneous, so the kernel weights are unchanged; for
+    ``r^2 log r`` (2-D) they scale by ``1 / s`` and the ``log s`` part of the
+    kernel is a constant (by the side conditions) absorbed in the translation.
+    """
+    d = f.dim
+    ctrl = f.ctrl_nd * scale + centre[None, :]
+    lin = f.aff_Dd[1:]
+    trans = scale * f.aff_Dd[0] - mm(centre, lin) + centre
+    w = f.w_nd
+    if d == 2:
+        r2_n = jnp.sum(ctrl * ctrl, axis=1)
+        trans = trans - (jnp.log(scale) / scale) * mm(r2_n, w)
+        w = w / scale
+    return tps.ThinPlateSpline(ctrl, w, jnp.concatenate([trans[None, :], lin], axis=0))
+
+
+def normalized_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, **kw):
+    """:func:`tps_rpm_core` run in similarity-normalised coordinates, results mapped back.
+
+    The problem is the same one (temperatures divided by ``s^2``, bend by
+    ``s`` in 3-D or ``s^2`` in 2-D, rotation coefficients by ``s^2``), solved
+    where the clouds have unit RMS radius, which keeps float32 accurate for
+    clouds of any scale; the cost terms are returned in the original units.
+    """
+    d = x_nd.shape[1]
+    c, s = normalizing_similarity(x_nd, y_md, x_mask_n, y_mask_m)
+    s2 = s * s
+    bend_scale = s if d == 3 else s2
+    scaled = dataclasses.replace(
+        params, bend_init=params.bend_init / bend_scale, bend_final=params.bend_final / bend_scale,
+        temp_init=params.temp_init / s2, temp_final=params.temp_final / s2, rot_d=params.rot_d / s2)
+    res = tps_rpm_core((x_nd - c[None, :]) / s, (y_md - c[None, :]) / s, x_mask_n, y_mask_m, scaled,
+                       log_prior_nm, **kw)
+    f = denormalize_spline(res.f, c, s)
+    g = None if res.g is None else denormalize_spline(res.g, c, s)
+    trace = RPMTrace(res.trace.temp * s2, res.trace.bend * bend_scale, res.trace.cost * s2,
+                     res.trace.sinkhorn_error)
+    return RegistrationResult(f, g, res.corr, res.cost * s2, trace)
+
+
+_normalized_jit = jax.jit(normalized_core,
+                          static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "bidirectional"))
+
+
 def _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
                     temp_final, rot_coef, outlier_prior, outlier_frac, sinkhorn_iters, log_prior,
-                    bidirectional):
+                    bidirectional, normalize=False):
     x_nd, y_md, x_mask_n, y_mask_m, params, counts = validate_rpm_args(
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
         rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
     prior = validate.log_prior(log_prior, x_nd.shape[0], y_md.shape[0], x_nd.dtype)
-    return _tps_rpm_jit(x_nd, y_md, x_mask_n, y_mask_m, params, prior,
-                        bidirectional=bidirectional, **counts)
+    run = _normalized_jit if normalize else _tps_rpm_jit
+    return run(x_nd, y_md, x_mask_n, y_mask_m, params, prior, bidirectional=bidirectional,
+               **counts)
 
 
 _COMMON_ARGS = r"""
@@ -271,6 +332,12 @@ _COMMON_ARGS = r"""
       sinkhorn_iters: Sinkhorn sweeps per E-step (static).
       log_prior: optional ``(n, m)`` log-prior added to the E-step logits
         (``-inf`` forbids a pair).
+      normalize: solve in similarity-normalised coordinates (union of the
+        clouds centred, unit RMS radius) and map the result back: the same
+        problem and result in exact arithmetic, with every hyper-parameter
+        still in the original units.  Use it for clouds far from metre scale
+        (millimetre parts, or kilometre maps) in float32; at metre scale it
+        changes nothing but rounding.
 
     Returns:
       A :class:`RegistrationResult`."""
@@ -278,7 +345,8 @@ _COMMON_ARGS = r"""
 
 def tps_rpm(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
             bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None, outlier_prior=0.1,
-            outlier_frac=1e-2, sinkhorn_iters=10, log_prior=None) -> RegistrationResult:
+            outlier_frac=1e-2, sinkhorn_iters=10, log_prior=None,
+            normalize=False) -> RegistrationResult:
     """TPS-RPM (Chui and Rangarajan), one direction, with the reference's conventions.
 
     Registers ``x`` onto ``y``: each E-step computes
@@ -288,13 +356,14 @@ def tps_rpm(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0
     """
     return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
                            temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
-                           sinkhorn_iters, log_prior, bidirectional=False)
+                           sinkhorn_iters, log_prior, bidirectional=False,
+                           normalize=bool(normalize))
 
 
 def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
                 bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None,
                 outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
-                log_prior=None) -> RegistrationResult:
+                log_prior=None, normalize=False) -> RegistrationResult:
     """Bidirectional TPS-RPM: fits ``f: x -> y`` and ``g: y -> x`` together.
 
     The correspondence probability combines both directions with weights
@@ -310,7 +379,8 @@ def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_in
     """
     return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
                            temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
-                           sinkhorn_iters, log_prior, bidirectional=True)
+                           sinkhorn_iters, log_prior, bidirectional=True,
+                           normalize=bool(normalize))
 
 
 tps_rpm.__doc__ += _COMMON_ARGS

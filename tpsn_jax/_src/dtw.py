@@ -25,6 +25,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
+from tpsn_jax._src import validate
 from tpsn_jax._src.linalg import softmin
 
 
@@ -137,6 +138,13 @@ def _hard_combine(left, up, diag):
     return jnp.min(stacked, axis=0), choice
 
 
+def _check_cost(cost_ab):
+    cost = validate.array(cost_ab, "cost_ab", ndim=2, nonnegative=True)
+    if 0 in cost.shape:
+        raise ValueError(f"cost_ab must be a non-empty (T1, T2) array, got {tuple(cost.shape)}")
+    return cost
+
+
 def dtw(cost_ab, *, len_a=None, len_b=None, band=None) -> DTWResult:
     """Hard dynamic time warping on a cost matrix.
 
@@ -150,12 +158,11 @@ def dtw(cost_ab, *, len_a=None, len_b=None, band=None) -> DTWResult:
     Returns:
       :class:`DTWResult` with the optimal cost and path.
     """
-    cost_ab = jnp.asarray(cost_ab)
-    if cost_ab.ndim != 2:
-        raise ValueError(f"cost_ab must be (T1, T2), got {cost_ab.shape}")
+    cost_ab = _check_cost(cost_ab)
     t1, t2 = cost_ab.shape
-    len_a = t1 if len_a is None else len_a
-    len_b = t2 if len_b is None else len_b
+    len_a = validate.length(len_a, t1, "len_a")
+    len_b = validate.length(len_b, t2, "len_b")
+    band = validate.band(band)
     allowed = _band_mask(t1, t2, len_a, len_b, band)
     acc_ki, choice_ki = _accumulate(cost_ab, allowed, _hard_combine)
     end_i, end_j = len_a - 1, len_b - 1
@@ -192,10 +199,12 @@ def soft_dtw(cost_ab, gamma, *, len_a=None, len_b=None, band=None) -> jax.Array:
     Returns:
       Scalar soft accumulated cost.
     """
-    cost_ab = jnp.asarray(cost_ab)
+    cost_ab = _check_cost(cost_ab)
     t1, t2 = cost_ab.shape
-    len_a = t1 if len_a is None else len_a
-    len_b = t2 if len_b is None else len_b
+    len_a = validate.length(len_a, t1, "len_a")
+    len_b = validate.length(len_b, t2, "len_b")
+    band = validate.band(band)
+    gamma = validate.positive_scalar(gamma, "gamma", cost_ab.dtype)
     allowed = _band_mask(t1, t2, len_a, len_b, band)
 
     def combine(left, up, diag):

@@ -132,9 +132,11 @@ def learn_impedance(q_ktp, u_ktr, *, dt, qd_ktp=None, sigma=1.0, kp0, kv0, w_p=0
     Returns:
       :class:`ImpedanceResult`.
     """
-    q = jnp.asarray(q_ktp)
-    u = jnp.asarray(u_ktr)
-    if q.ndim != 3 or u.ndim != 3 or q.shape[:2] != u.shape[:2]:
+    from tpsn_jax._src import validate
+
+    q = validate.array(q_ktp, "q_ktp", ndim=3)
+    u = validate.array(u_ktr, "u_ktr", ndim=3, dtype=q.dtype)
+    if q.shape[:2] != u.shape[:2]:
         raise ValueError(f"q_ktp (D, T, p) and u_ktr (D, T, r) must share D and T, got "
                          f"{q.shape} and {u.shape}")
     if clip not in ("psd", "none"):
@@ -143,7 +145,14 @@ def learn_impedance(q_ktp, u_ktr, *, dt, qd_ktp=None, sigma=1.0, kp0, kv0, w_p=0
     r = u.shape[-1]
     if clip == "psd" and r != p:
         raise ValueError(f"clip='psd' needs square gains (r == p), got r={r}, p={p}")
-    qd = finite_difference_velocity(q, dt) if qd_ktp is None else jnp.asarray(qd_ktp)
+    if q.shape[1] < 2 and qd_ktp is None:
+        raise ValueError(f"q_ktp needs T >= 2 steps to difference velocities, got {q.shape}")
+    dt = validate.positive_scalar(dt, "dt", q.dtype)
+    sigma = validate.scalar(sigma, "sigma", q.dtype, allow_zero=True)
+    for value, name in ((w_p, "w_p"), (w_v, "w_v"), (w_u, "w_u")):
+        validate.scalar(value, name, q.dtype, allow_zero=True)
+    qd = (finite_difference_velocity(q, dt) if qd_ktp is None
+          else validate.array(qd_ktp, "qd_ktp", shape=q.shape, dtype=q.dtype))
     kp0 = jnp.asarray(kp0, q.dtype)
     kv0 = jnp.asarray(kv0, q.dtype)
     if kp0.shape != (r, p) or kv0.shape != (r, p):

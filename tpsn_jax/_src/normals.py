@@ -34,6 +34,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tpsn_jax._src import kernels, tps, validate
 from tpsn_jax._src.linalg import einsum, homogeneous, mm
@@ -233,6 +234,9 @@ def fit_tpsn(x, y, sites, normals, target_normals, *, bend_coef, normal_coef=1.0
     nwt_k = nu * nwt_k
     mask_n = mask_n & (wt_n > 0)
     normal_mask_k = normal_mask_k & (nwt_k > 0)
+    validate.enough_points(mask_n, d, rot_d, "x",
+                           extra=int(np.sum(np.asarray(normal_mask_k)))
+                           if validate.is_concrete(normal_mask_k) else 0)
     wt_n = jnp.where(mask_n, wt_n, jnp.zeros_like(wt_n))
     nwt_k = jnp.where(normal_mask_k, nwt_k, jnp.zeros_like(nwt_k))
     return _fit_tpsn_jit(x_nd, y_nd, sites_kd, dirs_kd, vt_kd, wt_n, nwt_k, mask_n, normal_mask_k,

@@ -318,6 +318,9 @@ def fit_tps(x, y, *, bend_coef, rot_coef=0.0, weights=None, mask=None) -> ThinPl
 
     A point with ``weights == 0`` or ``mask == False`` is removed exactly: it
     is neither a data term nor a kernel centre, and its kernel weight is 0.
+    Without a rotation term (``rot_coef = 0``) the affine part needs at least
+    ``d + 1`` points (a ``ValueError`` otherwise); with one, fewer points are
+    allowed and the undetermined directions stay at the identity.
 
     Args:
       x: ``(n, d)`` source points, ``d`` in {2, 3}.
@@ -346,5 +349,6 @@ def fit_tps(x, y, *, bend_coef, rot_coef=0.0, weights=None, mask=None) -> ThinPl
     bend = validate.positive_scalar(bend_coef, "bend_coef", dt)
     rot_d = validate.rot_coef(rot_coef, d, dt)
     mask_n = mask_n & (wt_n > 0)
+    validate.enough_points(mask_n, d, rot_d, "x")
     wt_n = jnp.where(mask_n, wt_n, jnp.zeros_like(wt_n))
     return _fit_tps_jit(x_nd, y_nd, wt_n, mask_n, bend, rot_d)

@@ -117,8 +117,12 @@ def warp_vectors(warp, points, vectors) -> jax.Array:
     Returns:
       ``(..., d)`` warped vectors (not normalised).
     """
-    points = jnp.asarray(points)
-    vectors = jnp.asarray(vectors)
+    from tpsn_jax._src import validate
+
+    points = validate.array(points, "points")
+    vectors = validate.array(vectors, "vectors", dtype=points.dtype)
+    if points.ndim < 1 or points.shape[-1] not in (2, 3):
+        raise ValueError(f"points must be (..., d) with d in (2, 3), got {points.shape}")
     if points.shape != vectors.shape:
         raise ValueError(f"points and vectors must have the same shape, got {points.shape} "
                          f"and {vectors.shape}")
@@ -210,7 +214,9 @@ def warp_poses(warp, poses, *, orthogonalize: Optional[str] = "cross") -> jax.Ar
     """
     if orthogonalize not in ORTHOGONALIZE:
         raise ValueError(f"orthogonalize must be one of {ORTHOGONALIZE}, got {orthogonalize!r}")
-    poses = jnp.asarray(poses)
+    from tpsn_jax._src import validate
+
+    poses = validate.array(poses, "poses")
     if poses.ndim < 2 or poses.shape[-1] != poses.shape[-2] or poses.shape[-1] not in (3, 4):
         raise ValueError(f"poses must be (..., 4, 4) or (..., 3, 3), got {poses.shape}")
     d = poses.shape[-1] - 1

@@ -219,3 +219,56 @@ def directions(value, shape, dtype, name: str, nonzero: bool = True) -> jax.Arra
         if np.any(norms == 0):
             raise ValueError(f"{name} has zero-length vectors at rows {np.flatnonzero(norms == 0)[:5].tolist()}")
     return out
+
+
+def array(value, name: str, *, ndim=None, shape=None, dtype=None, finite=True,
+          nonnegative=False) -> jax.Array:
+    """Checks a float array's rank / shape / values and casts it (see module dtype rules)."""
+    arr = _as_array(value, name)
+    if ndim is not None and arr.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(arr.shape)}")
+    if shape is not None and tuple(arr.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
+    dt = float_dtype(arr, name) if dtype is None else dtype
+    out = jnp.asarray(arr, dt)
+    if finite:
+        _check_finite(out, name)
+    if nonnegative and is_concrete(out) and bool(np.any(np.asarray(out) < 0)):
+        raise ValueError(f"{name} must be >= 0, got min {float(np.min(np.asarray(out)))}")
+    return out
+
+
+def length(value, maximum: int, name: str):
+    """Checks a valid length ``1 <= value <= maximum`` (None means ``maximum``)."""
+    if value is None:
+        return maximum
+    arr = _as_array(value, name)
+    if arr.ndim != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {tuple(arr.shape)}")
+    if not (jnp.issubdtype(arr.dtype, jnp.integer)):
+        raise TypeError(f"{name} must be an integer, got dtype {arr.dtype}")
+    if is_concrete(arr) and not 1 <= int(arr) <= maximum:
+        raise ValueError(f"{name} must be in [1, {maximum}], got {int(arr)}")
+    return value
+
+
+def band(value, name: str = "band"):
+    """Checks a Sakoe-Chiba band: None or a Python float in (0, 1]."""
+    if value is None:
+        return None
+    if not isinstance(value, (int, float, np.floating)) or isinstance(value, bool):
+        raise TypeError(f"{name} must be None or a float in (0, 1], got {type(value).__name__}")
+    if not 0 < float(value) <= 1:
+        raise ValueError(f"{name} must be in (0, 1], got {value}")
+    return float(value)
+
+
+def enough_points(mask_n, d: int, rot_d, name: str, extra: int = 0) -> None:
+    """Raises if fewer than ``d + 1`` points (plus ``extra`` constraints) fix an unregularised affine map."""
+    if not (is_concrete(mask_n) and is_concrete(rot_d)):
+        return
+    count = int(np.sum(np.asarray(mask_n))) + extra
+    if count < d + 1 and not bool(np.all(np.asarray(rot_d) > 0)):
+        raise ValueError(
+            f"{name} has {count} usable points: an affine fit in {d}-D needs at least {d + 1} "
+            f"(or a positive rot_coef on every axis)")

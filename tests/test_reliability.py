@@ -1,0 +1,333 @@
+"""Reliability: a table of bad inputs for every public entry point, degenerate geometry,
+input immutability, determinism and in-jit checks (see docs/RELIABILITY.md)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tpsn_jax as tj
+
+RNG = np.random.default_rng(0)
+X = RNG.uniform(0.0, 0.3, (12, 3)) + 0.5
+Y = X + 0.01
+U = np.tile([[0.0, 0.0, 1.0]], (12, 1))
+POSES = np.tile(np.eye(4), (6, 1, 1))
+POSES[:, :3, 3] = X[:6]
+COST = RNG.uniform(size=(5, 6))
+Q = RNG.normal(size=(3, 8, 3))
+
+
+def _nan(a, index=(0, 0)):
+    a = np.array(a, float)
+    a[index] = np.nan
+    return a
+
+
+def _inf(a):
+    a = np.array(a, float)
+    a.flat[1] = np.inf
+    return a
+
+
+# entry point -> (callable taking overrides, default keyword arguments)
+def _rpm(fn):
+    return lambda **k: fn(k.pop("x", X), k.pop("y", Y), **k)
+
+
+def _normal(fn, extra=None):
+    def call(**k):
+        args = [k.pop(n, d) for n, d in (("x", X), ("y", Y), ("x_sites", X), ("x_normals", U),
+                                           ("y_sites", Y), ("y_normals", U))]
+        return fn(*args, **dict(extra or {}, **k))
+    return call
+
+
+ENTRY = {
+    "fit_tps": lambda **k: tj.fit_tps(k.pop("x", X), k.pop("y", Y), **dict(dict(bend_coef=0.1), **k)),
+    "fit_tpsn": lambda **k: tj.fit_tpsn(k.pop("x", X), k.pop("y", Y), k.pop("sites", X),
+                                        k.pop("normals", U), k.pop("target_normals", U),
+                                        **dict(dict(bend_coef=0.1), **k)),
+    "tps_rpm": _rpm(tj.tps_rpm),
+    "tps_rpm_bij": _rpm(tj.tps_rpm_bij),
+    "tpsn_rpm": _normal(tj.tpsn_rpm),
+    "tps_rpm_then_tpsn": _normal(tj.tps_rpm_then_tpsn),
+    "tps_rpma": _normal(tj.tps_rpma, dict(eps=0.01)),
+}
+
+POINT_CASES = [  # (override, expected exception, text the message must contain)
+    (dict(x=_nan(X)), ValueError, "x contains NaN"),
+    (dict(y=_inf(Y)), ValueError, "y contains NaN"),
+    (dict(x=np.zeros((0, 3))), ValueError, "x is empty"),
+    (dict(x=X[:, :2]), ValueError, "same dimension"),
+    (dict(x=np.zeros((12, 4)), y=np.zeros((12, 4))), ValueError, "x must be (n, d)"),
+    (dict(x=X[0]), ValueError, "x must be (n, d)"),
+    (dict(x=X.astype(np.complex64)), TypeError, "x must be real"),
+    (dict(x=np.array([["a"] * 3] * 12)), TypeError, "x must be a real array"),
+]
+RPM_CASES = POINT_CASES + [
+    (dict(x_mask=np.zeros(12, bool)), ValueError, "x_mask is all False"),
+    (dict(x_mask=np.ones(11, bool)), ValueError, "x_mask must have shape"),
+    (dict(y_mask=np.ones(12, float)), TypeError, "y_mask must be boolean"),
+    (dict(n_iter=0), ValueError, "n_iter must be >= 1"),
+    (dict(n_iter=2.0), TypeError, "n_iter must be a Python int"),
+    (dict(em_iter=-1), ValueError, "em_iter"),
+    (dict(sinkhorn_iters=0), ValueError, "sinkhorn_iters"),
+    (dict(bend_init=0.0), ValueError, "bend_init must be > 0"),
+    (dict(bend_final=-1e-3), ValueError, "bend_final must be > 0"),
+    (dict(temp_init=0.0), ValueError, "temp_init must be > 0"),
+    (dict(temp_final=np.nan), ValueError, "temp_final must be finite"),
+    (dict(temp_init=1e-5, temp_final=1e-3), ValueError, "temp_init must be >= temp_final"),
+    (dict(bend_init=1e-5, bend_final=1e-3), ValueError, "bend_init must be >= bend_final"),
+    (dict(outlier_prior=-0.1), ValueError, "outlier_prior"),
+    (dict(outlier_frac=0.0), ValueError, "outlier_frac"),
+    (dict(rot_coef=(1.0, 2.0)), ValueError, "rot_coef must be"),
+    (dict(rot_coef=-1.0), ValueError, "rot_coef must be finite and >= 0"),
+    (dict(temp_init=np.ones(2)), ValueError, "temp_init must be a scalar"),
+]
+NORMAL_CASES = RPM_CASES + [
+    (dict(x_normals=_nan(U)), ValueError, "x_normals contains NaN"),
+    (dict(x_normals=np.zeros((12, 3))), ValueError, "x_normals has zero-length"),
+    (dict(y_normals=U[:5]), ValueError, "y_normals must have shape"),
+    (dict(x_sites=X[:, :2]), ValueError, "x_sites must be (k, 3) like x"),
+    (dict(x_sites=np.zeros((0, 3)), x_normals=np.zeros((0, 3))), ValueError, "x_sites is empty"),
+    (dict(x_normal_mask=np.ones(3, bool)), ValueError, "x_normal_mask must have shape"),
+    (dict(y_normal_mask=np.zeros(12, bool)), ValueError, "y_normal_mask is all False"),
+]
+FIT_CASES = POINT_CASES + [
+    (dict(y=Y[:5]), ValueError, "y must have one row"),
+    (dict(bend_coef=0.0), ValueError, "bend_coef must be > 0"),
+    (dict(bend_coef=np.inf), ValueError, "bend_coef must be finite"),
+    (dict(weights=-np.ones(12)), ValueError, "weights must be >= 0"),
+    (dict(weights=np.zeros(12)), ValueError, "weights are all 0"),
+    (dict(weights=np.ones(3)), ValueError, "weights must have shape"),
+    (dict(mask=np.zeros(12, bool)), ValueError, "mask is all False"),
+    (dict(mask=np.arange(12) < 3), ValueError, "an affine fit in 3-D needs at least 4"),
+    (dict(rot_coef=[1.0, 1.0]), ValueError, "rot_coef must be"),
+]
+TPSN_FIT_CASES = [c for c in FIT_CASES if "affine fit" not in c[2]] + [
+    # each normal constrains the linear part, so it counts as one more constraint
+    (dict(mask=np.arange(12) < 2, normal_mask=np.arange(12) < 1), ValueError,
+     "an affine fit in 3-D needs at least 4"),
+    (dict(normals=np.zeros((12, 3))), ValueError, "normals has zero-length"),
+    (dict(target_normals=_nan(U)), ValueError, "target_normals contains NaN"),
+    (dict(sites=X[:4]), ValueError, "normals must have shape"),
+    (dict(normal_coef=-1.0), ValueError, "normal_coef must be >= 0"),
+    (dict(normal_weights=np.ones(2)), ValueError, "normal_weights must have shape"),
+    (dict(normal_mask=np.ones(2, bool)), ValueError, "normal_mask must have shape"),
+]
+SPECIFIC = {
+    "tpsn_rpm": [(dict(beta_init=1.0, beta_final=0.1), ValueError, "beta_init must be <="),
+                 (dict(normal_temp_init=0.01, normal_temp_final=0.1), ValueError, "normal_temp_init"),
+                 (dict(normal_outlier_prior=0.0), ValueError, "normal_outlier_prior"),
+                 (dict(normal_outlier_frac=-1.0), ValueError, "normal_outlier_frac")],
+    "tps_rpm_then_tpsn": [(dict(beta=0.0), ValueError, "beta must be > 0"),
+                          (dict(normal_gate=np.nan), ValueError, "normal_gate must be finite")],
+    "tps_rpma": [(dict(eps=0.0), ValueError, "eps must be > 0"),
+                 (dict(eps=-0.01), ValueError, "eps must be > 0")],
+    "tps_rpm": [(dict(log_prior=np.zeros((3, 3))), ValueError, "log_prior must have shape"),
+                (dict(log_prior=np.full((12, 12), np.nan)), ValueError, "log_prior must not contain")],
+    "tps_rpm_bij": [(dict(log_prior=np.full((12, 12), np.inf)), ValueError, "log_prior")],
+}
+
+CASES = []
+for name in ENTRY:
+    base = {"fit_tps": FIT_CASES, "fit_tpsn": TPSN_FIT_CASES}.get(
+        name, NORMAL_CASES if name in ("tpsn_rpm", "tps_rpm_then_tpsn", "tps_rpma") else RPM_CASES)
+    for override, exc, text in base + SPECIFIC.get(name, []):
+        CASES.append(pytest.param(name, override, exc, text, id=f"{name}-{text[:28]}"))
+
+W = tj.AffineMap(jnp.eye(3), jnp.zeros(3))
+OTHER = [
+    ("outlier_sinkhorn", lambda: tj.outlier_sinkhorn(np.zeros(3), row_prior=0.1, col_prior=0.1,
+                                                     outlier_frac=0.1), ValueError, "log_p must be"),
+    ("outlier_sinkhorn", lambda: tj.outlier_sinkhorn(np.full((3, 2), np.nan), row_prior=0.1,
+                                                     col_prior=0.1, outlier_frac=0.1), ValueError, "NaN"),
+    ("outlier_sinkhorn", lambda: tj.outlier_sinkhorn(np.zeros((3, 2)), row_prior=np.zeros(3),
+                                                     col_prior=0.1, outlier_frac=0.1), ValueError,
+     "row_prior must be finite and > 0"),
+    ("outlier_sinkhorn", lambda: tj.outlier_sinkhorn(np.zeros((3, 2)), row_prior=0.1,
+                                                     col_prior=np.ones(5), outlier_frac=0.1),
+     ValueError, "col_prior must be"),
+    ("outlier_sinkhorn", lambda: tj.outlier_sinkhorn(np.zeros((3, 2)), row_prior=0.1, col_prior=0.1,
+                                                     outlier_frac=0.1, row_mask=np.zeros(3, bool)),
+     ValueError, "row_mask is all False"),
+    ("outlier_sinkhorn", lambda: tj.outlier_sinkhorn(np.zeros((3, 2)), row_prior=0.1, col_prior=0.1,
+                                                     outlier_frac=0.1, n_iter=0), ValueError, "n_iter"),
+    ("warp_poses", lambda: tj.warp_poses(W, _nan(POSES, (0, 0, 3))), ValueError, "poses contains NaN"),
+    ("warp_poses", lambda: tj.warp_poses(W, np.eye(5)), ValueError, "poses must be"),
+    ("warp_poses", lambda: tj.warp_poses(W, POSES, orthogonalize="qr"), ValueError, "orthogonalize"),
+    ("warp_vectors", lambda: tj.warp_vectors(W, X, U[:3]), ValueError, "same shape"),
+    ("warp_vectors", lambda: tj.warp_vectors(W, _nan(X), U), ValueError, "points contains NaN"),
+    ("warp_vectors", lambda: tj.warp_vectors(W, np.zeros((3, 5)), np.zeros((3, 5))), ValueError,
+     "points must be"),
+    ("dtw", lambda: tj.dtw(np.zeros(4)), ValueError, "cost_ab must have 2 dimensions"),
+    ("dtw", lambda: tj.dtw(-COST), ValueError, "cost_ab must be >= 0"),
+    ("dtw", lambda: tj.dtw(_nan(COST)), ValueError, "cost_ab contains NaN"),
+    ("dtw", lambda: tj.dtw(COST, band=0.0), ValueError, "band must be in (0, 1]"),
+    ("dtw", lambda: tj.dtw(COST, band="wide"), TypeError, "band must be None or a float"),
+    ("dtw", lambda: tj.dtw(COST, len_a=9), ValueError, "len_a must be in [1, 5]"),
+    ("dtw", lambda: tj.dtw(COST, len_b=0), ValueError, "len_b must be in [1, 6]"),
+    ("dtw", lambda: tj.dtw(np.zeros((0, 4))), ValueError, "non-empty"),
+    ("soft_dtw", lambda: tj.soft_dtw(COST, 0.0), ValueError, "gamma must be > 0"),
+    ("soft_dtw", lambda: tj.soft_dtw(COST, -1.0), ValueError, "gamma"),
+    ("soft_dtw", lambda: tj.soft_dtw(_nan(COST), 0.1), ValueError, "cost_ab contains NaN"),
+    ("learn_impedance", lambda: tj.learn_impedance(Q, Q, dt=0.0, kp0=np.eye(3), kv0=np.eye(3)),
+     ValueError, "dt must be > 0"),
+    ("learn_impedance", lambda: tj.learn_impedance(Q, Q, dt=0.1, sigma=-1.0, kp0=np.eye(3),
+                                                   kv0=np.eye(3)), ValueError, "sigma must be >= 0"),
+    ("learn_impedance", lambda: tj.learn_impedance(_nan(Q, (0, 0, 0)), Q, dt=0.1, kp0=np.eye(3),
+                                                   kv0=np.eye(3)), ValueError, "q_ktp contains NaN"),
+    ("learn_impedance", lambda: tj.learn_impedance(Q[0], Q, dt=0.1, kp0=np.eye(3), kv0=np.eye(3)),
+     ValueError, "q_ktp must have 3 dimensions"),
+    ("learn_impedance", lambda: tj.learn_impedance(Q, Q[:, :4], dt=0.1, kp0=np.eye(3),
+                                                   kv0=np.eye(3)), ValueError, "share D and T"),
+    ("learn_impedance", lambda: tj.learn_impedance(Q, Q, dt=0.1, kp0=np.eye(2), kv0=np.eye(3)),
+     ValueError, "kp0"),
+    ("learn_impedance", lambda: tj.learn_impedance(Q[:, :1], Q[:, :1], dt=0.1, kp0=np.eye(3),
+                                                   kv0=np.eye(3)), ValueError, "T >= 2"),
+    ("learn_impedance", lambda: tj.learn_impedance(Q, Q, dt=0.1, kp0=np.eye(3), kv0=np.eye(3),
+                                                   w_p=-1.0), ValueError, "w_p must be >= 0"),
+    ("transfer_demos", lambda: tj.transfer_demos(np.stack([X, X]), np.stack([POSES] * 3),
+                                                 np.zeros((2, 6, 3)), Y, dt=0.1, kp0=np.eye(3),
+                                                 kv0=np.eye(3)), ValueError, "demo_poses must be"),
+    ("transfer_demos", lambda: tj.transfer_demos(np.stack([X, _nan(X)]), np.stack([POSES] * 2),
+                                                 np.zeros((2, 6, 3)), Y, dt=0.1, kp0=np.eye(3),
+                                                 kv0=np.eye(3)), ValueError, "demo_clouds contains"),
+    ("transfer_demos", lambda: tj.transfer_demos(np.stack([X, X]), np.stack([POSES] * 2),
+                                                 np.zeros((2, 6, 3)), Y[:, :2], dt=0.1,
+                                                 kp0=np.eye(3), kv0=np.eye(3)), ValueError,
+     "same dimension"),
+    ("trajectory_aware_registration", lambda: tj.trajectory_aware_registration(
+        np.stack([X, X]), np.zeros((2, 5, 3)), Y, mode="best"), ValueError, "mode must be"),
+    ("trajectory_aware_registration", lambda: tj.trajectory_aware_registration(
+        np.stack([X, X]), np.zeros((3, 5, 3)), Y), ValueError, "demo_trajectories must be"),
+    ("trajectory_aware_registration", lambda: tj.trajectory_aware_registration(
+        np.stack([X, X]), np.zeros((2, 5, 3)), Y, n_steps=0), ValueError, "n_steps"),
+    ("trajectory_aware_registration", lambda: tj.trajectory_aware_registration(
+        np.stack([X, X]), _nan(np.zeros((2, 5, 3)), (0, 0, 0)), Y), ValueError,
+     "demo_trajectories contains"),
+    ("trajectory_aware_registration", lambda: tj.trajectory_aware_registration(
+        np.stack([X, X]), np.zeros((2, 5, 3)), Y, bend_coef=0.0), ValueError, "bend_coef"),
+]
+
+
+@pytest.mark.parametrize("name, override, exc, text", CASES)
+def test_bad_input_table(name, override, exc, text):
+    with pytest.raises(exc) as info:
+        ENTRY[name](**override)
+    assert text in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("call, exc, text", [pytest.param(c, e, t, id=f"{n}-{t[:28]}")
+                                             for n, c, e, t in OTHER])
+def test_bad_input_other_entry_points(call, exc, text):
+    with pytest.raises(exc) as info:
+        call()
+    assert text in str(info.value), str(info.value)
+
+
+def test_the_table_is_large():
+    assert len(CASES) + len(OTHER) >= 100
+
+
+# ---- degenerate but valid input stays finite ------------------------------------------
+
+def _finite(tree):
+    return all(bool(np.all(np.isfinite(np.asarray(leaf)))) for leaf in jax.tree.leaves(tree))
+
+
+@pytest.mark.parametrize("case", ["duplicates", "coplanar", "collinear_2d", "single_point",
+                                  "all_outliers", "tiny_temperature"])
+def test_degenerate_inputs_stay_finite(case):
+    x, y, kw = X.copy(), Y.copy(), dict(n_iter=6)
+    if case == "duplicates":
+        x = np.concatenate([X, X])
+        y = np.concatenate([Y, Y])
+    elif case == "coplanar":
+        x[:, 2] = 0.7
+        y[:, 2] = 0.7
+    elif case == "collinear_2d":
+        t = np.linspace(0, 1, 12)
+        x = np.stack([t, 2 * t], 1)
+        y = x + 0.01
+    elif case == "single_point":
+        kw["x_mask"] = np.arange(12) == 4
+    elif case == "all_outliers":
+        y = Y + 100.0
+    elif case == "tiny_temperature":
+        kw.update(temp_final=1e-12, n_iter=10)
+    res = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32), **kw)
+    probe = np.asarray(x[:4], np.float32)
+    assert _finite(res) and _finite(res.f(probe))
+    if x.shape[1] == 3:
+        nrm = np.tile([[0.0, 0.0, 1.0]], (len(x), 1)).astype(np.float32)
+        kw_n = {k: v for k, v in kw.items()}
+        if "x_mask" in kw_n:
+            kw_n["x_normal_mask"] = kw_n["x_mask"]
+        tpsn = tj.tpsn_rpm(x.astype(np.float32), y.astype(np.float32), x.astype(np.float32), nrm,
+                           y.astype(np.float32), nrm, **kw_n)
+        assert _finite(tpsn) and _finite(tpsn.f(probe))
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e4])
+def test_normalize_keeps_float32_accurate_at_any_scale(scale):
+    x = RNG.uniform(0.0, 0.3, (40, 3)) + 0.5
+    y = x + 0.02 * np.sin(5 * x[:, ::-1])
+    xs, ys = x * scale, y * scale
+    kw = dict(temp_init=0.01 * scale ** 2, temp_final=1e-4 * scale ** 2, bend_init=0.1 * scale,
+              bend_final=1e-4 * scale, rot_coef=np.array([1e-4, 1e-4, 1e-1]) * scale ** 2)
+    with jax.enable_x64(True):
+        ref = np.asarray(tj.tps_rpm_bij(xs, ys, normalize=True, **kw).f(jnp.asarray(xs)))
+        plain = np.asarray(tj.tps_rpm_bij(x, y, **{k: v for k, v in dict(
+            temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4).items()}).f(
+                jnp.asarray(x)))
+    np.testing.assert_allclose(ref / scale, plain, atol=1e-9)  # the same problem at every scale
+    got = np.asarray(tj.tps_rpm_bij(xs.astype(np.float32), ys.astype(np.float32), normalize=True,
+                                    **kw).f(xs.astype(np.float32)))
+    assert np.max(np.abs(got - ref)) / (0.3 * scale) < 1e-4
+
+
+# ---- nothing a user passes is modified ----------------------------------------------------
+
+def test_inputs_are_never_modified():
+    arrays = dict(x=X.copy(), y=Y.copy(), u=U.copy(), mask=np.ones(12, bool), wt=np.ones(12),
+                  poses=POSES.copy(), cost=COST.copy(), q=Q.copy())
+    before = {k: v.copy() for k, v in arrays.items()}
+    a = arrays
+    tj.fit_tps(a["x"], a["y"], bend_coef=0.1, weights=a["wt"], mask=a["mask"])
+    tj.fit_tpsn(a["x"], a["y"], a["x"], a["u"], a["u"], bend_coef=0.1, weights=a["wt"],
+                normal_weights=a["wt"], mask=a["mask"])
+    tj.tps_rpm_bij(a["x"], a["y"], x_mask=a["mask"], n_iter=3, normalize=True)
+    tj.tpsn_rpm(a["x"], a["y"], a["x"], a["u"], a["y"], a["u"], x_mask=a["mask"], n_iter=3)
+    tj.tps_rpm_then_tpsn(a["x"], a["y"], a["x"], a["u"], a["y"], a["u"], n_iter=3)
+    tj.tps_rpma(a["x"], a["y"], a["x"], a["u"], a["y"], a["u"], eps=0.01, n_iter=3)
+    tj.warp_poses(W, a["poses"])
+    tj.warp_vectors(W, a["x"], a["u"])
+    tj.dtw(a["cost"])
+    tj.learn_impedance(a["q"], a["q"], dt=0.1, kp0=np.eye(3), kv0=np.eye(3))
+    for k in arrays:
+        np.testing.assert_array_equal(arrays[k], before[k])
+
+
+# ---- determinism and in-jit checks ----------------------------------------------------------
+
+def test_bit_identical_across_runs_and_bounded_under_a_callers_jit():
+    x, y = X.astype(np.float32), Y.astype(np.float32)
+    a = tj.tps_rpm_bij(x, y)
+    b = tj.tps_rpm_bij(x, y)
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    c = jax.jit(lambda p, q: tj.tps_rpm_bij(p, q))(x, y)
+    # inside a caller's jit XLA may fuse differently: rounding-level differences only
+    np.testing.assert_allclose(np.asarray(c.f(x)), np.asarray(a.f(x)), atol=1e-4)
+
+
+def test_checked_reports_non_finite_values_from_inside_jit():
+    run = jax.jit(tj.checked(lambda x, y: tj.tps_rpm_bij(x, y, n_iter=3).f(x)))
+    err, out = run(X.astype(np.float32), Y.astype(np.float32))
+    assert err.get() is None and np.all(np.isfinite(np.asarray(out)))
+    err, _ = run(_nan(X).astype(np.float32), Y.astype(np.float32))
+    assert "contains NaN or inf" in err.get()
+    with pytest.raises(Exception, match="NaN or inf"):
+        err.throw()
