@@ -153,8 +153,13 @@ def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters):
 
 def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, *,
                  n_iter: int, em_iter: int, sinkhorn_iters: int,
-                 bidirectional: bool) -> RegistrationResult:
-    """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated."""
+                 bidirectional: bool, remat: bool = False) -> RegistrationResult:
+    """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated.
+
+    ``remat=True`` wraps each outer iteration in ``jax.checkpoint`` (same
+    values; reverse mode stores one carry per iteration and recomputes the
+    rest, see :mod:`tpsn_jax._src.implicit`).
+    """
     n, d = x_nd.shape
     m = y_md.shape[0]
     dt = x_nd.dtype
@@ -198,6 +203,8 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
         f, g, corr, cost, err = carry
         return carry, RPMTrace(temp, bend, cost, err)
 
+    if remat:  # hook for tpsn_jax._src.implicit (memory-light reverse mode)
+        outer = jax.checkpoint(outer)
     n_terms = 6 if bidirectional else 3
     init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
             jnp.zeros((), dt))

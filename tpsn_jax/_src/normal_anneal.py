@@ -151,9 +151,14 @@ def _tpsn_cost(system, f, targ_nd, wt_n, vt_kd, nwt_k, bend, rot_d):
 
 def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_nmask_k,
                   y_nmask_l, params: anneal.RPMParams, nparams: NormalParams, *, n_iter: int,
-                  em_iter: int, sinkhorn_iters: int,
-                  sign_invariant: bool) -> anneal.RegistrationResult:
-    """Traceable TPSN-RPM; arguments already validated."""
+                  em_iter: int, sinkhorn_iters: int, sign_invariant: bool,
+                  remat: bool = False, normal_weight_k=None) -> anneal.RegistrationResult:
+    """Traceable TPSN-RPM; arguments already validated.
+
+    ``remat=True`` wraps each outer iteration in ``jax.checkpoint``;
+    ``normal_weight_k`` (``(k,)``, default all 1) multiplies each source
+    normal's fit weight (learned weights, see :mod:`tpsn_jax.sim.tuning`).
+    """
     n, d = x_nd.shape
     k = xs_kd.shape[0]
     dt = x_nd.dtype
@@ -179,6 +184,8 @@ def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
             sinkhorn_iters, sign_invariant)
         vt_kd = alpha_k[:, None] * vhat_kd
         nwt_k = _normal_fit_weights(qwt_k, alpha_k, beta, x_nmask_k)
+        if normal_weight_k is not None:  # hook: learned per-normal weights
+            nwt_k = nwt_k * normal_weight_k
         f = normals.solve_tpsn(system, x_nd, xs_kd, xu_kd, targ_nd, wt_n, vt_kd, nwt_k, bend)
         cost = _tpsn_cost(system, f, targ_nd, wt_n, vt_kd, nwt_k, bend, params.rot_d)
         return (f, sk.corr_nm, q_kl, cost, sk.col_error, nerr)
@@ -189,6 +196,8 @@ def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
                                   carry)
         return carry, TPSNTrace(temp, bend, ntemp, beta, carry[3], carry[4], carry[5])
 
+    if remat:  # hook for tpsn_jax._src.implicit (memory-light reverse mode)
+        outer = jax.checkpoint(outer)
     init = (f0, jnp.zeros((n, y_md.shape[0]), dt), jnp.zeros((k, ys_ld.shape[0]), dt),
             jnp.zeros((4,), dt), jnp.zeros((), dt), jnp.zeros((), dt))
     (f, corr, q, cost, _, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t, ntemps_t, betas_t))

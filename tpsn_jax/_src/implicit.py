@@ -1,0 +1,209 @@
+r"""Reverse-mode differentiation through the annealed registrations, three ways.
+
+Every registration of the toolkit is a fixed-count ``lax.scan``, so plain
+``jax.grad`` works ("unroll").  Its cost is memory: reverse mode stores the
+residuals of every Sinkhorn sweep of every E/M step, ``O(n_iter * em_iter *
+sinkhorn_iters * n * m)`` floats.  This module offers two alternatives with the
+same forward values:
+
+* ``"remat"``: each outer iteration is wrapped in ``jax.checkpoint``; reverse
+  mode keeps one carry per outer iteration and recomputes the inside, about
+  ``sinkhorn_iters`` times less memory for one more forward pass.  The
+  gradient is exactly the unrolled one (up to rounding).
+* ``"implicit"`` (one-sided TPS-RPM only): the warp coefficients
+  :math:`z = (W, A)` of the annealed result are treated as the fixed point
+  :math:`z^* = T(z^*, \theta)` of one E/M step :math:`T` at the *final*
+  temperature and bend.  By the implicit function theorem
+
+  .. math:: \bar\theta = \Big(\frac{\partial T}{\partial \theta}\Big)^{\!T} u,
+            \qquad u = \bar z + \Big(\frac{\partial T}{\partial z}\Big)^{\!T} u,
+
+  with :math:`u` found by ``implicit_iters`` fixed-point sweeps of the
+  adjoint equation (a Neumann series, convergent when the E/M step is a
+  contraction at the solution).  Memory is that of one E/M step, whatever
+  ``n_iter``.  The gradient is that of the final stage's fixed point: it is
+  exact when the anneal ends converged at its final temperature (enough
+  ``em_iter`` at the end), approximate otherwise, and it is *zero* for the
+  start of the schedules (``bend_init``, ``temp_init``), which only decide
+  which fixed point is reached.  ``result.corr``, ``cost`` and ``trace`` are
+  returned without gradient in this mode.
+
+Measured trade-offs (time, memory) are in ``benchmarks/bench_gradients.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from tpsn_jax._src import anneal, assign, kernels, normal_anneal, tps, validate
+
+GRAD_MODES = ("unroll", "remat", "implicit")
+
+
+def _check_mode(grad_mode, allowed=GRAD_MODES):
+    if grad_mode not in allowed:
+        raise ValueError(f"grad_mode must be one of {allowed}, got {grad_mode!r}")
+
+
+def final_em_step(z, theta, *, sinkhorn_iters: int):
+    """One one-sided TPS-RPM E/M step at the final temperature and bend (traceable).
+
+    Args:
+      z: ``(w_nd, aff_Dd)`` coefficients of the current forward spline.
+      theta: ``(x_nd, y_md, xmask_n, ymask_m, params)`` with the masks as
+        floats (1 valid, 0 padding) and ``params`` an ``RPMParams``.
+
+    Returns:
+      The refit ``(w_nd, aff_Dd)``.
+    """
+    w_nd, aff_Dd = z
+    x_nd, y_md, xm_n, ym_m, params = theta
+    x_mask_n, y_mask_m = xm_n > 0.5, ym_m > 0.5
+    system = tps.prepare_tps_system(x_nd, x_mask_n, params.rot_d)
+    fx_nd = tps.apply_functionals(system, w_nd, aff_Dd)
+    log_p_nm = -kernels.pairwise_sqdist(fx_nd, y_md) / (2.0 * params.temp_final)
+    n, m = log_p_nm.shape
+    dt = log_p_nm.dtype
+    sk = assign.outlier_sinkhorn_full(
+        log_p_nm, jnp.full((n,), params.outlier_prior, dt), jnp.full((m,), params.outlier_prior, dt),
+        params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
+    targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, x_mask_n)
+    return tps.solve_tps_system(system, targ_nd, wt_n, params.bend_final)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _fixed_point(z, theta, sinkhorn_iters, implicit_iters):
+    return z
+
+
+def _fixed_point_fwd(z, theta, sinkhorn_iters, implicit_iters):
+    return z, (z, theta)
+
+
+def _fixed_point_bwd(sinkhorn_iters, implicit_iters, res, z_bar):
+    z, theta = res
+    step = functools.partial(final_em_step, sinkhorn_iters=sinkhorn_iters)
+    _, vjp_z = jax.vjp(lambda zz: step(zz, theta), z)
+
+    def sweep(u, _):
+        return jax.tree.map(jnp.add, z_bar, vjp_z(u)[0]), None
+
+    u, _ = jax.lax.scan(sweep, z_bar, None, length=implicit_iters)
+    _, vjp_theta = jax.vjp(lambda th: step(z, th), theta)
+    (theta_bar,) = vjp_theta(u)
+    return jax.tree.map(jnp.zeros_like, z), theta_bar
+
+
+_fixed_point.defvjp(_fixed_point_fwd, _fixed_point_bwd)
+
+
+def tps_rpm_implicit_core(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMParams, *,
+                          n_iter: int, em_iter: int, sinkhorn_iters: int,
+                          implicit_iters: int) -> anneal.RegistrationResult:
+    """Traceable one-sided TPS-RPM with the implicit gradient of its final fixed point."""
+    stop = jax.lax.stop_gradient
+    fwd = anneal.tps_rpm_core(stop(x_nd), stop(y_md), x_mask_n, y_mask_m,
+                              jax.tree.map(stop, params), None, n_iter=n_iter, em_iter=em_iter,
+                              sinkhorn_iters=sinkhorn_iters, bidirectional=False)
+    dt = x_nd.dtype
+    theta = (x_nd, y_md, x_mask_n.astype(dt), y_mask_m.astype(dt), params)
+    w_nd, aff_Dd = _fixed_point((fwd.f.w_nd, fwd.f.aff_Dd), theta, sinkhorn_iters,
+                                implicit_iters)
+    f = tps.ThinPlateSpline(x_nd, w_nd, aff_Dd)
+    return dataclasses.replace(fwd, f=f)
+
+
+def tps_rpm_grad(x, y, *, grad_mode="remat", bidirectional=False, x_mask=None, y_mask=None,
+                 n_iter=20, em_iter=1, bend_init=0.1, bend_final=1e-4, temp_init=0.01,
+                 temp_final=1e-4, rot_coef=None, outlier_prior=0.1, outlier_frac=1e-2,
+                 sinkhorn_iters=10, implicit_iters=30) -> anneal.RegistrationResult:
+    """TPS-RPM (or bidirectional TPS-RPM) with a chosen reverse-mode strategy.
+
+    Forward values equal :func:`~tpsn_jax.tps_rpm` (``bidirectional=False``) or
+    :func:`~tpsn_jax.tps_rpm_bij`; only how ``jax.grad`` differentiates
+    through the anneal changes (see the module docstring).  Not jitted: wrap
+    it in ``jax.jit`` with the counts, ``grad_mode`` and ``bidirectional``
+    static.
+
+    Args:
+      x: ``(n, d)`` source cloud (m).
+      y: ``(m, d)`` target cloud (m).
+      grad_mode: ``"unroll"``, ``"remat"`` (default) or ``"implicit"``
+        (one-sided only).
+      bidirectional: run :func:`~tpsn_jax.tps_rpm_bij` instead.
+      implicit_iters: adjoint fixed-point sweeps of ``"implicit"`` (static).
+      Others: as :func:`~tpsn_jax.tps_rpm`.
+
+    Returns:
+      A :class:`~tpsn_jax.RegistrationResult`.
+
+    >>> import numpy as np
+    >>> import jax
+    >>> x = np.random.default_rng(0).uniform(size=(12, 2))
+    >>> loss = lambda t: tps_rpm_grad(x, x + 0.05, temp_final=t, n_iter=5).f(x).sum()
+    >>> bool(np.isfinite(jax.grad(loss)(1e-3)))
+    True
+    """
+    _check_mode(grad_mode)
+    if grad_mode == "implicit" and bidirectional:
+        raise ValueError("grad_mode='implicit' supports the one-sided TPS-RPM only "
+                         "(bidirectional=False)")
+    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
+        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
+    if grad_mode == "implicit":
+        return tps_rpm_implicit_core(x_nd, y_md, x_mask_n, y_mask_m, params,
+                                     implicit_iters=validate.count(implicit_iters, "implicit_iters"),
+                                     **counts)
+    return anneal.tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params, None,
+                               bidirectional=bool(bidirectional), remat=grad_mode == "remat",
+                               **counts)
+
+
+def tpsn_rpm_grad(x, y, x_sites, x_normals, y_sites, y_normals, *, grad_mode="remat",
+                  normal_weights=None, x_mask=None, y_mask=None, x_normal_mask=None,
+                  y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1, bend_final=1e-4,
+                  temp_init=0.01, temp_final=1e-4, normal_temp_init=0.5, normal_temp_final=0.02,
+                  beta_init=1e-4, beta_final=1e-2, rot_coef=1e-4, outlier_prior=0.1,
+                  outlier_frac=1e-2, normal_outlier_prior=0.1, normal_outlier_frac=1e-2,
+                  sinkhorn_iters=10, sign_invariant=False) -> anneal.RegistrationResult:
+    """TPSN-RPM with a reverse-mode strategy and optional per-normal weights.
+
+    Forward values equal :func:`~tpsn_jax.tpsn_rpm` when ``normal_weights`` is
+    None.  ``normal_weights`` (``(k,)``, ``>= 0``, unitless) multiplies the fit
+    weight of each source normal in every refit (1 = the paper's weighting,
+    0 = ignore that normal); it is differentiable, which is how
+    :mod:`tpsn_jax.sim.tuning` learns which normals matter.
+
+    Args:
+      grad_mode: ``"unroll"`` or ``"remat"`` (default).
+      normal_weights: optional ``(k,)`` per-source-normal weights.
+      Others: as :func:`~tpsn_jax.tpsn_rpm`.
+
+    Returns:
+      A :class:`~tpsn_jax.RegistrationResult` (``f`` a TPSN spline).
+    """
+    _check_mode(grad_mode, ("unroll", "remat"))
+    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
+        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
+    xs, xu, xm, ys, yv, ym = normal_anneal._validate_normals(
+        x_nd, y_md, x_sites, x_normals, y_sites, y_normals, x_normal_mask, y_normal_mask)
+    dt = x_nd.dtype
+    nt0, nt1 = validate.schedule(normal_temp_init, normal_temp_final, "normal_temp", dt)
+    nparams = normal_anneal.NormalParams(
+        nt0, nt1, validate.positive_scalar(beta_init, "beta_init", dt),
+        validate.positive_scalar(beta_final, "beta_final", dt),
+        validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt),
+        validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt))
+    wk = None
+    if normal_weights is not None:
+        wk = validate.array(normal_weights, "normal_weights", shape=(xs.shape[0],), dtype=dt,
+                            nonnegative=True)
+    return normal_anneal.tpsn_rpm_core(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym,
+                                       params, nparams, sign_invariant=bool(sign_invariant),
+                                       remat=grad_mode == "remat", normal_weight_k=wk, **counts)
