@@ -100,9 +100,9 @@ def normal_weights(theta_f, feat_kf):
     return 2.0 * jax.nn.sigmoid(feat_kf @ theta_f)
 
 
-def full_hyper(method: str, log_hp: dict) -> dict:
-    """The method's keyword hyper-parameters from tuned log values (others: defaults)."""
-    hp = dict(episodes.DEFAULTS[method])
+def full_hyper(method: str, log_hp: dict, fixed: Optional[dict] = None) -> dict:
+    """The method's keyword hyper-parameters from tuned log values (others: ``fixed``, defaults)."""
+    hp = dict(episodes.DEFAULTS[method], **(fixed or {}))
     hp.update({k: jnp.exp(v) for k, v in log_hp.items()})
     if method == "tpsn_rpm" and "beta_final" in log_hp:
         hp["beta_init"] = hp["beta_final"] / 100.0  # as the grid of experiment.grids
@@ -122,9 +122,13 @@ def register(method: str, demo_obs, test_obs, hp: dict, weights_k=None):
     return episodes.register(method, demo_obs, test_obs, **hp)
 
 
-def surrogate_terms(method: str, log_hp: dict, problem: TuningProblem, theta_f=None):
-    """Batched :class:`~tpsn_jax.sim.surrogate.SurrogateTerms` (axis ``b``) of a setting."""
-    hp = full_hyper(method, log_hp)
+def surrogate_terms(method: str, log_hp: dict, problem: TuningProblem, theta_f=None,
+                    fixed: Optional[dict] = None):
+    """Batched :class:`~tpsn_jax.sim.surrogate.SurrogateTerms` (axis ``b``) of a setting.
+
+    ``fixed`` holds untuned keyword arguments (e.g. ``n_iter``), static.
+    """
+    hp = full_hyper(method, log_hp, fixed)
     wk = None
     if theta_f is not None:
         wk = normal_weights(theta_f, problem.features)
@@ -138,9 +142,10 @@ def surrogate_terms(method: str, log_hp: dict, problem: TuningProblem, theta_f=N
     return jax.vmap(one)(problem.test_points, problem.test_sites, problem.test_normals)
 
 
-def surrogate_loss(method: str, log_hp: dict, problem: TuningProblem, theta_f=None):
+def surrogate_loss(method: str, log_hp: dict, problem: TuningProblem, theta_f=None,
+                   fixed: Optional[dict] = None):
     """Mean surrogate loss over the problem's episodes (scalar)."""
-    return jnp.mean(surrogate_terms(method, log_hp, problem, theta_f).loss)
+    return jnp.mean(surrogate_terms(method, log_hp, problem, theta_f, fixed).loss)
 
 
 class TuningResult(NamedTuple):
@@ -175,7 +180,7 @@ def _project(method, log_hp):
 
 def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rate: float = 0.2,
          init: Optional[dict] = None, learn_normal_weights: bool = False,
-         theta_learning_rate: float = 0.5) -> TuningResult:
+         theta_learning_rate: float = 0.5, fixed: Optional[dict] = None) -> TuningResult:
     """Tunes ``method``'s hyper-parameters by Adam on the surrogate (log space, projected).
 
     Args:
@@ -187,6 +192,7 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
         clipped into :data:`BOUNDS`).
       learn_normal_weights: also learn the normal weighting (``tpsn_rpm`` only).
       theta_learning_rate: Adam step of the normal-weight parameters.
+      fixed: untuned keyword arguments of the method (e.g. ``n_iter``).
 
     Returns:
       :class:`TuningResult`.
@@ -208,7 +214,7 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
                                  "theta": optax.adam(theta_learning_rate)}, labels)
 
     def loss_fn(p, prob):
-        return surrogate_loss(method, p["log_hp"], prob, p.get("theta"))
+        return surrogate_loss(method, p["log_hp"], prob, p.get("theta"), fixed)
 
     def step(p, state, prob):
         loss, grad = jax.value_and_grad(loss_fn)(p, prob)
@@ -244,7 +250,8 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
     hist = np.asarray(history)
     best = int(np.nanargmin(np.where(np.isfinite(hist), hist, np.inf)))
     bp = iterates[best]
-    hyper = {k: float(v) for k, v in full_hyper(method, bp["log_hp"]).items()}
+    hyper = {k: (v if isinstance(v, int) else float(v))
+             for k, v in full_hyper(method, bp["log_hp"], fixed).items()}
     theta = np.asarray(bp["theta"]) if "theta" in bp else None
     n_eps = int(problem.test_points.shape[0])
     return TuningResult(hyper, theta, hist, best, wall, compile_time, (n_steps + 1) * n_eps)
@@ -261,7 +268,7 @@ def evaluate(method: str, hyper: dict, offsets, pad_shifts=None, theta=None,
     (ys, ss, vs), hole_offsets = episodes.test_observations(offsets, pad_shifts)
     obs = tuple(jnp.asarray(a, jnp.float32) for a in (demo.points, demo.sites, demo.normals))
     poses = jnp.asarray(demo.poses, jnp.float32)
-    hp = {k: jnp.float32(v) for k, v in hyper.items()}
+    hp = {k: (v if isinstance(v, int) else jnp.float32(v)) for k, v in hyper.items()}
     wk = None
     if theta is not None:
         wk = normal_weights(jnp.asarray(theta, jnp.float32),
