@@ -53,8 +53,17 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=30, help="optax steps per method")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam step (log units)")
     ap.add_argument("--methods", nargs="*", default=list(tuning.BOUNDS))
+    ap.add_argument("--markdown-only", action="store_true",
+                    help="rewrite tuning.md from an existing tuning.json")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
+    if args.markdown_only:
+        with open(os.path.join(args.out, "tuning.json")) as fh:
+            md = markdown(json.load(fh))
+        with open(os.path.join(args.out, "tuning.md"), "w") as fh:
+            fh.write(md + "\n")
+        print(md)
+        return
     t_start = time.perf_counter()
 
     offsets, seeds, tune_seeds = experiment.settings("full")
@@ -150,6 +159,15 @@ def markdown(out):
         lines.append(f"| {r['method']} | {r['tuning']} | {r['success_rate'] * 100:.1f} %{extra} | "
                      + " / ".join(f"{v * 100:.0f}" for v in r["success_by_offset"])
                      + f" | {r['tuning_wall_time_s']:.1f} | {r['tuning_sim_episodes']} | {reg_s} |")
+    lines += ["", "Held-out success: real MJX rollouts of the chosen setting on the held-out "
+              "episodes (the same episodes for both tunings). Tuning wall time: gradient rows, the "
+              "optax loop on the surrogate, compilation included, no physics; grid rows, the "
+              "grid's recorded register + execute time for the method (compilation included; it "
+              "simulates every seed, the held-out ones too, so its held-out scoring comes free). "
+              "Registrations to tune: gradient rows, iterates x tuning episodes, each a forward "
+              "and reverse pass through the anneal; grid rows, one forward registration per "
+              "simulated episode. Learned normal weights: 2 sigmoid(theta . phi_k) over site "
+              "features (see tpsn_jax.sim.tuning)."]
     return "\n".join(lines)
 
 

@@ -190,9 +190,9 @@ def test_implicit_gradient_matches_unrolled_at_a_converged_fixed_point():
     with jax.enable_x64(True):
         x, y = _scene(n=6)
         def loss(y, tf, bf, prior, mode):
-            res = implicit.tps_rpm_grad(x, y, grad_mode=mode, n_iter=1, em_iter=40,
+            res = implicit.tps_rpm_grad(x, y, grad_mode=mode, n_iter=1, em_iter=30,
                                         temp_final=tf, bend_final=bf, outlier_prior=prior,
-                                        sinkhorn_iters=5, implicit_iters=40)
+                                        sinkhorn_iters=5, implicit_iters=30)
             return jnp.sum(res.f(_probe(2)) ** 2)
         args = (y, 2e-3, 1e-3, 0.1)
         grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)), static_argnums=4)
@@ -209,7 +209,8 @@ def test_tpsn_rpm_grad_normal_weights():
     with jax.enable_x64(True):
         x, y = _scene()
         xs, xu, ys, yv = _normals(x, y)
-        ones = implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=np.ones(4), **FAST)
+        ones = jax.jit(lambda w: implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=w,
+                                                        **FAST))(np.ones(4))
         public = tj.tpsn_rpm(x, y, xs, xu, ys, yv, **FAST)
         np.testing.assert_allclose(ones.f.w_nd, public.f.w_nd, rtol=1e-12, atol=1e-12)
         fn = lambda w: implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=w,

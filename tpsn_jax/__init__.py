@@ -51,5 +51,11 @@ from tpsn_jax._src.transfer import transfer_demos as transfer_demos
 from tpsn_jax._src.tps import affine_spline as affine_spline
 from tpsn_jax._src.tps import fit_tps as fit_tps
 
+# ---- differentiation tools (issue 10: gradient modes through the anneal) ----
+from tpsn_jax._src.implicit import GRAD_MODES as GRAD_MODES
+from tpsn_jax._src.implicit import tps_rpm_grad as tps_rpm_grad
+from tpsn_jax._src.implicit import tpsn_rpm_grad as tpsn_rpm_grad
+# ---- end differentiation tools ----
+
 __version__ = "0.1.0"
 
