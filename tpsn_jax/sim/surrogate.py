@@ -26,10 +26,14 @@ against the test hole, all from the test scene's observation:
 
 ``loss = lateral + angle + depth`` (unitless; 0 for a perfect transfer); the
 predicted success asks the simulator's depth and angle rules of the predicted
-final pose and an axis within the clearance at every insertion waypoint.  The needle is assumed upright at the start (as in every scene of the
-task); the observation layout is that of
-:func:`tpsn_jax.sim.insertion.scene_observation` (needle corners, left-pad top
-corners, right-pad corners, hole corners).
+final pose and an axis within the clearance at every insertion waypoint.  The
+needle is assumed upright at the start (as in every scene of the task); the
+observation layout is that of :func:`tpsn_jax.sim.insertion.scene_observation`
+(needle corners, left-pad top corners, right-pad corners, hole corners).  The
+surrogate ignores contact (a needle grazing the rim may still go in, or be
+tilted out): on the held-out episodes of ``benchmarks/results/tuning`` its
+predicted success agrees with the simulator on 61-100 % of the episodes, and
+every disagreement there was a predicted failure that succeeded.
 """
 
 from __future__ import annotations
