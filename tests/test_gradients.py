@@ -232,6 +232,8 @@ def test_gradient_modes_reject_bad_arguments():
         implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=-np.ones(4))
     with pytest.raises(ValueError, match="grad_mode"):
         implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, grad_mode="implicit")
+    with pytest.raises(ValueError, match="beta_init"):
+        implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, beta_init=1.0, beta_final=0.1)
 
 
 @pytest.mark.parametrize("mode", ["unroll", "implicit"])  # remat: same ops as unroll
