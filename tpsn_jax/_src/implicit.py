@@ -117,6 +117,15 @@ def tps_rpm_implicit_core(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMPara
     return dataclasses.replace(fwd, f=f)
 
 
+_COUNTS = ("n_iter", "em_iter", "sinkhorn_iters")
+# compiled cores, as the public entry points do (inlined under a caller's jit); eager
+# reverse mode through the un-jitted scans is slow, and crashed jaxlib's CPU runtime in x64
+_rpm_jit = jax.jit(anneal.tps_rpm_core, static_argnames=_COUNTS + ("bidirectional", "remat"))
+_implicit_jit = jax.jit(tps_rpm_implicit_core, static_argnames=_COUNTS + ("implicit_iters",))
+_tpsn_jit = jax.jit(normal_anneal.tpsn_rpm_core,
+                    static_argnames=_COUNTS + ("sign_invariant", "remat"))
+
+
 def tps_rpm_grad(x, y, *, grad_mode="remat", bidirectional=False, x_mask=None, y_mask=None,
                  n_iter=20, em_iter=1, bend_init=0.1, bend_final=1e-4, temp_init=0.01,
                  temp_final=1e-4, rot_coef=None, outlier_prior=0.1, outlier_frac=1e-2,
@@ -125,9 +134,10 @@ def tps_rpm_grad(x, y, *, grad_mode="remat", bidirectional=False, x_mask=None, y
 
     Forward values equal :func:`~tpsn_jax.tps_rpm` (``bidirectional=False``) or
     :func:`~tpsn_jax.tps_rpm_bij`; only how ``jax.grad`` differentiates
-    through the anneal changes (see the module docstring).  Not jitted: wrap
-    it in ``jax.jit`` with the counts, ``grad_mode`` and ``bidirectional``
-    static.
+    through the anneal changes (see the module docstring).  Like the public
+    entry points it validates eagerly and runs a compiled core; under a
+    caller's ``jax.jit`` (counts, ``grad_mode`` and ``bidirectional`` static)
+    that core is inlined.
 
     Args:
       x: ``(n, d)`` source cloud (m).
@@ -157,12 +167,11 @@ def tps_rpm_grad(x, y, *, grad_mode="remat", bidirectional=False, x_mask=None, y
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
         rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
     if grad_mode == "implicit":
-        return tps_rpm_implicit_core(x_nd, y_md, x_mask_n, y_mask_m, params,
-                                     implicit_iters=validate.count(implicit_iters, "implicit_iters"),
-                                     **counts)
-    return anneal.tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params, None,
-                               bidirectional=bool(bidirectional), remat=grad_mode == "remat",
-                               **counts)
+        return _implicit_jit(x_nd, y_md, x_mask_n, y_mask_m, params,
+                             implicit_iters=validate.count(implicit_iters, "implicit_iters"),
+                             **counts)
+    return _rpm_jit(x_nd, y_md, x_mask_n, y_mask_m, params, None,
+                    bidirectional=bool(bidirectional), remat=grad_mode == "remat", **counts)
 
 
 def tpsn_rpm_grad(x, y, x_sites, x_normals, y_sites, y_normals, *, grad_mode="remat",
@@ -210,6 +219,6 @@ def tpsn_rpm_grad(x, y, x_sites, x_normals, y_sites, y_normals, *, grad_mode="re
     if normal_weights is not None:
         wk = validate.array(normal_weights, "normal_weights", shape=(xs.shape[0],), dtype=dt,
                             nonnegative=True)
-    return normal_anneal.tpsn_rpm_core(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym,
-                                       params, nparams, sign_invariant=bool(sign_invariant),
-                                       remat=grad_mode == "remat", normal_weight_k=wk, **counts)
+    return _tpsn_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, nparams,
+                     sign_invariant=bool(sign_invariant), remat=grad_mode == "remat",
+                     normal_weight_k=wk, **counts)
