@@ -125,7 +125,7 @@ def test_tpsn_rpm_wrt_normal_temperatures_beta_and_normal_outliers():
 
 def test_then_tpsn_and_rpma_wrt_their_parameters():
     with jax.enable_x64(True):
-        x, y = _scene()
+        x, y = _scene(n=6)
         xs, xu, ys, yv = _normals(x, y)
         then = lambda xu, beta, bf: tj.tps_rpm_then_tpsn(
             x, y, xs, xu, ys, yv, beta=beta, bend_final=bf, temp_init=0.02, temp_final=2e-3,

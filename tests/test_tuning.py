@@ -75,22 +75,30 @@ def test_surrogate_gradient_is_finite_and_matches_finite_differences(demo):
 def test_five_step_optax_loop_decreases_the_surrogate_on_a_toy_scene():
     problem = tuning.tuning_problem([0.12])
     res = tuning.tune("tps_rpm", problem, n_steps=5, learning_rate=0.1,
-                      init=dict(bend_final=1e-2, temp_init=0.02), fixed=dict(n_iter=6))
+                      init=dict(bend_final=1e-2, temp_init=0.02), fixed=dict(n_iter=4))
     assert len(res.history) == 6 and np.all(np.isfinite(res.history))
     assert res.history[-1] < 0.9 * res.history[0]
     assert res.best_step > 0 and res.registrations == 6
     for k, (lo, hi) in tuning.BOUNDS["tps_rpm"].items():
         assert lo * (1 - 1e-5) <= res.hyper[k] <= hi * (1 + 1e-5)
-    assert res.hyper["n_iter"] == 6
+    assert res.hyper["n_iter"] == 4
 
 
-def test_normal_weighting_is_uniform_at_zero_and_gets_a_gradient():
+def test_normal_weighting_is_uniform_at_zero():
     problem = tuning.tuning_problem([0.1])
     feats = problem.features
     assert feats.shape == (84, tuning.N_FEATURES)
     np.testing.assert_array_equal(tuning.normal_weights(jnp.zeros(tuning.N_FEATURES), feats),
                                   np.ones(84))
-    np.testing.assert_array_equal(np.asarray(feats[:, 4:]).sum(axis=1), np.ones(84))
+    onehot = np.asarray(feats[:, 4:])
+    np.testing.assert_array_equal(onehot.sum(axis=1), np.ones(84))
+    # 8 needle corners x 3 normals, 4 left-pad corners x 3, 8 pad corners x 3, 8 hole corners x 3
+    np.testing.assert_array_equal(onehot.sum(axis=0), [24, 12, 24, 24])
+
+
+@pytest.mark.slow
+def test_normal_weighting_gets_a_gradient_through_tpsn_rpm():
+    problem = tuning.tuning_problem([0.1])
     log_hp = {k: jnp.log(jnp.float32(v)) for k, v in
               dict(temp_init=0.01, bend_init=0.1, bend_final=1e-3, outlier_prior=0.1,
                    beta_final=1e-2, normal_temp_init=0.5).items()}

@@ -231,7 +231,6 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
         return a._replace(grasp_index=static[0], insert_index=static[1])
 
     step_p = jax.jit(lambda p, s, a: step(p, s, prob_of(a)))
-    value = jax.jit(lambda p, a: loss_fn(p, prob_of(a)))
     state = opt.init(params)
     t0 = time.perf_counter()
     history, iterates = [], []
@@ -244,7 +243,8 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
         history.append(loss)
         iterates.append(params)
         params = new
-    history.append(float(value(params, arrays)))
+    # the last iterate's loss from the same compiled step (its update is discarded)
+    history.append(float(step_p(params, state, arrays)[0]))
     iterates.append(params)
     wall = time.perf_counter() - t0
     hist = np.asarray(history)
