@@ -32,7 +32,7 @@ observation layout is that of :func:`tpsn_jax.sim.insertion.scene_observation`
 (needle corners, left-pad top corners, right-pad corners, hole corners).  The
 surrogate ignores contact (a needle grazing the rim may still go in, or be
 tilted out): on the held-out episodes of ``benchmarks/results/tuning`` its
-predicted success agrees with the simulator on 61-100 % of the episodes, and
+predicted success agrees with the simulator on 67-100 % of the episodes, and
 every disagreement there was a predicted failure that succeeded.
 """
 
