@@ -92,6 +92,8 @@ def test_batched_equals_looped_and_divergence_is_a_failure(demo, rollout):
     mixed, _ = rollout(np.stack([bad, demo.poses, demo.poses]), [[0, 0, 0]] * 3)
     same, _ = rollout(np.stack([demo.poses] * 3), [[0, 0, 0]] * 3)
     assert not mixed.success[0] and not mixed.finite[0]
+    assert insertion.failure_reason(mixed)[0] == "diverged: non-finite state"
+    assert np.all(mixed.reason[1:] == 0) and np.all(mixed.peak_speed[1:] < insertion.MAX_SPEED)
     assert np.all(np.isfinite(mixed.needle_pos)) and np.all(np.isfinite(mixed.depth))
     for field in ("success", "depth", "lateral", "angle", "needle_pos"):
         np.testing.assert_allclose(getattr(mixed, field)[1:], getattr(same, field)[1:], atol=1e-6)

@@ -186,11 +186,35 @@ def learn_impedance(q_ktp, u_ktr, *, dt, qd_ktp=None, sigma=1.0, kp0, kv0, w_p=0
 
 def joint_space_gains(jac_trj, k_trr, k_pd_jj):
     """``K^theta_t = J_t^T K_t J_t + K_pd``: ``(T, r, j), (T, r, r), (j, j) -> (T, j, j)``."""
+    from tpsn_jax._src import validate
+
+    jac_trj = validate.array(jac_trj, "jac_trj", ndim=3)
+    t, r, j = jac_trj.shape
+    k_trr = validate.array(k_trr, "k_trr", shape=(t, r, r), dtype=jac_trj.dtype)
+    k_pd_jj = validate.array(k_pd_jj, "k_pd_jj", shape=(j, j), dtype=jac_trj.dtype)
     return einsum("tri,trs,tsj->tij", jac_trj, k_trr, jac_trj) + k_pd_jj
 
 
 def impedance_torque(kp_theta, kv_theta, theta_des, thetad_des, theta_obs, thetad_obs, jac_rj,
                      u_ff_r):
-    """Joint torque ``K_p^theta (theta_des - theta) + K_v^theta (thetad_des - thetad) + J^T u``."""
+    """Joint torque ``K_p^theta (theta_des - theta) + K_v^theta (thetad_des - thetad) + J^T u``.
+
+    Shapes: gains ``(j, j)``, joint vectors ``(j,)``, ``jac_rj`` ``(r, j)``,
+    ``u_ff_r`` ``(r,)`` (N and N m); returns ``(j,)`` (N m).
+    """
+    from tpsn_jax._src import validate
+
+    kp_theta = validate.array(kp_theta, "kp_theta", ndim=2)
+    j = kp_theta.shape[-1]
+    dt = kp_theta.dtype
+    kv_theta = validate.array(kv_theta, "kv_theta", shape=(j, j), dtype=dt)
+    theta_des, thetad_des, theta_obs, thetad_obs = (
+        validate.array(v, n, shape=(j,), dtype=dt) for v, n in (
+            (theta_des, "theta_des"), (thetad_des, "thetad_des"), (theta_obs, "theta_obs"),
+            (thetad_obs, "thetad_obs")))
+    jac_rj = validate.array(jac_rj, "jac_rj", ndim=2, dtype=dt)
+    if jac_rj.shape[1] != j:
+        raise ValueError(f"jac_rj must be (r, {j}) like kp_theta, got {tuple(jac_rj.shape)}")
+    u_ff_r = validate.array(u_ff_r, "u_ff_r", shape=(jac_rj.shape[0],), dtype=dt)
     return (mm(kp_theta, theta_des - theta_obs) + mm(kv_theta, thetad_des - thetad_obs)
             + mm(jac_rj.T, u_ff_r))

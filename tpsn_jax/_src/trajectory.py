@@ -85,12 +85,21 @@ def compose(*warps) -> Composition:
     return Composition(tuple(warps))
 
 
+def _points(points, name="points"):
+    from tpsn_jax._src import validate
+
+    points = validate.array(points, name)
+    if points.ndim < 1 or points.shape[-1] not in (2, 3):
+        raise ValueError(f"{name} must be (..., d) with d in (2, 3), got {tuple(points.shape)}")
+    return points
+
+
 def warp_jacobian(warp, points) -> jax.Array:
     """Jacobian of any warp at ``(..., d)`` points: ``(..., d, d)``, ``J[g, a] = df_g/dx_a``.
 
     Uses ``warp.jacobian`` when it exists, else ``jax.jacfwd`` of the call.
     """
-    points = jnp.asarray(points)
+    points = _points(points)
     if hasattr(warp, "jacobian"):
         return warp.jacobian(points)
     flat = points.reshape(-1, points.shape[-1])
@@ -100,7 +109,7 @@ def warp_jacobian(warp, points) -> jax.Array:
 
 def warp_points(warp, points) -> jax.Array:
     """``f(p)`` for ``(..., d)`` points (leading axes flattened for the warp)."""
-    points = jnp.asarray(points)
+    points = _points(points)
     flat = points.reshape(-1, points.shape[-1])
     return warp(flat).reshape(points.shape)
 
@@ -119,10 +128,8 @@ def warp_vectors(warp, points, vectors) -> jax.Array:
     """
     from tpsn_jax._src import validate
 
-    points = validate.array(points, "points")
+    points = _points(points)
     vectors = validate.array(vectors, "vectors", dtype=points.dtype)
-    if points.ndim < 1 or points.shape[-1] not in (2, 3):
-        raise ValueError(f"points must be (..., d) with d in (2, 3), got {points.shape}")
     if points.shape != vectors.shape:
         raise ValueError(f"points and vectors must have the same shape, got {points.shape} "
                          f"and {vectors.shape}")

@@ -124,6 +124,7 @@ def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
                                 success=bool(out.success[i]), depth=float(out.depth[i]),
                                 lateral=float(out.lateral[i]), angle_deg=float(np.degrees(out.angle[i])),
                                 grasped=bool(out.grasped[i]), finite=bool(out.finite[i]),
+                                reason=insertion.REASONS[int(out.reason[i])],
                                 ik_error=float(batch.ik_error[i])))
         records.append(dict(method=method, timings=batch.timings, episodes=len(rows),
                             physics_steps=batch.physics_steps))

@@ -43,6 +43,12 @@ GRASP_TIME = 0.45
 MIN_DEPTH = 0.01
 MAX_ANGLE_DEG = 15.0
 LATERAL_TOL = scene.HOLE_CLEARANCE + 0.001
+# a joint or free-body speed above this (rad/s or m/s) at any step is a penetration blow-up
+MAX_SPEED = 100.0
+# why an episode failed (``Outcome.reason``), checked in this order
+REASONS = ("success", "diverged: non-finite state", "diverged: speed above MAX_SPEED",
+           "grasp missed", "needle not through the pad", "needle off the hole axis",
+           "needle tilted more than MAX_ANGLE_DEG")
 GRASP_BELOW_CENTRE = 0.03  # the tool grips the needle 3 cm below its centre
 # IK seed near the pre-grasp pose (from a 128-start DLS search over the joint box); from the
 # home posture DLS stalls at the shoulder-pan and upper-arm-roll limits
@@ -289,6 +295,11 @@ class Outcome(NamedTuple):
       finite: False if the simulation diverged (NaN/inf state).
       grasped: whether the grasp weld switched on.
       needle_pos: ``(3,)`` final needle centre; needle_rot: ``(3, 3)``.
+      reason: int32 index into :data:`REASONS` (0 = success), the first
+        failed check in the order of ``REASONS``; :func:`failure_reason`
+        turns it into text.
+      peak_speed: max over the episode of the largest ``|qvel|`` entry
+        (rad/s or m/s; 0 where it was non-finite).
     """
 
     success: jax.Array
@@ -299,6 +310,26 @@ class Outcome(NamedTuple):
     grasped: jax.Array
     needle_pos: jax.Array
     needle_rot: jax.Array
+    reason: jax.Array
+    peak_speed: jax.Array
+
+
+def classify(finite, peak_speed, grasped, depth, lateral, angle):
+    """Index into :data:`REASONS` of the first failed check (0 = success); traceable."""
+    checks = [~finite, ~(peak_speed <= MAX_SPEED), ~grasped, ~(depth >= MIN_DEPTH),
+              ~(lateral <= LATERAL_TOL), ~(angle <= np.radians(MAX_ANGLE_DEG))]
+    reason = jnp.zeros(jnp.shape(finite), jnp.int32)
+    for code in range(len(checks), 0, -1):
+        reason = jnp.where(checks[code - 1], jnp.int32(code), reason)
+    return reason
+
+
+def failure_reason(outcome) -> list[str] | str:
+    """Text of ``outcome.reason``: one string, or a list for a batch of episodes."""
+    codes = np.asarray(outcome.reason)
+    if codes.ndim == 0:
+        return REASONS[int(codes)]
+    return [REASONS[int(c)] for c in codes.reshape(-1)]
 
 
 def success_margins(needle_pos, needle_rot, hole_centre):
@@ -359,7 +390,7 @@ def simulate(q_w7, hole_offset, grasp_step):
     eq0 = jnp.asarray(m.eq_data, dt)
 
     def step(carry, k):
-        d, eq_data, grasped = carry
+        d, eq_data, grasped, peak = carry
         w = jnp.minimum(k // STEPS_PER_WAYPOINT, n_way - 1)
         frac = (k % STEPS_PER_WAYPOINT) / STEPS_PER_WAYPOINT
         nxt = jnp.minimum(w + 1, n_way - 1)
@@ -383,16 +414,21 @@ def simulate(q_w7, hole_offset, grasp_step):
         d, eq_data, grasped = jax.lax.cond(k == grasp_step, do_grasp, lambda a: a,
                                            (d, eq_data, grasped))
         d = mjx.step(mx.replace(eq_data=eq_data), d)
-        return (d, eq_data, grasped), None
+        speed = jnp.max(jnp.abs(d.qvel))
+        peak = jnp.maximum(peak, jnp.where(jnp.isfinite(speed), speed, jnp.inf))
+        return (d, eq_data, grasped, peak), None
 
-    (d, _, grasped), _ = jax.lax.scan(step, (d0, eq0, jnp.asarray(False)),
-                                      jnp.arange(n_way * STEPS_PER_WAYPOINT))
+    (d, _, grasped, peak), _ = jax.lax.scan(
+        step, (d0, eq0, jnp.asarray(False), jnp.zeros((), dt)),
+        jnp.arange(n_way * STEPS_PER_WAYPOINT))
     pos = d.xpos[ids["needle"]]
     rot = d.xmat[ids["needle"]].reshape(3, 3)
     ok, depth, lateral, angle, finite = success_margins(pos, rot, hole)
+    finite = finite & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+    reason = classify(finite, peak, grasped, depth, lateral, angle)
     safe = lambda a: jnp.where(jnp.isfinite(a), a, jnp.zeros_like(a))
-    return Outcome(ok, safe(depth), safe(lateral), safe(angle), finite, grasped, safe(pos),
-                   safe(rot))
+    return Outcome(reason == 0, safe(depth), safe(lateral), safe(angle), finite, grasped,
+                   safe(pos), safe(rot), reason, safe(peak))
 
 
 def execute(poses_bw44, hole_offsets_b3, grasp_step):
