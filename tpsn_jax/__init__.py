@@ -36,6 +36,10 @@ from tpsn_jax._src.normal_anneal import tps_rpma as tps_rpma
 from tpsn_jax._src.normal_anneal import tpsn_rpm as tpsn_rpm
 from tpsn_jax._src.normals import TPSNSpline as TPSNSpline
 from tpsn_jax._src.normals import fit_tpsn as fit_tpsn
+from tpsn_jax._src.sharding import ShardedMap as ShardedMap
+from tpsn_jax._src.sharding import batch_mesh as batch_mesh
+from tpsn_jax._src.sharding import shard_batch as shard_batch
+from tpsn_jax._src.sharding import sharded_vmap as sharded_vmap
 from tpsn_jax._src.tps import ThinPlateSpline as ThinPlateSpline
 from tpsn_jax._src.trajectory import AffineMap as AffineMap
 from tpsn_jax._src.trajectory import Composition as Composition

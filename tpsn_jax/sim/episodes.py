@@ -9,6 +9,7 @@ scenes' observations come from the scene geometry only (no simulator state).
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import NamedTuple, Optional
 
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tpsn_jax as tj
+from tpsn_jax._src import sharding
 from tpsn_jax.sim import insertion
 
 METHODS = ("tps_rpm", "tps_rpm_then_tpsn", "tps_rpma", "tpsn_rpm")
@@ -77,6 +79,12 @@ class EpisodeBatch(NamedTuple):
     physics_steps: int
 
 
+def _execute_one(poses_w44, hole_offset_3, grasp_step):
+    """:func:`~tpsn_jax.sim.insertion.execute` for one episode (un-batched)."""
+    out = insertion.execute(poses_w44[None], hole_offset_3[None], grasp_step)
+    return jax.tree.map(lambda a: a[0], out)
+
+
 def test_observations(offsets, pad_shifts=None):
     """Stacked observations ``(points, sites, normals)`` and hole displacements for offsets."""
     offsets = np.asarray(offsets, float)
@@ -88,7 +96,7 @@ def test_observations(offsets, pad_shifts=None):
 
 
 def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=None,
-                 demo: Optional[insertion.Demonstration] = None) -> EpisodeBatch:
+                 demo: Optional[insertion.Demonstration] = None, mesh=None) -> EpisodeBatch:
     """Runs one episode per offset (and per row of batched hyper-parameters).
 
     Args:
@@ -97,6 +105,10 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
       hyper: dict of hyper-parameters, each a scalar or a ``(B,)`` array.
       pad_shifts: optional ``(B, 2)`` extra pad perturbations (m).
       demo: the demonstration (default :func:`~tpsn_jax.sim.insertion.demonstration`).
+      mesh: optional 1-D device mesh (:func:`tpsn_jax.batch_mesh`): registrations
+        and episodes are split across its devices with ``shard_map`` (the
+        batch is padded to a multiple of the device count); results equal the
+        single-device run.
 
     Returns:
       :class:`EpisodeBatch`.
@@ -113,19 +125,30 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
         f = register(method, demo_obs, (y, s, v), **hp)
         return tj.warp_poses(f, poses)
 
-    reg = jax.jit(jax.vmap(warp_one))
+    if mesh is None:
+        reg = jax.jit(jax.vmap(warp_one))
+        reg_lower = lambda *a: (reg.lower(*a), a, b)
+        exe_lower = lambda *a: (insertion.execute_jit.lower(*a, grasp_step=demo.grasp_step), a, b)
+        unpad = lambda out, n: out
+    else:
+        reg_map = sharding.sharded_vmap(warp_one, mesh)
+        exe_map = sharding.sharded_vmap(functools.partial(_execute_one, grasp_step=demo.grasp_step),
+                                        mesh)
+        reg_lower, exe_lower, unpad = reg_map.lower, exe_map.lower, reg_map.unpad
     timings = {}
     t0 = time.perf_counter()
-    reg_c = reg.lower(ys, ss, vs, hyper).compile()
+    lowered, placed, _ = reg_lower(ys, ss, vs, hyper)
+    reg_c = lowered.compile()
     timings["register_compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    warped = jax.block_until_ready(reg_c(ys, ss, vs, hyper))
+    warped = unpad(jax.block_until_ready(reg_c(*placed)), b)
     timings["register_run"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    exe_c = insertion.execute_jit.lower(warped, hole_offsets, grasp_step=demo.grasp_step).compile()
+    lowered, placed, _ = exe_lower(warped, jnp.asarray(hole_offsets))
+    exe_c = lowered.compile()
     timings["execute_compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    outcome, _, ik_err = jax.block_until_ready(exe_c(warped, hole_offsets))
+    outcome, _, ik_err = unpad(jax.block_until_ready(exe_c(*placed)), b)
     timings["execute_run"] = time.perf_counter() - t0
     steps = demo.poses.shape[0] * insertion.STEPS_PER_WAYPOINT
     return EpisodeBatch(jax.tree.map(np.asarray, outcome), offsets, np.asarray(ik_err).max(axis=1),

@@ -104,8 +104,12 @@ def machine_name() -> str:
 
 
 def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
-        methods: Optional[list] = None) -> dict:
-    """Runs the grid, writes every output to ``out_dir`` and returns the two tables."""
+        methods: Optional[list] = None, mesh=None) -> dict:
+    """Runs the grid, writes every output to ``out_dir`` and returns the two tables.
+
+    ``mesh`` (:func:`tpsn_jax.batch_mesh`) splits every batch of episodes
+    across its devices; the results equal the single-device run.
+    """
     grid = grids(mode)
     methods = list(grid) if methods is None else methods
     offsets, seeds, tune_seeds = settings(mode)
@@ -117,7 +121,8 @@ def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
         rows = [(c, o, s) for c in range(len(combos)) for o in range(len(offsets)) for s in seeds]
         hyper = {k: np.asarray([combos[c][k] for c, _, _ in rows], np.float32) for k in combos[0]}
         batch = episodes.run_episodes(method, [offsets[o] for _, o, _ in rows], hyper,
-                                      pad_shifts=np.stack([pad_shift(s, o) for _, o, s in rows]))
+                                      pad_shifts=np.stack([pad_shift(s, o) for _, o, s in rows]),
+                                      mesh=mesh)
         out = batch.outcome
         for i, (c, o, s) in enumerate(rows):
             records.append(dict(method=method, setting=c, offset=float(offsets[o]), seed=int(s),
