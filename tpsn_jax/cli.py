@@ -109,6 +109,32 @@ def _insertion(args) -> int:
     return 0
 
 
+# ---- erase: the whiteboard-erasing experiment (force-based manipulation) ---------------
+
+
+def _erase(args) -> int:
+    from tpsn_jax.sim import erasing
+
+    mode = "toy" if args.toy else ("quick" if args.quick else "full")
+    print(f"tpsn-jax erase: {mode} mode; results in {args.out}")
+    t0 = time.perf_counter()
+    summary = erasing.run_experiment(mode, args.out, progress=lambda s: print("  " + s))
+    print(f"\nfinished in {time.perf_counter() - t0:.0f} s\n")
+    print(erasing.table_markdown(summary))
+    print(f"\noutputs: {', '.join(sorted(os.listdir(args.out)))}")
+    return 0
+
+
+def _add_erase_parser(sub) -> None:
+    er = sub.add_parser("erase", help="whiteboard erasing with the eraser held higher (MJX)")
+    er.add_argument("--quick", action="store_true", help="8 test scenes instead of 24")
+    er.add_argument("--out", default="erasing_results", help="output folder")
+    er.add_argument("--toy", action="store_true", help=argparse.SUPPRESS)
+
+
+# ---- end erase --------------------------------------------------------------------------
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="tpsn-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -125,11 +151,14 @@ def main(argv=None) -> int:
     ins.add_argument("--device", choices=("cpu", "gpu"), default=None,
                      help="JAX platform (default: JAX's choice)")
     ins.add_argument("--toy", action="store_true", help=argparse.SUPPRESS)
+    _add_erase_parser(sub)  # erase
     args = parser.parse_args(argv)
     if args.command == "demo":
         return _demo(args)
     if args.command == "insertion":
         return _insertion(args)
+    if args.command == "erase":  # erase
+        return _erase(args)
     return 2  # pragma: no cover
 
 

@@ -60,7 +60,8 @@ from tpsn_jax.sim import model as arm
 DT = insertion.DT
 CONTROL_DT = insertion.CONTROL_DT
 STEPS_PER_WAYPOINT = insertion.STEPS_PER_WAYPOINT
-N_WAYPOINTS = 76  # 3.8 s episodes at 20 Hz (the longest demo fits)
+N_WAYPOINTS = 84  # 4.2 s episodes at 20 Hz (the longest demo fits)
+HOLD = 0.25  # s at rest before and after each demo (recorded forces start and end static)
 
 BOARD_HALF = (0.15, 0.22, 0.005)
 BOARD_CENTRE = (0.60, -0.20, arm.TABLE_TOP + 0.02)  # on a 1.5 cm stand; top face z = 0.795
@@ -249,8 +250,9 @@ def tool_height_for_contact(board_top, grasp_height=0.0):
 def commanded_poses(spec: DemoSpec, n_waypoints: int = N_WAYPOINTS):
     """A demonstration's commanded tool poses at 20 Hz and its length.
 
-    Approach from ``APPROACH_HEIGHT`` above the start (0.5 s), press (0.3 s),
-    wipe along ``-y`` (``2 / speed`` s), lift (0.4 s), then hold.
+    Hold (``HOLD``), approach from ``APPROACH_HEIGHT`` above the start (0.5 s),
+    press (0.3 s), wipe along ``-y`` (``2 / speed`` s), lift (0.4 s), hold
+    (``HOLD``, inside the demo's length), then hold on.
 
     Returns:
       ``(poses (n_waypoints, 4, 4), length)``: poses past ``length`` repeat
@@ -262,10 +264,11 @@ def commanded_poses(spec: DemoSpec, n_waypoints: int = N_WAYPOINTS):
     x = PATH_X + dx
     y0, y1 = WIPE_Y[0] + dy, WIPE_Y[1] + dy
     t_wipe = 2.0 / spec.speed
-    keys = [(0.0, (x, y0, z_touch + APPROACH_HEIGHT)), (0.5, (x, y0, z_press)),
-            (0.8, (x, y0, z_press)), (0.8 + t_wipe, (x, y1, z_press)),
-            (1.2 + t_wipe, (x, y1, z_touch + APPROACH_HEIGHT))]
-    length = int(np.ceil(keys[-1][0] / CONTROL_DT)) + 1
+    up0, up1 = (x, y0, z_touch + APPROACH_HEIGHT), (x, y1, z_touch + APPROACH_HEIGHT)
+    keys = [(0.0, up0), (HOLD, up0), (HOLD + 0.5, (x, y0, z_press)),
+            (HOLD + 0.8, (x, y0, z_press)), (HOLD + 0.8 + t_wipe, (x, y1, z_press)),
+            (HOLD + 1.2 + t_wipe, up1)]
+    length = int(np.ceil((keys[-1][0] + HOLD) / CONTROL_DT)) + 1
     if length > n_waypoints:
         raise ValueError(f"n_waypoints must be >= {length} for this demo, got {n_waypoints}")
     times = np.minimum(np.arange(n_waypoints) * CONTROL_DT, keys[-1][0])
@@ -560,3 +563,249 @@ def record_demonstrations(specs=DEMO_SPECS, bucket: Optional[int] = None) -> Dem
     return Demonstrations(tuple(specs), cmd, rec.tool_pose, rec.wrench[..., :3],
                           rec.wrench[..., 3:], np.asarray(lengths), clouds, rec.force,
                           np.asarray(erased)[:k], perr.max(axis=1))
+
+
+# ---- transfer and test episodes ---------------------------------------------------------
+
+
+class Scene(NamedTuple):
+    """A test variation: the eraser ``grasp_height`` higher (m), the board moved by ``board_offset``."""
+
+    grasp_height: float
+    board_offset: tuple
+
+
+def transfer(demos: Demonstrations, board_offset):
+    """Transfers the demos to a test board (:func:`tpsn_jax.transfer_demos`).
+
+    Args:
+      demos: :class:`Demonstrations`.
+      board_offset: ``(3,)`` board displacement of the test scene (m).
+
+    Returns:
+      ``(result, baseline_poses)``: the :class:`~tpsn_jax.TransferResult`
+      (mean trajectory, mean force/torque, learned gains) and ``(W, 4, 4)``
+      the reference demo's warped poses (the kinematic baseline's trajectory).
+    """
+    import tpsn_jax as tj
+
+    eye = np.eye(3, dtype=np.float32)
+    res = tj.transfer_demos(demos.clouds, demos.poses, demos.forces,
+                            board_cloud(board_offset).astype(np.float32), dt=CONTROL_DT,
+                            kp0=KP0 * eye, kv0=KV0 * eye, demo_torques=demos.torques,
+                            demo_lengths=demos.lengths, sigma=1.0)
+    ref = int(res.reference)
+    return res, np.asarray(res.warped_poses[ref])
+
+
+class Comparison(NamedTuple):
+    """Both controllers on a batch of test scenes (``E = 2 x scenes`` episodes).
+
+    Attributes:
+      scenes: the :class:`Scene` of each episode.
+      controller: ``(E,)`` ``"kinematic"`` or ``"impedance"``.
+      erased: ``(E,)`` final erased fraction; erased_t: ``(E, S)`` over time.
+      force: ``(E, S)`` normal force (N).
+      finite: ``(E,)``.
+      ik_error: ``(E,)`` worst IK position error (m).
+      gains: ``(scenes, W, 3, 3)`` learned position gains per scene (N/m).
+      mean_force: ``(scenes, W, 3)`` feed-forward force per scene (N).
+      reference_length: ``(scenes,)`` length of the reference demo's timeline.
+    """
+
+    scenes: tuple
+    controller: tuple
+    erased: np.ndarray
+    erased_t: np.ndarray
+    force: np.ndarray
+    finite: np.ndarray
+    ik_error: np.ndarray
+    gains: np.ndarray
+    mean_force: np.ndarray
+    reference_length: np.ndarray
+
+
+def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None) -> Comparison:
+    """Runs the kinematic baseline and the impedance controller on every test scene.
+
+    Registration/transfer runs once per scene; IK and physics of all
+    ``2 x len(scenes)`` episodes run as one batch each (padded to ``bucket``).
+
+    Args:
+      demos: :class:`Demonstrations`.
+      scenes: sequence of :class:`Scene`.
+      bucket: compiled batch size (default ``2 * len(scenes)``).
+
+    Returns:
+      :class:`Comparison`.
+    """
+    scenes = tuple(Scene(float(s[0]), tuple(float(a) for a in s[1])) for s in scenes)
+    if not scenes:
+        raise ValueError("scenes must not be empty")
+    n_ep = 2 * len(scenes)
+    bucket = n_ep if bucket is None else bucket
+    results = [transfer(demos, s.board_offset) for s in scenes]
+    poses = np.stack([p for _, base in results for p in (base, np.asarray(_.mean_poses))])
+    q, jac, perr = (np.asarray(a)[:n_ep] for a in plan_jit(_pad_batch(poses.astype(np.float32),
+                                                                      bucket)))
+    ctrls = []
+    for i, (res, _) in enumerate(results):
+        imp = res.impedance
+        ctrls.append(kinematic_controller(q[2 * i]))
+        ctrls.append(impedance_controller(q[2 * i + 1], jac[2 * i + 1], imp.kp, imp.kv,
+                                          res.mean_forces, res.mean_torques))
+    ctrl = _stack(ctrls)
+    grasp = np.repeat([s.grasp_height for s in scenes], 2).astype(np.float32)
+    board = np.repeat([s.board_offset for s in scenes], 2, axis=0).astype(np.float32)
+    rec = rollout_jit(*_pad_batch((ctrl, grasp, board), bucket))
+    mk = _pad_batch((marks()[None] + board[:, None]).astype(np.float32), bucket)
+    erased_t, _ = metrics_jit(rec, mk)
+    erased_t = np.asarray(erased_t)[:n_ep]
+    rec = jax.tree.map(lambda a: np.asarray(a)[:n_ep], rec)
+    return Comparison(tuple(s for s in scenes for _ in range(2)),
+                      ("kinematic", "impedance") * len(scenes), erased_t[:, -1], erased_t,
+                      rec.force, rec.finite, perr.max(axis=1),
+                      np.stack([np.asarray(r.impedance.kp) for r, _ in results]),
+                      np.stack([np.asarray(r.mean_forces) for r, _ in results]),
+                      np.array([demos.lengths[int(r.reference)] for r, _ in results]))
+
+
+# ---- the experiment ---------------------------------------------------------------------
+
+GRASP_HEIGHTS = {"full": (0.0, 0.01, 0.02, 0.03, 0.04, 0.05), "quick": (0.0, 0.02, 0.035, 0.05)}
+BOARD_HEIGHTS = {"full": (-0.01, 0.0, 0.01, 0.02), "quick": (0.0, 0.015)}
+EXPERIMENT_SCENES = {
+    mode: tuple(Scene(h, (0.0, 0.0, z)) for z in BOARD_HEIGHTS[mode] for h in GRASP_HEIGHTS[mode])
+    for mode in ("full", "quick")}
+EXPERIMENT_SCENES["toy"] = (Scene(0.03, (0.0, 0.0, 0.0)), Scene(0.04, (0.0, 0.0, 0.01)))
+TOY_BUCKET = 5  # the toy run shares its compiled programs with the tests (5 demos)
+
+
+def _summary(comp: Comparison, demos: Demonstrations) -> dict:
+    rows = []
+    for i, (scene, name) in enumerate(zip(comp.scenes, comp.controller)):
+        f = comp.force[i]
+        contact = f > FORCE_THRESHOLD
+        rows.append(dict(controller=name, grasp_height_m=scene.grasp_height,
+                         board_offset_m=list(scene.board_offset),
+                         erased_fraction=float(comp.erased[i]),
+                         pressing_time_s=float(contact.sum() * DT),
+                         mean_pressing_force_n=float(f[contact].mean()) if contact.any() else 0.0,
+                         max_force_n=float(f.max()), finite=bool(comp.finite[i]),
+                         ik_error_m=float(comp.ik_error[i])))
+    demo_rows = [dict(shift_m=list(s.shift), speed=s.speed, depth_m=s.depth,
+                      erased_fraction=float(demos.erased[k, -1]),
+                      mean_pressing_force_n=float(demos.force[k][demos.force[k] > FORCE_THRESHOLD]
+                                                  .mean()))
+                 for k, s in enumerate(demos.specs)]
+    return dict(episodes=rows, demos=demo_rows)
+
+
+def table_markdown(summary: dict) -> str:
+    """Per grasp height (over the board heights): erased fraction and pressing force per controller."""
+    rows = summary["episodes"]
+    heights = sorted({r["grasp_height_m"] for r in rows})
+    lines = ["| eraser held higher by | board heights | kinematic: erased (mean, min) | "
+             "kinematic: force (N) | impedance: erased (mean, min) | impedance: force (N) |",
+             "|---|---|---|---|---|---|"]
+    for h in heights:
+        cells = []
+        boards = sorted({r["board_offset_m"][2] for r in rows if r["grasp_height_m"] == h})
+        for name in ("kinematic", "impedance"):
+            sel = [r for r in rows if r["grasp_height_m"] == h and r["controller"] == name]
+            er = np.array([r["erased_fraction"] for r in sel])
+            fo = np.array([r["mean_pressing_force_n"] for r in sel])
+            cells += [f"{er.mean():.2f} ({er.min():.2f})", f"{fo.mean():.1f}"]
+        bz = ", ".join(f"{b * 100:+.1f}" for b in boards)
+        lines.append(f"| {h * 100:.1f} cm | {bz} cm | " + " | ".join(cells) + " |")
+    demos = summary["demos"]
+    erased = ", ".join(f"{d['erased_fraction']:.2f}" for d in demos)
+    forces = ", ".join(f"{d['mean_pressing_force_n']:.1f}" for d in demos)
+    lines.append("")
+    lines.append(f"Demonstrations replayed in their own scene: erased {erased}; pressing force "
+                 f"{forces} N. Erasing needs a normal force above {FORCE_THRESHOLD:g} N under "
+                 f"the eraser.")
+    return "\n".join(lines)
+
+
+def plot(comp: Comparison, demos: Demonstrations, path):
+    """Force and erased fraction over time for both controllers (the eraser held >= 2 cm higher)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(comp.force.shape[1]) * DT
+    fig, (ax_f, ax_e) = plt.subplots(2, 1, figsize=(7.5, 6.0), sharex=True)
+    for k in range(len(demos.specs)):
+        ax_f.plot(t[:demos.force.shape[1]], demos.force[k], color="0.75", lw=0.8,
+                  label="demos (own scene)" if k == 0 else None)
+    higher = np.array([s.grasp_height >= 0.02 - 1e-9 for s in comp.scenes])
+    if not higher.any():
+        higher[:] = True
+    for name, color in (("kinematic", "tab:red"), ("impedance", "tab:blue")):
+        sel = higher & (np.array(comp.controller) == name)
+        for ax, data in ((ax_f, comp.force[sel]), (ax_e, comp.erased_t[sel])):
+            ax.plot(t, data.mean(axis=0), color=color, lw=1.8,
+                    label=f"{name} (mean of {sel.sum()})")
+            ax.fill_between(t, data.min(axis=0), data.max(axis=0), color=color, alpha=0.2)
+    ax_f.axhline(FORCE_THRESHOLD, color="k", ls=":", lw=0.8, label="erasing threshold")
+    ax_f.set_ylabel("eraser-board normal force (N)")
+    ax_e.set_ylabel("fraction of the path erased")
+    ax_e.set_xlabel("time (s)")
+    ax_f.legend(fontsize=8, loc="upper right")
+    ax_e.legend(fontsize=8, loc="upper left")
+    ax_f.set_title("Erasing with the eraser held 2-5 cm higher than in the demos (band: min-max)",
+                   fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_experiment(mode: str, out: str, progress=print) -> dict:
+    """Records the demos, runs both controllers on the mode's test scenes, writes the outputs.
+
+    Args:
+      mode: ``"full"`` (6 grasp heights x 4 board heights), ``"quick"`` (4 x 2)
+        or ``"toy"`` (2 scenes, test size).
+      out: output folder; ``erasing.md``, ``erasing.json`` and ``erasing.png``
+        are written there.
+      progress: a callable taking status lines.
+
+    Returns:
+      The summary dict (also in ``erasing.json``).
+    """
+    import json
+    import os
+    import platform
+    import time
+
+    if mode not in EXPERIMENT_SCENES:
+        raise ValueError(f"mode must be one of {tuple(EXPERIMENT_SCENES)}, got {mode!r}")
+    scenes = EXPERIMENT_SCENES[mode]
+    bucket = TOY_BUCKET if mode == "toy" else max(2 * len(scenes), len(DEMO_SPECS))
+    os.makedirs(out, exist_ok=True)
+    t0 = time.perf_counter()
+    progress(f"recording {len(DEMO_SPECS)} demonstrations (MJX replays, batch {bucket})")
+    demos = record_demonstrations(bucket=bucket)
+    t1 = time.perf_counter()
+    progress(f"transfer + both controllers on {len(scenes)} test scenes ({2 * len(scenes)} "
+             f"episodes, batch {bucket})")
+    comp = compare(demos, scenes, bucket=bucket)
+    t2 = time.perf_counter()
+    summary = _summary(comp, demos)
+    summary["meta"] = dict(mode=mode, scenes=len(scenes), episodes=2 * len(scenes),
+                           physics_steps=N_WAYPOINTS * STEPS_PER_WAYPOINT, dt_s=DT,
+                           force_threshold_n=FORCE_THRESHOLD, kp0_n_per_m=KP0, kv0_ns_per_m=KV0,
+                           pd_floor=PD_FLOOR, demos_s=round(t1 - t0, 2),
+                           test_s=round(t2 - t1, 2), device=jax.devices()[0].device_kind,
+                           machine=platform.processor() or platform.machine(),
+                           cpu_count=os.cpu_count())
+    with open(os.path.join(out, "erasing.json"), "w") as fh:
+        json.dump(summary, fh, indent=1)
+    table = table_markdown(summary)
+    with open(os.path.join(out, "erasing.md"), "w") as fh:
+        fh.write(f"# Whiteboard erasing, eraser held higher ({mode}: {len(scenes)} scenes x 2 "
+                 f"controllers, MJX)\n\n{table}\n")
+    plot(comp, demos, os.path.join(out, "erasing.png"))
+    return summary

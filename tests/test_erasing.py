@@ -1,0 +1,137 @@
+"""The MJX erasing task: scene, recorded demos, learned gains, a toy batched comparison.
+
+One compiled IK program and one compiled physics program (batch 5) serve every test here.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+from tpsn_jax.sim import erasing, model
+
+pytestmark = pytest.mark.timeout(600)
+
+BUCKET = 5
+TOY_SCENES = erasing.EXPERIMENT_SCENES["toy"]
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return erasing.record_demonstrations(bucket=BUCKET)
+
+
+@pytest.fixture(scope="module")
+def comparison(demos):
+    return erasing.compare(demos, TOY_SCENES, bucket=BUCKET)
+
+
+def test_shipped_model_matches_the_generator_and_copies_the_insertion_arm():
+    from mujoco import mjx
+
+    assert erasing.model_path().read_text() == erasing.build_mjcf()
+    arm = erasing._arm_block()
+    assert arm in model.build_mjcf()  # the kinematic chain is the insertion model's, verbatim
+    m = erasing.load_model()
+    assert (m.nq, m.nv, m.nu) == (7, 7, 7)
+    mjx.put_model(m)
+
+
+def test_commanded_demos_follow_the_board_and_bad_input_is_rejected():
+    poses, length = erasing.commanded_poses(erasing.DEMO_SPECS[0])
+    assert poses.shape == (erasing.N_WAYPOINTS, 4, 4) and 0 < length <= erasing.N_WAYPOINTS
+    np.testing.assert_allclose(poses[:, :3, :3], np.broadcast_to(erasing.DOWN, (len(poses), 3, 3)))
+    touch = erasing.tool_height_for_contact(erasing.BOARD_TOP)
+    lowest = poses[:, 2, 3].min()
+    np.testing.assert_allclose(lowest, touch - erasing.DEMO_SPECS[0].depth, atol=1e-12)
+    with pytest.raises(ValueError, match="n_waypoints"):
+        erasing.commanded_poses(erasing.DEMO_SPECS[1], n_waypoints=40)
+    with pytest.raises(ValueError, match="scenes"):
+        erasing.compare(None, [])
+    with pytest.raises(ValueError, match="bucket"):
+        erasing._pad_batch(np.zeros((6, 2)), 5)
+
+
+def _metrics_reference(force, pos, rot, marks, threshold):
+    """Naive float64 loop: a mark is erased from the first step it is under a pressing eraser."""
+    erased = np.zeros(len(marks), bool)
+    frac = []
+    for f, p, r in zip(force, pos, rot):
+        for j, mk in enumerate(marks):
+            local = r.T @ (mk - p)
+            if (f > threshold and abs(local[1]) <= erasing.ERASER_HALF[1]
+                    and abs(local[2]) <= erasing.ERASER_HALF[2]):
+                erased[j] = True
+        frac.append(erased.mean())
+    return np.array(frac), erased
+
+
+def test_erasing_metrics_match_a_numpy_loop():
+    rng = np.random.default_rng(0)
+    steps, marks = 40, erasing.marks()
+    force = rng.uniform(0.0, 8.0, steps)
+    pos = np.stack([np.full(steps, erasing.PATH_X), np.linspace(-0.05, -0.22, steps),
+                    np.full(steps, erasing.BOARD_TOP + 0.015)], axis=1)
+    pos[:, :2] += rng.normal(0.0, 0.02, (steps, 2))
+    ang = rng.normal(0.0, 0.3, steps)  # yaw about the vertical
+    rot = np.stack([np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+                    @ erasing.DOWN for a in ang])
+    want_t, want = _metrics_reference(force, pos, rot, marks, erasing.FORCE_THRESHOLD)
+    got_t, got = jax.jit(erasing.erasing_metrics)(*(np.asarray(a, np.float32)
+                                                    for a in (force, pos, rot, marks)))
+    np.testing.assert_array_equal(np.asarray(got), want)
+    np.testing.assert_allclose(np.asarray(got_t), want_t, atol=1e-6)
+    assert 0 < want.mean() < 1  # the case is not trivial
+
+
+def test_replaying_each_demo_in_its_own_scene_erases_and_forces_are_jt_consistent(demos):
+    assert np.all(demos.ik_error < 1e-3)
+    np.testing.assert_array_equal(demos.erased[:, -1], 1.0)
+    for k, length in enumerate(demos.lengths):
+        # steady wiping (middle third): the vertical wrench from the joint torques balances the
+        # contact normal force the solver reports at the same steps
+        steps = np.arange(length // 3, 2 * length // 3)
+        normal = demos.force[k, steps * erasing.STEPS_PER_WAYPOINT]
+        assert normal.min() > erasing.FORCE_THRESHOLD
+        np.testing.assert_allclose(-demos.forces[k, steps, 2], normal, rtol=0.15, atol=1.0)
+    # pressing deeper presses harder
+    depth = np.array([s.depth for s in demos.specs])
+    mean_force = [demos.force[k][demos.force[k] > 1].mean() for k in range(len(depth))]
+    assert np.corrcoef(depth, mean_force)[0, 1] > 0.5
+
+
+def test_learned_gains_are_finite_and_non_negative(comparison):
+    kp = comparison.gains
+    assert np.all(np.isfinite(kp)) and np.all(np.isfinite(comparison.mean_force))
+    sym = 0.5 * (kp + np.swapaxes(kp, -1, -2))
+    scale = np.abs(kp).max()
+    assert np.linalg.eigvalsh(sym).min() >= -1e-4 * scale
+    assert np.all(np.diagonal(kp, axis1=-2, axis2=-1) >= -1e-4 * scale)
+    # vertical stiffness drops while wiping (force-dominated phase), below the prior gain
+    length = int(comparison.reference_length[0])
+    wipe = slice(length // 3, 2 * length // 3)
+    assert np.median(kp[0, wipe, 2, 2]) < 0.5 * erasing.KP0
+    # the feed-forward force presses down while wiping
+    assert np.median(comparison.mean_force[0, wipe, 2]) < -erasing.FORCE_THRESHOLD
+
+
+def test_toy_batched_comparison_baseline_loses_contact_impedance_erases(comparison):
+    assert comparison.controller == ("kinematic", "impedance") * len(TOY_SCENES)
+    assert np.all(comparison.finite) and np.all(comparison.ik_error < 1e-3)
+    kin = comparison.erased[0::2]
+    imp = comparison.erased[1::2]
+    assert np.all(kin < 0.2), kin
+    assert np.all(imp > 0.9), imp
+    assert np.all(comparison.force[0::2].max(axis=1) < erasing.FORCE_THRESHOLD)
+    assert comparison.erased_t.shape == comparison.force.shape
+    assert np.all(np.diff(comparison.erased_t, axis=1) >= 0)  # erased marks stay erased
+
+
+def test_cli_erase_toy_writes_the_table_figure_and_json(demos, tmp_path, capsys):
+    from tpsn_jax import cli
+
+    out = tmp_path / "force"
+    assert cli.main(["erase", "--toy", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "impedance" in text and "kinematic" in text
+    for name in ("erasing.md", "erasing.json", "erasing.png"):
+        assert (out / name).stat().st_size > 200
