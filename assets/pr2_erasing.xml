@@ -8,7 +8,7 @@
     <joint armature="0.05"/>
     <default class="eraser">
       <geom contype="1" conaffinity="1" condim="3" friction="0.3 0.005 0.0001"
-            solref="0.4 1" solimp="0.5 0.5 0.01"/>
+            solref="0.24 1" solimp="0.5 0.5 0.01"/>
     </default>
   </default>
   <worldbody>
@@ -46,7 +46,7 @@
 <geom type="capsule" fromto="0.03 0 0 0.1 0 0" size="0.04" rgba="0.7 0.7 0.75 1"/>
 <site name="tool" pos="0.18 0 0" size="0.005"/>
 <body name="eraser" pos="0.22 0 0" gravcomp="1">
-<geom name="eraser_geom" class="eraser" type="box" size="0.015 0.03 0.06" mass="0.1" rgba="0.15 0.25 0.6 1"/>
+<geom name="eraser_geom" class="eraser" type="box" size="0.02 0.03 0.06" mass="0.1" rgba="0.15 0.25 0.6 1"/>
 </body>
 <geom type="capsule" fromto="0.08 0.012 0 0.17 0.012 0" size="0.008" rgba="0.3 0.3 0.35 1"/>
 <geom type="capsule" fromto="0.08 -0.012 0 0.17 -0.012 0" size="0.008" rgba="0.3 0.3 0.35 1"/>
@@ -58,33 +58,33 @@
 </body>
 </body>
     </body>
-    <body name="board" mocap="true" pos="0.6 -0.2 0.79">
-      <geom name="board_geom" class="eraser" type="box" size="0.15 0.22 0.005" rgba="0.97 0.97 0.97 1"/>
-      <geom name="mark0" type="box" pos="0 0.12 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark1" type="box" pos="0 0.11 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark2" type="box" pos="0 0.1 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark3" type="box" pos="0 0.09 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark4" type="box" pos="0 0.08 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark5" type="box" pos="0 0.07 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark6" type="box" pos="0 0.06 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark7" type="box" pos="0 0.05 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark8" type="box" pos="0 0.04 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark9" type="box" pos="0 0.03 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark10" type="box" pos="0 0.02 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark11" type="box" pos="0 0.01 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark12" type="box" pos="0 0 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark13" type="box" pos="0 -0.01 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark14" type="box" pos="0 -0.02 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark15" type="box" pos="0 -0.03 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark16" type="box" pos="0 -0.04 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark17" type="box" pos="0 -0.05 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark18" type="box" pos="0 -0.06 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark19" type="box" pos="0 -0.07 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark20" type="box" pos="0 -0.08 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark21" type="box" pos="0 -0.09 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark22" type="box" pos="0 -0.1 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark23" type="box" pos="0 -0.11 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
-      <geom name="mark24" type="box" pos="0 -0.12 0.005" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+    <body name="board" mocap="true" pos="0.6 -0.2 0.8">
+      <geom name="board_geom" class="eraser" type="box" size="0.15 0.22 0.03" rgba="0.97 0.97 0.97 1"/>
+      <geom name="mark0" type="box" pos="0 0.12 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark1" type="box" pos="0 0.11 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark2" type="box" pos="0 0.1 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark3" type="box" pos="0 0.09 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark4" type="box" pos="0 0.08 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark5" type="box" pos="0 0.07 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark6" type="box" pos="0 0.06 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark7" type="box" pos="0 0.05 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark8" type="box" pos="0 0.04 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark9" type="box" pos="0 0.03 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark10" type="box" pos="0 0.02 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark11" type="box" pos="0 0.01 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark12" type="box" pos="0 0 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark13" type="box" pos="0 -0.01 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark14" type="box" pos="0 -0.02 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark15" type="box" pos="0 -0.03 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark16" type="box" pos="0 -0.04 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark17" type="box" pos="0 -0.05 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark18" type="box" pos="0 -0.06 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark19" type="box" pos="0 -0.07 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark20" type="box" pos="0 -0.08 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark21" type="box" pos="0 -0.09 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark22" type="box" pos="0 -0.1 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark23" type="box" pos="0 -0.11 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
+      <geom name="mark24" type="box" pos="0 -0.12 0.03" size="0.004 0.004 0.0005" rgba="0.1 0.1 0.1 1"/>
     </body>
   </worldbody>
   <actuator>

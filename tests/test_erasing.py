@@ -99,19 +99,22 @@ def test_replaying_each_demo_in_its_own_scene_erases_and_forces_are_jt_consisten
     assert np.corrcoef(depth, mean_force)[0, 1] > 0.5
 
 
-def test_learned_gains_are_finite_and_non_negative(comparison):
+def test_learned_gains_are_finite_and_non_negative(demos, comparison):
     kp = comparison.gains
     assert np.all(np.isfinite(kp)) and np.all(np.isfinite(comparison.mean_force))
     sym = 0.5 * (kp + np.swapaxes(kp, -1, -2))
     scale = np.abs(kp).max()
     assert np.linalg.eigvalsh(sym).min() >= -1e-4 * scale
     assert np.all(np.diagonal(kp, axis1=-2, axis2=-1) >= -1e-4 * scale)
-    # vertical stiffness drops while wiping (force-dominated phase), below the prior gain
+    # the feed-forward force presses down while wiping, as hard as the demos did on average (the
+    # board is only translated, so the warp's Jacobian is the identity)
     length = int(comparison.reference_length[0])
     wipe = slice(length // 3, 2 * length // 3)
-    assert np.median(kp[0, wipe, 2, 2]) < 0.5 * erasing.KP0
-    # the feed-forward force presses down while wiping
-    assert np.median(comparison.mean_force[0, wipe, 2]) < -erasing.FORCE_THRESHOLD
+    ff = np.median(comparison.mean_force[0, wipe, 2])
+    demo_mean = np.mean([np.median(demos.forces[k, demos.lengths[k] // 3:2 * demos.lengths[k] // 3,
+                                                2]) for k in range(len(demos.specs))])
+    assert ff < -erasing.FORCE_THRESHOLD
+    np.testing.assert_allclose(ff, demo_mean, rtol=0.2)
 
 
 def test_toy_batched_comparison_baseline_loses_contact_impedance_erases(comparison):

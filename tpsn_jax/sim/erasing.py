@@ -5,8 +5,8 @@ PR2 right arm of :mod:`tpsn_jax.sim.model` with the gripper pointing down and
 an eraser (a box, a rigid child of the palm: welded in the gripper) at a
 configurable *grasp height*, above a whiteboard (a thin mocap box on the
 table) with a line of marks to erase along ``y``.  Only eraser and board
-collide; the eraser's contact is compliant (a felt pad: a few millimetres of
-penetration at 10 N), so pressing harder also moves the eraser lower.
+collide; the eraser's contact is compliant (a felt pad: about 2 mm of
+penetration per 10 N), so pressing harder also moves the eraser lower.
 
 * :func:`demonstrations` — 5 programmatic demonstrations with natural
   variation (lateral start offset, speed, pressing depth).  Each is
@@ -63,10 +63,10 @@ STEPS_PER_WAYPOINT = insertion.STEPS_PER_WAYPOINT
 N_WAYPOINTS = 84  # 4.2 s episodes at 20 Hz (the longest demo fits)
 HOLD = 0.25  # s at rest before and after each demo (recorded forces start and end static)
 
-BOARD_HALF = (0.15, 0.22, 0.005)
-BOARD_CENTRE = (0.60, -0.20, arm.TABLE_TOP + 0.02)  # on a 1.5 cm stand; top face z = 0.795
+BOARD_HALF = (0.15, 0.22, 0.03)  # 6 cm thick: a soft-contact eraser cannot tunnel through
+BOARD_CENTRE = (0.60, -0.20, arm.TABLE_TOP + 0.03)  # on the table; top face z = 0.83
 BOARD_TOP = BOARD_CENTRE[2] + BOARD_HALF[2]
-ERASER_HALF = (0.015, 0.03, 0.06)  # palm frame: thickness along the approach axis, 6 x 12 cm face
+ERASER_HALF = (0.02, 0.03, 0.06)  # palm frame: thickness along the approach axis, 6 x 12 cm face
 ERASER_MASS = 0.1
 # eraser centre below the tool point (along the approach axis) in the demonstrations; a grasp
 # height h > 0 holds the eraser h higher in the gripper
@@ -80,6 +80,10 @@ FORCE_THRESHOLD = 3.0  # N: normal force above which the eraser erases
 PD_FLOOR = 0.01  # fraction of the default gains kept under the impedance controller
 KP0 = 300.0  # N/m: prior translational gain (the order of the PR2 Cartesian defaults)
 KV0 = 30.0  # N s/m
+# orientation stiffness of the impedance controller at the tool (N m/rad, N m s/rad): the learned
+# gains are translational only, so the eraser's orientation gets a fixed, modest stiffness
+ROT_KP = 30.0
+ROT_KV = 1.0
 # tool pointing down: approach (x) along -z, fingers close along world y
 DOWN = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 # IK seed for the pointing-down posture above the board (from a multi-start DLS search)
@@ -131,7 +135,7 @@ def build_mjcf() -> str:
     <joint armature="0.05"/>
     <default class="eraser">
       <geom contype="1" conaffinity="1" condim="3" friction="0.3 0.005 0.0001"
-            solref="0.4 1" solimp="0.5 0.5 0.01"/>
+            solref="0.24 1" solimp="0.5 0.5 0.01"/>
     </default>
   </default>
   <worldbody>
@@ -234,11 +238,11 @@ class DemoSpec(NamedTuple):
 
 
 DEMO_SPECS = (
-    DemoSpec((0.0, 0.0), 1.0, 0.006),
-    DemoSpec((0.008, -0.006), 0.85, 0.010),
-    DemoSpec((-0.007, 0.005), 1.15, 0.004),
-    DemoSpec((0.004, 0.008), 0.92, 0.008),
-    DemoSpec((-0.005, -0.008), 1.08, 0.012),
+    DemoSpec((0.0, 0.0), 1.0, 0.005),
+    DemoSpec((0.008, -0.006), 0.85, 0.008),
+    DemoSpec((-0.007, 0.005), 1.15, 0.003),
+    DemoSpec((0.004, 0.008), 0.92, 0.006),
+    DemoSpec((-0.005, -0.008), 1.08, 0.004),
 )
 
 
@@ -367,42 +371,31 @@ def rollout(ctrl: Controller, grasp_height, board_offset):
     d0 = d0.replace(qpos=ctrl.q_ref[0].astype(d0.qpos.dtype),
                     mocap_pos=d0.mocap_pos.at[0].set(board))
 
-    def physics(d, k, w):
-        frac = k / STEPS_PER_WAYPOINT
+    def step(d, k):
+        w = k // STEPS_PER_WAYPOINT
+        frac = (k % STEPS_PER_WAYPOINT) / STEPS_PER_WAYPOINT
         nxt = jnp.minimum(w + 1, n_way - 1)
         q_des = ctrl.q_ref[w] + frac * (ctrl.q_ref[nxt] - ctrl.q_ref[w])
         qd_des = qd_ref[w]
         tau = (ctrl.kp_joint[w] @ (q_des - d.qpos) + ctrl.kv_joint[w] @ (qd_des - d.qvel)
                + ctrl.tau_ff[w])
-        d = d.replace(ctrl=q_des + (kv / kp) * qd_des, qfrc_applied=tau)
-        d = mjx.step(mx, d)
-        return d
-
-    def control(d, w):
         q_obs = d.qpos
-        d = physics(d, 0, w)  # the state of this step's forward pass is what the robot reads
+        d = mjx.step(mx, d.replace(ctrl=q_des + (kv / kp) * qd_des, qfrc_applied=tau))
+        # what the robot reads: the forward pass of the state it stepped from
         pos, rot = d.site_xpos[ids["tool"]], d.site_xmat[ids["tool"]].reshape(3, 3)
         jacp, jacr = mjx.jac(mx, d, pos, ids["palm"])
         jac = jnp.concatenate([jacp.T, jacr.T], axis=0)
-        tau = d.actuator_force + d.qfrc_applied
+        tau_all = d.actuator_force + d.qfrc_applied
         lam = jnp.asarray(1e-6, dt)
-        wrench = jnp.linalg.solve(jac @ jac.T + lam * jnp.eye(6, dtype=dt), jac @ tau)
+        wrench = jnp.linalg.solve(jac @ jac.T + lam * jnp.eye(6, dtype=dt), jac @ tau_all)
         pose = jnp.eye(4, dtype=dt).at[:3, :3].set(rot).at[:3, 3].set(pos)
-        first = (_contact_normal_force(d), d.xpos[ids["eraser"]],
-                 d.xmat[ids["eraser"]].reshape(3, 3))
+        return d, (_contact_normal_force(d), d.xpos[ids["eraser"]],
+                   d.xmat[ids["eraser"]].reshape(3, 3), pose, wrench, q_obs)
 
-        def sub(d, k):
-            d = physics(d, k, w)
-            return d, (_contact_normal_force(d), d.xpos[ids["eraser"]],
-                       d.xmat[ids["eraser"]].reshape(3, 3))
-
-        d, rest = jax.lax.scan(sub, d, jnp.arange(1, STEPS_PER_WAYPOINT))
-        per_step = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
-        return d, (per_step, pose, wrench, q_obs)
-
-    d, ((force, epos, erot), pose, wrench, qpos) = jax.lax.scan(control, d0, jnp.arange(n_way))
-    flat = lambda a: a.reshape((-1,) + a.shape[2:])
-    force, epos, erot = flat(force), flat(epos), flat(erot)
+    d, (force, epos, erot, pose, wrench, qpos) = jax.lax.scan(
+        step, d0, jnp.arange(n_way * STEPS_PER_WAYPOINT))
+    every = lambda a: a[::STEPS_PER_WAYPOINT]  # the start of every control step
+    pose, wrench, qpos = every(pose), every(wrench), every(qpos)
     finite = (jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(force))
               & jnp.all(jnp.isfinite(wrench)))
     safe = lambda a: jnp.where(jnp.isfinite(a), a, jnp.zeros_like(a))
@@ -449,11 +442,21 @@ def _pad_batch(tree, size):
 
 
 def _plan(poses_bw44):
-    """IK along each trajectory and the ``(6, 7)`` tool Jacobians at the solutions."""
+    """IK along each trajectory and the ``(6, 7)`` tool Jacobians at the solutions.
+
+    Damped least squares warm-started along the waypoints, as
+    :func:`tpsn_jax.sim.insertion.inverse_kinematics` (the arm is the same).
+    """
     def one(poses):
-        q_w, perr, _ = insertion.inverse_kinematics(poses, q_seed=IK_SEED)
-        jac_w = jax.vmap(lambda q: insertion.tool_pose_and_jacobian(q)[2])(q_w)
-        return q_w, jac_w, perr
+        q0 = insertion._ik_solve(jnp.asarray(IK_SEED, poses.dtype), poses[0], 150)
+
+        def step(q, target):
+            q = insertion._ik_solve(q, target, 12)
+            pos, _, jac = insertion.tool_pose_and_jacobian(q)
+            return q, (q, jac, jnp.linalg.norm(target[:3, 3] - pos))
+
+        _, out = jax.lax.scan(step, q0, poses)
+        return out
     return jax.vmap(one)(poses_bw44)
 
 
@@ -476,7 +479,8 @@ def kinematic_controller(q_w7) -> Controller:
     return Controller(q_w7, zeros, zeros, jnp.zeros((n, 7), dt), jnp.asarray(1.0, dt))
 
 
-def impedance_controller(q_w7, jac_w67, kp_w33, kv_w33, force_w3, torque_w3) -> Controller:
+def impedance_controller(q_w7, jac_w67, kp_w33, kv_w33, force_w3, torque_w3, rot_kp=ROT_KP,
+                         rot_kv=ROT_KV) -> Controller:
     r"""The learned variable-impedance controller in joint space (§2.5.4).
 
     ``K^theta_t = J_t^T K_t J_t + K_pd`` with ``J_t`` the translational tool
@@ -488,6 +492,9 @@ def impedance_controller(q_w7, jac_w67, kp_w33, kv_w33, force_w3, torque_w3) -> 
       jac_w67: ``(W, 6, 7)`` tool Jacobians at ``q_w7`` (translation rows first).
       kp_w33, kv_w33: ``(W, 3, 3)`` learned translational gains (N/m, N s/m).
       force_w3, torque_w3: ``(W, 3)`` mean warped force (N) and torque (N m).
+      rot_kp, rot_kv: fixed orientation stiffness / damping at the tool
+        (N m/rad, N m s/rad), added as ``J_r^T k J_r`` (the learned gains are
+        translational).
 
     Returns:
       :class:`Controller`.
@@ -498,8 +505,12 @@ def impedance_controller(q_w7, jac_w67, kp_w33, kv_w33, force_w3, torque_w3) -> 
     dt = q_w7.dtype
     jac_p = jac_w67[:, :3]
     zero = jnp.zeros((7, 7), dt)
-    kp_joint = joint_space_gains(jac_p, kp_w33, zero)
-    kv_joint = joint_space_gains(jac_p, kv_w33, zero)
+    jac_r = jac_w67[:, 3:]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=dt), kp_w33.shape)
+    kp_joint = (joint_space_gains(jac_p, kp_w33, zero)
+                + joint_space_gains(jac_r, rot_kp * eye, zero))
+    kv_joint = (joint_space_gains(jac_p, kv_w33, zero)
+                + joint_space_gains(jac_r, rot_kv * eye, zero))
     wrench = jnp.concatenate([force_w3, torque_w3], axis=-1)
     tau_ff = jnp.einsum("wri,wr->wi", jac_w67, wrench)
     return Controller(q_w7, kp_joint, kv_joint, tau_ff, jnp.asarray(PD_FLOOR, dt))
@@ -611,6 +622,9 @@ class Comparison(NamedTuple):
       gains: ``(scenes, W, 3, 3)`` learned position gains per scene (N/m).
       mean_force: ``(scenes, W, 3)`` feed-forward force per scene (N).
       reference_length: ``(scenes,)`` length of the reference demo's timeline.
+      eraser_pos: ``(E, S, 3)`` eraser centre every physics step (m).
+      tilt: ``(E, S)`` angle of the eraser's face normal to the vertical (rad).
+      qpos: ``(E, W, 7)`` observed joints at every control step (rad).
     """
 
     scenes: tuple
@@ -623,9 +637,13 @@ class Comparison(NamedTuple):
     gains: np.ndarray
     mean_force: np.ndarray
     reference_length: np.ndarray
+    eraser_pos: np.ndarray
+    tilt: np.ndarray
+    qpos: np.ndarray
 
 
-def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None) -> Comparison:
+def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None,
+            rot_gains=(ROT_KP, ROT_KV)) -> Comparison:
     """Runs the kinematic baseline and the impedance controller on every test scene.
 
     Registration/transfer runs once per scene; IK and physics of all
@@ -635,6 +653,7 @@ def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None) -> Comp
       demos: :class:`Demonstrations`.
       scenes: sequence of :class:`Scene`.
       bucket: compiled batch size (default ``2 * len(scenes)``).
+      rot_gains: the impedance controller's orientation stiffness and damping.
 
     Returns:
       :class:`Comparison`.
@@ -653,7 +672,7 @@ def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None) -> Comp
         imp = res.impedance
         ctrls.append(kinematic_controller(q[2 * i]))
         ctrls.append(impedance_controller(q[2 * i + 1], jac[2 * i + 1], imp.kp, imp.kv,
-                                          res.mean_forces, res.mean_torques))
+                                          res.mean_forces, res.mean_torques, *rot_gains))
     ctrl = _stack(ctrls)
     grasp = np.repeat([s.grasp_height for s in scenes], 2).astype(np.float32)
     board = np.repeat([s.board_offset for s in scenes], 2, axis=0).astype(np.float32)
@@ -667,7 +686,9 @@ def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None) -> Comp
                       rec.force, rec.finite, perr.max(axis=1),
                       np.stack([np.asarray(r.impedance.kp) for r, _ in results]),
                       np.stack([np.asarray(r.mean_forces) for r, _ in results]),
-                      np.array([demos.lengths[int(r.reference)] for r, _ in results]))
+                      np.array([demos.lengths[int(r.reference)] for r, _ in results]),
+                      rec.eraser_pos,
+                      np.arccos(np.clip(-rec.eraser_rot[:, :, 2, 0], -1.0, 1.0)), rec.qpos)
 
 
 # ---- the experiment ---------------------------------------------------------------------
