@@ -34,7 +34,7 @@ print("pressing depth (mm):", [1e3 * s.depth for s in demos.specs])
 
 scenes = [erasing.Scene(0.03, (0.0, 0.0, 0.0)),   # eraser 3 cm higher
           erasing.Scene(0.04, (0.0, 0.0, 0.01))]  # 4 cm higher, board 1 cm higher
-comp = erasing.compare(demos, scenes)             # transfer, IK, both controllers in one batch
+comp = erasing.compare(demos, scenes)  # transfer, IK, both controllers: one batch of 5 (as the demos)
 for scene, name, erased in zip(comp.scenes, comp.controller, comp.erased):
     print(f"held {100 * scene.grasp_height:.0f} cm higher, board {100 * scene.board_offset[2]:+.0f} cm:"
           f" {name:9s} erased {erased:.2f}")

@@ -41,8 +41,15 @@ penetration per 10 N), so pressing harder also moves the eraser lower.
 Deviations from the paper, on purpose: the Jacobian of the feed-forward term
 is taken at the desired joints ``theta_t`` (precomputed, like the gains)
 rather than at the observed ones; the learned gains are translational only
-(``transfer_demos`` learns position/force gains), so the orientation is held
-by the 1 % joint floor and the feed-forward torque.
+(``transfer_demos`` learns position/force gains), so the impedance controller
+holds the eraser's orientation with a fixed, modest stiffness
+(:data:`ROT_KP`, :data:`ROT_KV` at the tool, ``J_r^T k J_r``) on top of the
+1 % joint floor and the feed-forward torque.
+
+Scene facts that matter: the board is 6 cm thick and the felt contact stiff
+enough (about 5 kN/m) that an eraser driven by a force, not a position,
+cannot tunnel through it; the eraser has gravity compensation, so every
+newton on the board comes from the controller.
 """
 
 from __future__ import annotations
@@ -652,7 +659,9 @@ def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None,
     Args:
       demos: :class:`Demonstrations`.
       scenes: sequence of :class:`Scene`.
-      bucket: compiled batch size (default ``2 * len(scenes)``).
+      bucket: compiled batch size (default: the larger of ``2 * len(scenes)``
+        and the number of demos, so a small comparison reuses the demo
+        recording's compiled programs).
       rot_gains: the impedance controller's orientation stiffness and damping.
 
     Returns:
@@ -662,7 +671,7 @@ def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None,
     if not scenes:
         raise ValueError("scenes must not be empty")
     n_ep = 2 * len(scenes)
-    bucket = n_ep if bucket is None else bucket
+    bucket = max(n_ep, len(demos.specs)) if bucket is None else bucket
     results = [transfer(demos, s.board_offset) for s in scenes]
     poses = np.stack([p for _, base in results for p in (base, np.asarray(_.mean_poses))])
     q, jac, perr = (np.asarray(a)[:n_ep] for a in plan_jit(_pad_batch(poses.astype(np.float32),
@@ -719,7 +728,14 @@ def _summary(comp: Comparison, demos: Demonstrations) -> dict:
                       mean_pressing_force_n=float(demos.force[k][demos.force[k] > FORCE_THRESHOLD]
                                                   .mean()))
                  for k, s in enumerate(demos.specs)]
-    return dict(episodes=rows, demos=demo_rows)
+    wipe = [slice(n // 3, 2 * n // 3) for n in comp.reference_length]
+    kzz = np.array([np.median(g[w, 2, 2]) for g, w in zip(comp.gains, wipe)])
+    eig = np.array([np.median(np.linalg.eigvalsh(0.5 * (g[w] + np.swapaxes(g[w], -1, -2))),
+                              axis=0) for g, w in zip(comp.gains, wipe)])
+    ffz = np.array([np.median(f[w, 2]) for f, w in zip(comp.mean_force, wipe)])
+    gains = dict(kp_zz_wiping_n_per_m=kzz.tolist(), kp_eigenvalues_wiping_n_per_m=eig.tolist(),
+                 feed_forward_z_wiping_n=ffz.tolist())
+    return dict(episodes=rows, demos=demo_rows, learned=gains)
 
 
 def table_markdown(summary: dict) -> str:
@@ -746,6 +762,19 @@ def table_markdown(summary: dict) -> str:
     lines.append(f"Demonstrations replayed in their own scene: erased {erased}; pressing force "
                  f"{forces} N. Erasing needs a normal force above {FORCE_THRESHOLD:g} N under "
                  f"the eraser.")
+    learned = summary.get("learned")
+    if learned:
+        def span(values, fmt="{:.0f}"):
+            lo, hi = (fmt.format(float(v) + 0.0) for v in (np.min(values), np.max(values)))
+            return lo if lo == hi else f"{lo} to {hi}"
+
+        eig = np.round(np.asarray(learned["kp_eigenvalues_wiping_n_per_m"]), 1) + 0.0
+        lines.append("")
+        lines.append(f"Learned while wiping (middle third of the reference timeline, median over "
+                     f"time; range over the scenes): K_p eigenvalues "
+                     f"{', '.join(span(eig[:, i]) for i in range(3))} N/m (prior {KP0:g} N/m); "
+                     f"vertical K_p,zz {span(learned['kp_zz_wiping_n_per_m'])} N/m; feed-forward "
+                     f"force u_z {span(learned['feed_forward_z_wiping_n'], '{:.1f}')} N.")
     return "\n".join(lines)
 
 
