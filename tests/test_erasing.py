@@ -47,6 +47,12 @@ def test_commanded_demos_follow_the_board_and_bad_input_is_rejected():
         erasing.commanded_poses(erasing.DEMO_SPECS[1], n_waypoints=40)
     with pytest.raises(ValueError, match="scenes"):
         erasing.compare(None, [])
+    with pytest.raises(ValueError, match=r"scenes\[1\].board_offset"):
+        erasing.compare(None, [(0.03, (0, 0, 0)), (0.03, (0, 0))])
+    with pytest.raises(ValueError, match=r"scenes\[0\].grasp_height"):
+        erasing.compare(None, [(float("nan"), (0, 0, 0))])
+    with pytest.raises(ValueError, match="mode"):
+        erasing.run_experiment("huge", "unused")
     with pytest.raises(ValueError, match="bucket"):
         erasing._pad_batch(np.zeros((6, 2)), 5)
 
@@ -81,6 +87,14 @@ def test_erasing_metrics_match_a_numpy_loop():
     np.testing.assert_array_equal(np.asarray(got), want)
     np.testing.assert_allclose(np.asarray(got_t), want_t, atol=1e-6)
     assert 0 < want.mean() < 1  # the case is not trivial
+    # batched (vmap) equals one at a time
+    batch = [np.stack([a, a[::-1]]).astype(np.float32) for a in (force, pos, rot)]
+    got_bt, got_b = jax.vmap(erasing.erasing_metrics, in_axes=(0, 0, 0, None))(
+        *batch, marks.astype(np.float32))
+    rev_t, rev = _metrics_reference(force[::-1], pos[::-1], rot[::-1], marks,
+                                    erasing.FORCE_THRESHOLD)
+    np.testing.assert_array_equal(np.asarray(got_b), np.stack([want, rev]))
+    np.testing.assert_allclose(np.asarray(got_bt), np.stack([want_t, rev_t]), atol=1e-6)
 
 
 def test_replaying_each_demo_in_its_own_scene_erases_and_forces_are_jt_consistent(demos):
@@ -138,3 +152,18 @@ def test_cli_erase_toy_writes_the_table_figure_and_json(demos, tmp_path, capsys)
     assert "impedance" in text and "kinematic" in text
     for name in ("erasing.md", "erasing.json", "erasing.png"):
         assert (out / name).stat().st_size > 200
+
+
+@pytest.mark.slow
+def test_full_experiment_baseline_fails_and_impedance_erases_when_the_eraser_is_held_higher(
+        tmp_path):
+    summary = erasing.run_experiment("full", str(tmp_path))
+    rows = summary["episodes"]
+    assert all(r["finite"] for r in rows)
+    for r in rows:
+        if r["controller"] == "impedance":
+            assert r["erased_fraction"] > 0.9, r
+        elif r["grasp_height_m"] >= 0.01:
+            assert r["erased_fraction"] < 0.1, r
+        else:
+            assert r["erased_fraction"] > 0.9, r  # held as in the demos, the baseline erases too

@@ -667,7 +667,16 @@ def compare(demos: Demonstrations, scenes, bucket: Optional[int] = None,
     Returns:
       :class:`Comparison`.
     """
-    scenes = tuple(Scene(float(s[0]), tuple(float(a) for a in s[1])) for s in scenes)
+    checked = []
+    for i, s in enumerate(scenes):
+        height, offset = float(s[0]), np.asarray(s[1], float)
+        if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+            raise ValueError(f"scenes[{i}].board_offset must be 3 finite numbers (m), got {s[1]!r}")
+        if not (np.isfinite(height) and abs(height) <= 0.1):
+            raise ValueError(f"scenes[{i}].grasp_height must be finite and within 0.1 m, "
+                             f"got {height!r}")
+        checked.append(Scene(height, tuple(float(a) for a in offset)))
+    scenes = tuple(checked)
     if not scenes:
         raise ValueError("scenes must not be empty")
     n_ep = 2 * len(scenes)
