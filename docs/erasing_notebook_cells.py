@@ -56,13 +56,16 @@ ax_f.legend(fontsize=8)
 plt.show()
 
 # %%
-# the learned vertical stiffness drops while wiping: the force term takes over
-length = int(comp.reference_length[0])
+# learned vertical stiffness and feed-forward force along the reference timeline: the demos all
+# pressed with a similar force, so K_p,zz stays near the prior; the feed-forward force u_z does
+# the pressing, and the eraser held higher only costs K_p,zz x (height) of it
 kp_zz = comp.gains[0, :, 2, 2]
-plt.figure(figsize=(7, 2.5))
-plt.plot(np.arange(len(kp_zz)) * erasing.CONTROL_DT, kp_zz, label="learned $K_{p,zz}$")
-plt.axhline(erasing.KP0, color="k", ls=":", label="prior gain")
-plt.xlabel("time (s)")
-plt.ylabel("N/m")
-plt.legend(fontsize=8)
+u_z = comp.mean_force[0, :, 2]
+tc = np.arange(len(kp_zz)) * erasing.CONTROL_DT
+fig, ax = plt.subplots(figsize=(7, 2.5))
+ax.plot(tc, kp_zz, label="learned $K_{p,zz}$ (N/m)")
+ax.axhline(erasing.KP0, color="k", ls=":", label="prior gain")
+ax.plot(tc, 10 * u_z, label=r"feed-forward $10\,\bar u_z$ (N)")
+ax.set_xlabel("time (s)")
+ax.legend(fontsize=8)
 plt.show()
