@@ -1,6 +1,8 @@
 """Simulated manipulation tasks in MuJoCo MJX (the registration core never imports this).
 
 ``tpsn_jax.sim.insertion`` is the PR2 needle-insertion task of the TPSN paper;
+``tpsn_jax.sim.erasing`` is the whiteboard-erasing task (force-based
+manipulation with learned variable impedance, seed 001 §2.6);
 ``tpsn_jax.sim.episodes`` runs batches of registration + transfer + physics
 episodes; ``tpsn_jax.sim.model`` builds the scene's MJCF.
 """
