@@ -28,7 +28,13 @@ same forward values:
   which fixed point is reached.  ``result.corr``, ``cost`` and ``trace`` are
   returned without gradient in this mode.
 
-Measured trade-offs (time, memory) are in ``benchmarks/bench_gradients.py``.
+Measured trade-offs (``benchmarks/bench_gradients.py``, results in
+``benchmarks/results/gradients_cpu.json``; 2-core CPU, float32, 3-D TPS-RPM,
+n = m = 200, 80 outer iterations, 10 Sinkhorn sweeps): XLA temporary memory of
+the gradient program 339 MiB unrolled, 4.7 MiB with remat, 5.5 MiB implicit;
+one gradient 1.25 s, 1.67 s and 0.12 s (the forward pass alone 0.11 s).
+Remat trades about 1.3x the time for 70x less memory; implicit is both
+cheaper and lighter but differentiates the final stage only.
 """
 
 from __future__ import annotations
