@@ -1,0 +1,468 @@
+"""Point clouds in and out: loading, mesh sampling, downsampling, normals, normal sites, padding.
+
+Everything here is host-side NumPy preprocessing (float64 internally, float32
+out unless asked): it runs once per scene before registration, so it is not
+traced.  Units are whatever the files hold; the registration defaults assume
+metres.
+
+* :func:`load_cloud` reads ``.ply``, ``.obj``, ``.stl``, ``.off`` (through
+  trimesh; meshes give their vertices, or ``n_points`` surface samples),
+  ``.npy``, ``.npz`` and whitespace-separated text (``.xyz``, ``.txt``,
+  ``.pts``; 3 columns, or 6 with normals).
+* :func:`sample_surface` samples a mesh's surface with face normals.
+* :func:`voxel_downsample` keeps one centroid per occupied voxel.
+* :func:`estimate_normals` fits PCA normals within a radius and orients them
+  (towards a viewpoint, or away from the centroid), flagging normals whose
+  sign the rule cannot decide.
+* :func:`select_normal_sites` is the paper's site selection (e.g. table points
+  within 5 cm of any object point).
+* :func:`pad_clouds` pads a list of clouds into one masked batch whose size is
+  a bucket (powers of two by default), so a stream of clouds of different
+  sizes recompiles only a few times.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple, Optional, Sequence
+
+import numpy as np
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
+TEXT_SUFFIXES = (".xyz", ".txt", ".pts", ".csv")
+ARRAY_SUFFIXES = (".npy", ".npz")
+
+
+class Cloud(NamedTuple):
+    """A point cloud, optionally with one normal per point.
+
+    Attributes:
+      points: ``(n, d)`` coordinates (file units).
+      normals: ``(n, d)`` unit normals, or None.
+    """
+
+    points: np.ndarray
+    normals: Optional[np.ndarray] = None
+
+
+class Normals(NamedTuple):
+    """PCA normals.
+
+    Attributes:
+      normals: ``(n, d)`` unit normals (the orientation rule applied).
+      ambiguous: ``(n,)`` bool, True where the sign is not decided by the
+        rule (the normal is nearly perpendicular to the direction to the
+        viewpoint / from the centroid, no rule was given, or fewer than
+        ``d`` neighbours fix a plane).  Pass ``sign_invariant=True`` to the
+        normal methods when any are ambiguous.
+    """
+
+    normals: np.ndarray
+    ambiguous: np.ndarray
+
+
+class PaddedClouds(NamedTuple):
+    """A masked batch of clouds.
+
+    Attributes:
+      points: ``(b, N, d)`` clouds padded to the bucket size ``N`` (padding
+        repeats each cloud's first point, so padded rows stay finite).
+      mask: ``(b, N)`` bool, False on padding.
+      sizes: ``(b,)`` int, the number of valid points of each cloud.
+    """
+
+    points: np.ndarray
+    mask: np.ndarray
+    sizes: np.ndarray
+
+
+def _points_array(value, name, dims=(2, 3)) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real (n, d) array, got {type(value).__name__}") from err
+    if arr.ndim != 2 or arr.shape[1] not in dims:
+        raise ValueError(f"{name} must be (n, d) with d in {dims}, got shape {tuple(arr.shape)}")
+    if arr.shape[0] == 0:
+        raise ValueError(f"{name} is empty: got shape {tuple(arr.shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def _positive(value, name) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a positive number, got {type(value).__name__}")
+    v = float(value)
+    if not np.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be > 0, got {v}")
+    return v
+
+
+def _unit(v):
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(norm > 0, norm, 1.0)
+
+
+def load_mesh(path):
+    """Loads a mesh file (``.ply``, ``.obj``, ``.stl``, ``.off``, ...) as a ``trimesh.Trimesh``.
+
+    Scenes with several geometries are concatenated into one mesh.
+
+    Raises:
+      FileNotFoundError: the file does not exist.
+      ValueError: the file holds no triangles.
+    """
+    import trimesh
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no such file: {path}")
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False)
+    except Exception as err:  # trimesh raises many types on malformed files
+        raise ValueError(f"could not read a mesh from {path}: {err}") from err
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise ValueError(f"{path} holds no triangles (a point cloud? use load_cloud)")
+    return loaded
+
+
+def sample_surface(mesh, n_points: int, *, seed: int = 0, even: bool = False) -> Cloud:
+    """Samples ``n_points`` points on a mesh's surface, each with its face's unit normal.
+
+    Args:
+      mesh: a ``trimesh.Trimesh`` (or a path, loaded with :func:`load_mesh`).
+      n_points: number of samples (area-weighted, random with ``seed``).
+      seed: random seed (deterministic output).
+      even: if True, rejection-sample for a roughly even spacing (may return
+        fewer points than asked).
+
+    Returns:
+      A :class:`Cloud` with float64 ``(n_points, 3)`` points and normals.
+    """
+    import trimesh
+
+    if not isinstance(mesh, trimesh.Trimesh):
+        mesh = load_mesh(mesh)
+    if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 1:
+        raise ValueError(f"n_points must be a positive int, got {n_points!r}")
+    if even:
+        pts, faces = trimesh.sample.sample_surface_even(mesh, int(n_points), seed=seed)
+    else:
+        pts, faces = trimesh.sample.sample_surface(mesh, int(n_points), seed=seed)
+    return Cloud(np.asarray(pts, float), _unit(np.asarray(mesh.face_normals[faces], float)))
+
+
+def load_cloud(path, *, n_points: Optional[int] = None, seed: int = 0) -> Cloud:
+    """Reads a point cloud (with normals when the file has them).
+
+    Meshes (``.ply`` / ``.obj`` / ``.stl`` / ``.off``): with ``n_points``,
+    that many surface samples with face normals (:func:`sample_surface`);
+    without, the vertices with trimesh's vertex normals.  A ``.ply`` without
+    faces is read as a point cloud.  ``.npy``: an ``(n, d)`` array, or
+    ``(n, 2d)`` with normals in the last columns.  ``.npz``: the arrays
+    ``points`` (else ``source``, else the first array) and ``normals`` if
+    present.  Text (``.xyz``, ``.txt``, ``.pts``, ``.csv``): rows of 3
+    coordinates, or 6 with normals (commas or whitespace).
+
+    Args:
+      path: file path.
+      n_points: number of surface samples for meshes (None: vertices).
+      seed: sampling seed.
+
+    Returns:
+      A :class:`Cloud` (float64 arrays).
+
+    Raises:
+      FileNotFoundError: missing file.
+      ValueError: unknown suffix or contents that are not a cloud.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no such file: {path}")
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix in MESH_SUFFIXES:
+        import trimesh
+
+        try:
+            loaded = trimesh.load(path, process=False)
+        except Exception as err:
+            raise ValueError(f"could not read {path}: {err}") from err
+        if isinstance(loaded, trimesh.Scene):
+            loaded = loaded.to_geometry() if hasattr(loaded, "to_geometry") else loaded.dump(concatenate=True)
+        if isinstance(loaded, trimesh.PointCloud):
+            pts = np.asarray(loaded.vertices, float)
+            return Cloud(_points_array(pts, path), None)
+        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
+            raise ValueError(f"{path} holds no points")
+        if n_points is not None:
+            return sample_surface(loaded, n_points, seed=seed)
+        pts = np.asarray(loaded.vertices, float)
+        nrm = _unit(np.asarray(loaded.vertex_normals, float)) if len(loaded.faces) else None
+        return Cloud(_points_array(pts, path), nrm)
+    if suffix == ".npy":
+        arr = np.load(path, allow_pickle=False)
+        return _split_columns(arr, path)
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as data:
+            keys = list(data.keys())
+            if not keys:
+                raise ValueError(f"{path} holds no arrays")
+            key = next((k for k in ("points", "source", "cloud") if k in keys), keys[0])
+            pts = _points_array(data[key], f"{path}['{key}']")
+            nrm = None
+            if "normals" in keys:
+                nrm = _points_array(data["normals"], f"{path}['normals']")
+                if nrm.shape != pts.shape:
+                    raise ValueError(f"{path}: normals {nrm.shape} do not match points {pts.shape}")
+                nrm = _unit(nrm)
+            return Cloud(pts, nrm)
+    if suffix in TEXT_SUFFIXES:
+        try:
+            with open(path) as fh:
+                text = fh.read().replace(",", " ")
+            rows = [line.split() for line in text.splitlines()
+                    if line.strip() and not line.lstrip().startswith("#")]
+            arr = np.array(rows, dtype=float)
+        except ValueError as err:
+            raise ValueError(f"{path} is not a table of numbers: {err}") from err
+        return _split_columns(arr, path)
+    raise ValueError(f"unknown point-cloud format {suffix!r} for {path}; expected one of "
+                     f"{MESH_SUFFIXES[:4] + ARRAY_SUFFIXES + TEXT_SUFFIXES}")
+
+
+def _split_columns(arr, path) -> Cloud:
+    arr = np.asarray(arr, float)
+    if arr.ndim == 2 and arr.shape[1] in (4, 6):
+        d = arr.shape[1] // 2
+        return Cloud(_points_array(arr[:, :d], path), _unit(_points_array(arr[:, d:], path)))
+    return Cloud(_points_array(arr, path), None)
+
+
+def save_cloud(path, points, normals=None) -> None:
+    """Writes a cloud: ``.npy`` (points, or points and normals side by side), ``.npz``
+    (``points``, ``normals``), text (``.xyz`` / ``.txt``; 3 or 6 columns) or ``.ply``."""
+    path = os.fspath(path)
+    pts = _points_array(points, "points")
+    nrm = None if normals is None else _points_array(normals, "normals")
+    if nrm is not None and nrm.shape != pts.shape:
+        raise ValueError(f"normals must have the shape of points {pts.shape}, got {nrm.shape}")
+    suffix = os.path.splitext(path)[1].lower()
+    table = pts if nrm is None else np.concatenate([pts, nrm], axis=1)
+    if suffix == ".npy":
+        np.save(path, table)
+    elif suffix == ".npz":
+        np.savez(path, points=pts, **({} if nrm is None else {"normals": nrm}))
+    elif suffix in TEXT_SUFFIXES:
+        np.savetxt(path, table, fmt="%.9g")
+    elif suffix == ".ply":
+        import trimesh
+
+        if pts.shape[1] != 3:
+            raise ValueError("a .ply cloud needs 3-D points")
+        trimesh.PointCloud(pts).export(path)
+    else:
+        raise ValueError(f"unknown output format {suffix!r}; use .npy, .npz, .xyz/.txt or .ply")
+
+
+def voxel_downsample(points, voxel_size: float, *, normals=None):
+    """One point per occupied voxel: the centroid of the points inside it.
+
+    Args:
+      points: ``(n, d)`` cloud.
+      voxel_size: voxel edge length (cloud units), ``> 0``; the grid is
+        anchored at the cloud's minimum corner.
+      normals: optional ``(n, d)`` normals, averaged per voxel and
+        renormalised (a voxel whose normals cancel keeps its first normal).
+
+    Returns:
+      ``(k, d)`` centroids in order of first appearance (and ``(k, d)``
+      normals when given, as a :class:`Cloud`; else just the array).
+    """
+    pts = _points_array(points, "points")
+    size = _positive(voxel_size, "voxel_size")
+    keys = np.floor((pts - pts.min(axis=0)) / size).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(first)  # voxels in order of first appearance
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    label = rank[inverse]
+    k = len(first)
+    count = np.bincount(label, minlength=k).astype(float)
+    cent = np.stack([np.bincount(label, pts[:, a], minlength=k) for a in range(pts.shape[1])], 1)
+    cent /= count[:, None]
+    if normals is None:
+        return cent
+    nrm = _points_array(normals, "normals")
+    if nrm.shape != pts.shape:
+        raise ValueError(f"normals must have the shape of points {pts.shape}, got {nrm.shape}")
+    summed = np.stack([np.bincount(label, nrm[:, a], minlength=k) for a in range(pts.shape[1])], 1)
+    fallback = nrm[first[order]]
+    norm = np.linalg.norm(summed, axis=1, keepdims=True)
+    out = np.where(norm > 1e-9 * count[:, None], summed / np.where(norm > 0, norm, 1.0), _unit(fallback))
+    return Cloud(cent, out)
+
+
+def _neighbour_blocks(pts, radius, block=1024):
+    """Yields ``(rows, within)``: boolean ``(len(rows), n)`` neighbourhoods (chunked, O(n^2))."""
+    r2 = radius * radius
+    sq = np.sum(pts * pts, axis=1)
+    for start in range(0, len(pts), block):
+        rows = np.arange(start, min(start + block, len(pts)))
+        d2 = sq[rows, None] + sq[None, :] - 2.0 * pts[rows] @ pts.T
+        yield rows, d2 <= r2
+
+
+def estimate_normals(points, radius: float, *, orient: Optional[str] = "centroid",
+                     viewpoint=None, min_neighbors: int = 3,
+                     ambiguity_cos: float = 0.1) -> Normals:
+    """PCA normals: the least-variance axis of each point's neighbours within ``radius``.
+
+    Orientation rules: ``"centroid"`` (default) points each normal away from
+    the cloud's centroid (closed objects); ``"viewpoint"`` towards
+    ``viewpoint`` (a sensor position: single-view scans, tables); None
+    leaves the PCA sign and flags every normal as ambiguous.  A normal is
+    also flagged when ``|cos|`` between it and the orientation direction is
+    below ``ambiguity_cos`` (the rule barely decides), or when fewer than
+    ``min_neighbors`` neighbours (the point included) fix a plane, in which
+    case the normal falls back to the orientation direction itself.
+
+    Neighbour search is brute force in blocks (``O(n^2)`` time, ``O(n)``
+    memory per block): fine for the few thousand points registration uses;
+    :func:`voxel_downsample` larger scans first.
+
+    Args:
+      points: ``(n, d)`` cloud, ``d`` in {2, 3}.
+      radius: neighbourhood radius (cloud units), ``> 0``.
+      orient: ``"centroid"``, ``"viewpoint"`` or None.
+      viewpoint: ``(d,)`` sensor position for ``orient="viewpoint"``.
+      min_neighbors: neighbours needed for a PCA normal (``>= d``).
+      ambiguity_cos: threshold of the sign-ambiguity flag.
+
+    Returns:
+      :class:`Normals` with float64 ``(n, d)`` unit normals and the ``(n,)`` flag.
+    """
+    pts = _points_array(points, "points")
+    n, d = pts.shape
+    rad = _positive(radius, "radius")
+    if orient not in ("centroid", "viewpoint", None):
+        raise ValueError(f"orient must be 'centroid', 'viewpoint' or None, got {orient!r}")
+    if isinstance(min_neighbors, bool) or not isinstance(min_neighbors, (int, np.integer)) or min_neighbors < d:
+        raise ValueError(f"min_neighbors must be an int >= {d}, got {min_neighbors!r}")
+    if orient == "viewpoint":
+        if viewpoint is None:
+            raise ValueError("viewpoint is required with orient='viewpoint'")
+        vp = np.asarray(viewpoint, float)
+        if vp.shape != (d,) or not np.all(np.isfinite(vp)):
+            raise ValueError(f"viewpoint must be a finite ({d},) point, got shape {vp.shape}")
+        ref = _unit(vp[None, :] - pts)
+    else:
+        ref = _unit(pts - pts.mean(axis=0)[None, :])
+    normals = np.zeros_like(pts)
+    enough = np.zeros(n, bool)
+    for rows, within in _neighbour_blocks(pts, rad):
+        for r, nb in zip(rows, within):
+            idx = np.flatnonzero(nb)
+            if len(idx) < min_neighbors:
+                continue
+            q = pts[idx] - pts[idx].mean(axis=0)
+            _, vecs = np.linalg.eigh(q.T @ q)
+            normals[r] = vecs[:, 0]
+            enough[r] = True
+    fallback = np.where(np.linalg.norm(ref, axis=1, keepdims=True) > 0, ref,
+                        np.eye(d)[d - 1][None, :])
+    normals = np.where(enough[:, None], normals, fallback)
+    cos = np.sum(normals * ref, axis=1)
+    if orient is None:
+        return Normals(_unit(normals), np.ones(n, bool))
+    normals = np.where(cos[:, None] < 0, -normals, normals)
+    ambiguous = (np.abs(cos) < ambiguity_cos) | ~enough
+    return Normals(_unit(normals), ambiguous)
+
+
+def select_normal_sites(points, near, radius: float = 0.05):
+    """The paper's normal-site rule: the points within ``radius`` of any point of ``near``.
+
+    For a tabletop scene, ``points`` is the table and ``near`` the object:
+    the table normals next to the object are the ones that constrain it.
+
+    Args:
+      points: ``(n, d)`` candidate sites.
+      near: ``(m, d)`` reference cloud (same units).
+      radius: distance threshold (default 5 cm for metre clouds).
+
+    Returns:
+      ``(n,)`` bool mask of the selected sites.
+    """
+    pts = _points_array(points, "points")
+    ref = _points_array(near, "near")
+    if ref.shape[1] != pts.shape[1]:
+        raise ValueError(f"near must be (m, {pts.shape[1]}) like points, got {ref.shape}")
+    rad = _positive(radius, "radius")
+    out = np.zeros(len(pts), bool)
+    sq_ref = np.sum(ref * ref, axis=1)
+    for start in range(0, len(pts), 1024):
+        blk = pts[start:start + 1024]
+        d2 = np.sum(blk * blk, axis=1)[:, None] + sq_ref[None, :] - 2.0 * blk @ ref.T
+        out[start:start + 1024] = np.min(d2, axis=1) <= rad * rad
+    return out
+
+
+def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 8) -> int:
+    """The padded size for ``n`` points: the smallest bucket ``>= n``.
+
+    Default buckets are the powers of two from ``minimum`` (so clouds of 100
+    to 128 points share one compiled shape, and ``log2`` of the size range
+    bounds the number of compiles).
+
+    Raises:
+      ValueError: ``n`` exceeds the largest explicit bucket.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    if buckets is None:
+        return max(int(minimum), 1 << int(np.ceil(np.log2(n))))
+    sizes = sorted(int(b) for b in buckets)
+    for b in sizes:
+        if b >= n:
+            return b
+    raise ValueError(f"a cloud of {n} points exceeds the largest bucket {sizes[-1]}")
+
+
+def pad_clouds(clouds, *, size: Optional[int] = None, buckets: Optional[Sequence[int]] = None,
+               dtype=np.float32) -> PaddedClouds:
+    """Pads clouds of different sizes into one masked batch.
+
+    Args:
+      clouds: a sequence of ``(n_i, d)`` clouds of one dimension ``d``.
+      size: padded size ``N`` (default: :func:`bucket_size` of the largest);
+        ``ValueError`` if a cloud is larger.
+      buckets: explicit bucket sizes for the default ``size``.
+      dtype: output dtype of the points.
+
+    Returns:
+      :class:`PaddedClouds` ``(b, N, d)`` points, ``(b, N)`` mask, ``(b,)`` sizes.
+    """
+    if isinstance(clouds, np.ndarray) and clouds.ndim == 3:
+        clouds = list(clouds)
+    if not isinstance(clouds, (list, tuple)) or len(clouds) == 0:
+        raise ValueError("clouds must be a non-empty list of (n, d) arrays")
+    arrs = [_points_array(c, f"clouds[{i}]") for i, c in enumerate(clouds)]
+    d = arrs[0].shape[1]
+    for i, a in enumerate(arrs):
+        if a.shape[1] != d:
+            raise ValueError(f"clouds[{i}] has dimension {a.shape[1]}, clouds[0] has {d}")
+    sizes = np.array([len(a) for a in arrs])
+    big = int(sizes.max())
+    if size is None:
+        size = bucket_size(big, buckets)
+    elif isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < big:
+        raise ValueError(f"size must be an int >= the largest cloud ({big}), got {size!r}")
+    out = np.empty((len(arrs), int(size), d), dtype)
+    mask = np.zeros((len(arrs), int(size)), bool)
+    for i, a in enumerate(arrs):
+        out[i, :len(a)] = a
+        out[i, len(a):] = a[0]
+        mask[i, :len(a)] = True
+    return PaddedClouds(out, mask, sizes)
