@@ -51,5 +51,12 @@ from tpsn_jax._src.transfer import transfer_demos as transfer_demos
 from tpsn_jax._src.tps import affine_spline as affine_spline
 from tpsn_jax._src.tps import fit_tps as fit_tps
 
+# ---- high-level API: register() and point clouds ----
+from tpsn_jax._src.register import Registration as Registration
+from tpsn_jax._src.register import register as register
+from tpsn_jax._src.register import register_batch as register_batch
+from tpsn_jax import clouds as clouds  # noqa: E402
+# ---- end high-level API ----
+
 __version__ = "0.1.0"
 

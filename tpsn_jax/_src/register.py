@@ -1,0 +1,569 @@
+r"""``register(source, target)``: one call for every registration method, a result that warps anything.
+
+:func:`register` dispatches to the functional API (:func:`~tpsn_jax.fit_tps`,
+:func:`~tpsn_jax.tps_rpm`, :func:`~tpsn_jax.tps_rpm_bij`,
+:func:`~tpsn_jax.fit_tpsn`, :func:`~tpsn_jax.tpsn_rpm`,
+:func:`~tpsn_jax.tps_rpm_then_tpsn`, :func:`~tpsn_jax.tps_rpma`) with the
+same defaults (metre-scale tabletop scenes) and returns a
+:class:`Registration`: a pytree whose ``transform`` applies the warp to *any*
+points (not only the source), with Jacobians, normals, poses and vectors, and
+which saves to / loads from ``.npz``.
+
+With ``normalize=True`` both clouds are mapped to the unit box
+``p' = (p - c) / s`` (``c`` the centre of the union's bounding box, ``s`` its
+largest side), registered there, and the result is the warp
+``p -> s f((p - c) / s) + c`` in the original units (a
+:class:`~tpsn_jax.Composition` of two :class:`~tpsn_jax.AffineMap` and the
+spline).  Hyper-parameters are then in unit-box units; use it for clouds far
+from metre scale (millimetre CAD meshes, say).  Normals are unchanged by the
+(uniform) scaling.
+
+:func:`register_batch` registers many sources against one target in one
+``vmap``: sources of different sizes are padded to one bucket with masks
+(:func:`tpsn_jax.clouds.pad_clouds`), so the batch equals the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tpsn_jax._src import anneal, clouds, normal_anneal, normals, tps, trajectory, validate
+from tpsn_jax._src.linalg import einsum
+
+METHODS = ("tps", "tps-rpm", "tps-rpm-bij", "tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
+NORMAL_METHODS = ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
+KNOWN_CORRESPONDENCE = ("tps", "tpsn")
+
+_FUNCTIONS = {
+    "tps": tps.fit_tps, "tps-rpm": anneal.tps_rpm, "tps-rpm-bij": anneal.tps_rpm_bij,
+    "tpsn": normals.fit_tpsn, "tpsn-rpm": normal_anneal.tpsn_rpm,
+    "tps-rpm-then-tpsn": normal_anneal.tps_rpm_then_tpsn, "tps-rpma": normal_anneal.tps_rpma,
+}
+# arguments register supplies itself (positional data of the functional API)
+_SUPPLIED = {"x", "y", "x_sites", "x_normals", "y_sites", "y_normals", "sites", "normals",
+             "target_normals", "normalize"}
+_DEFAULTS = {"tps": dict(bend_coef=1e-4), "tpsn": dict(bend_coef=1e-4),
+             "tps-rpma": dict(eps=0.01)}
+
+
+def _static(**kw):
+    return dataclasses.field(metadata=dict(static=True), **kw)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Registration:
+    """The result of :func:`register` (a pytree; ``method`` and ``batch_size`` are static).
+
+    Attributes:
+      warp: the source -> target warp: a :class:`~tpsn_jax.ThinPlateSpline`,
+        a :class:`~tpsn_jax.TPSNSpline`, or their :class:`~tpsn_jax.Composition`
+        with the unit-box normalisation.
+      inverse: the target -> source warp of ``tps-rpm-bij``, else None.
+      correspondence: ``(n, m)`` soft correspondence (``tps``/``tpsn``: the
+        identity of the given pairs); zero rows on padded source points.
+      normal_correspondence: ``(k, k')`` normal correspondence of the normal
+        methods (``tpsn``: identity), else None.
+      cost: objective terms of the final fit (see each method; ``tps``:
+        ``[data, bend, rot]``, ``tpsn``: ``[data, normal, bend, rot]``).
+      trace: annealing trace (:class:`~tpsn_jax.RPMTrace` /
+        :class:`~tpsn_jax.TPSNTrace`), None for known correspondences.
+      source_mask: ``(n,)`` bool, False on padded source rows.
+      method: the method name.
+      batch_size: None, or the leading batch axis of every array
+        (:func:`register_batch`).
+    """
+
+    warp: Any
+    inverse: Any
+    correspondence: jax.Array
+    normal_correspondence: Optional[jax.Array]
+    cost: jax.Array
+    trace: Any
+    source_mask: jax.Array
+    method: str = _static(default="tps-rpm-bij")
+    batch_size: Optional[int] = _static(default=None)
+
+    # ---- applying the warp -------------------------------------------------------------
+    @property
+    def dim(self) -> int:
+        """Spatial dimension ``d``."""
+        return int(_first_array(self.warp).shape[-1])
+
+    @property
+    def total_cost(self) -> jax.Array:
+        """Sum of :attr:`cost` (lower is better; ``(b,)`` when batched)."""
+        return jnp.sum(self.cost, axis=-1)
+
+    def _points(self, points, name="points"):
+        arr = validate.array(points, name)
+        if arr.ndim < 1 or arr.shape[-1] != self.dim:
+            raise ValueError(f"{name} must be (..., {self.dim}), got shape {tuple(arr.shape)}")
+        return arr
+
+    def _map(self, fn, *args):
+        if self.batch_size is None:
+            return fn(self.warp, *args)
+        return jax.vmap(lambda w: fn(w, *args))(self.warp)
+
+    def transform(self, points) -> jax.Array:
+        """Warps any points: ``(..., d) -> (..., d)`` (``(b, ..., d)`` when batched)."""
+        return self._map(trajectory.warp_points, self._points(points))
+
+    __call__ = transform
+
+    def jacobian(self, points) -> jax.Array:
+        """``(..., d, d)`` Jacobians ``J[g, a] = d f_g / d x_a`` at ``(..., d)`` points."""
+        return self._map(trajectory.warp_jacobian, self._points(points))
+
+    def transform_vectors(self, points, vectors) -> jax.Array:
+        """Tangent vectors (forces, velocities) at ``points`` (before warping): ``J_f(p) u``."""
+        return self._map(trajectory.warp_vectors, self._points(points), vectors)
+
+    def transform_normals(self, points, normals, *, normalize: bool = True) -> jax.Array:
+        """Normals at ``points`` mapped as in the paper (eq. 9): ``J_f(p) u``, unit length
+        if ``normalize`` (``(..., d)``)."""
+        out = self.transform_vectors(points, normals)
+        if normalize:
+            norm = jnp.linalg.norm(out, axis=-1, keepdims=True)
+            out = out / jnp.maximum(norm, jnp.finfo(out.dtype).tiny)
+        return out
+
+    def transform_poses(self, poses, *, orthogonalize: Optional[str] = "cross") -> jax.Array:
+        """``(..., d+1, d+1)`` homogeneous poses: positions by ``f``, rotations by ``J_f R``
+        orthonormalised (see :func:`~tpsn_jax.warp_poses`)."""
+        return self._map(lambda w, p: trajectory.warp_poses(w, p, orthogonalize=orthogonalize),
+                         poses)
+
+    def __getitem__(self, index) -> "Registration":
+        """The ``index``-th registration of a batch."""
+        if self.batch_size is None:
+            raise TypeError("only a batched Registration (register_batch) can be indexed")
+        item = jax.tree.map(lambda a: a[index], self)
+        return dataclasses.replace(item, batch_size=None)
+
+    def __len__(self) -> int:
+        if self.batch_size is None:
+            raise TypeError("len() of an unbatched Registration")
+        return self.batch_size
+
+    def __repr__(self) -> str:
+        shape = self.correspondence.shape
+        kind = type(_core_warp(self.warp)).__name__
+        normalised = isinstance(self.warp, trajectory.Composition)
+        try:
+            cost = np.asarray(self.total_cost)
+            cost_s = (f"{float(cost):.4g}" if cost.ndim == 0 else
+                      "[" + ", ".join(f"{c:.3g}" for c in cost[:4]) + (", ...]" if len(cost) > 4 else "]"))
+        except Exception:  # a tracer inside the user's transform
+            cost_s = "<traced>"
+        batch = "" if self.batch_size is None else f"batch_size={self.batch_size}, "
+        return (f"Registration(method={self.method!r}, {batch}d={self.dim}, "
+                f"n={shape[-2]} source -> m={shape[-1]} target points, warp={kind}"
+                f"{' (unit-box normalised)' if normalised else ''}, "
+                f"inverse={'yes' if self.inverse is not None else 'no'}, total_cost={cost_s})")
+
+    # ---- saving ---------------------------------------------------------------------------
+    def save(self, path) -> None:
+        """Writes every array and the warp's structure to an ``.npz`` (no pickle)."""
+        out = {"format": np.array(_FORMAT), "method": np.array(self.method),
+               "batch_size": np.array(-1 if self.batch_size is None else self.batch_size)}
+        for name in ("warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
+                     "source_mask"):
+            _encode(getattr(self, name), name, out)
+        np.savez(path, **out)
+
+    @classmethod
+    def load(cls, path) -> "Registration":
+        """Reads a :meth:`save` file (every spline type, compositions and traces)."""
+        with np.load(path, allow_pickle=False) as data:
+            flat = {k: data[k] for k in data.keys()}
+        if flat.get("format") is None or str(flat["format"]) != _FORMAT:
+            raise ValueError(f"{path} is not a saved tpsn_jax Registration")
+        batch = int(flat["batch_size"])
+        fields = {name: _decode(flat, name) for name in (
+            "warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
+            "source_mask")}
+        return cls(**fields, method=str(flat["method"]), batch_size=None if batch < 0 else batch)
+
+
+_FORMAT = "tpsn_jax.Registration/1"
+_TYPES = {"ThinPlateSpline": tps.ThinPlateSpline, "TPSNSpline": normals.TPSNSpline,
+          "AffineMap": trajectory.AffineMap, "RPMTrace": anneal.RPMTrace,
+          "TPSNTrace": normal_anneal.TPSNTrace}
+
+
+def _encode(obj, key, out):
+    if obj is None:
+        out[key + ".type"] = np.array("None")
+    elif isinstance(obj, trajectory.Composition):
+        out[key + ".type"] = np.array("Composition")
+        out[key + ".n"] = np.array(len(obj.warps))
+        for i, part in enumerate(obj.warps):
+            _encode(part, f"{key}.{i}", out)
+    elif type(obj).__name__ in _TYPES and isinstance(obj, _TYPES[type(obj).__name__]):
+        out[key + ".type"] = np.array(type(obj).__name__)
+        names = obj._fields if isinstance(obj, tuple) else [f.name for f in dataclasses.fields(obj)]
+        for name in names:
+            _encode(getattr(obj, name), f"{key}.{name}", out)
+    elif isinstance(obj, (jax.Array, np.ndarray, np.generic, float, int, bool)):
+        out[key + ".type"] = np.array("array")
+        out[key] = np.asarray(obj)
+    else:
+        raise TypeError(f"cannot save a {type(obj).__name__} in a Registration")
+
+
+def _decode(flat, key):
+    kind = str(flat[key + ".type"])
+    if kind == "None":
+        return None
+    if kind == "array":
+        return jnp.asarray(flat[key])
+    if kind == "Composition":
+        return trajectory.Composition(tuple(_decode(flat, f"{key}.{i}")
+                                            for i in range(int(flat[key + ".n"]))))
+    cls = _TYPES[kind]
+    names = cls._fields if issubclass(cls, tuple) else [f.name for f in dataclasses.fields(cls)]
+    return cls(*[_decode(flat, f"{key}.{name}") for name in names])
+
+
+def _core_warp(warp):
+    if isinstance(warp, trajectory.Composition):
+        return next(w for w in warp.warps if not isinstance(w, trajectory.AffineMap))
+    return warp
+
+
+def _first_array(warp):
+    core = _core_warp(warp)
+    return core.ctrl_nd
+
+
+# ---- normalisation ---------------------------------------------------------------------------
+def unit_box(x_nd, y_md, x_mask_n, y_mask_m):
+    """Centre and side of the masked union's bounding box: ``(c_d, s)`` (``s > 0``)."""
+    pts = jnp.concatenate([x_nd, y_md])
+    mask = jnp.concatenate([x_mask_n, y_mask_m])[:, None]
+    big = jnp.asarray(jnp.finfo(pts.dtype).max, pts.dtype)
+    lo = jnp.min(jnp.where(mask, pts, big), axis=0)
+    hi = jnp.max(jnp.where(mask, pts, -big), axis=0)
+    side = jnp.max(hi - lo)
+    side = jnp.where(side > 0, side, jnp.ones_like(side))
+    return 0.5 * (lo + hi), side
+
+
+def _wrap(f, centre, side):
+    d = centre.shape[0]
+    eye = jnp.eye(d, dtype=centre.dtype)
+    to_unit = trajectory.AffineMap(eye / side, -centre / side)
+    back = trajectory.AffineMap(eye * side, centre)
+    return trajectory.Composition((to_unit, f, back))
+
+
+# ---- cost terms of the known-correspondence fits ----------------------------------------------
+def _tps_cost(f, x_nd, y_nd, wt_n, bend, rot_d):
+    res = f(x_nd) - y_nd
+    lin_dev = f.aff_Dd[1:] - jnp.eye(x_nd.shape[1], dtype=x_nd.dtype)
+    return jnp.stack([jnp.sum(wt_n[:, None] * res * res), bend * f.bending_energy(),
+                      jnp.sum(rot_d[:, None] * lin_dev * lin_dev)])
+
+
+def _tpsn_cost(f, x_nd, y_nd, wt_n, s_kd, u_kd, v_kd, nwt_k, bend, rot_d):
+    base = _tps_cost(f, x_nd, y_nd, wt_n, bend, rot_d)
+    res_k = einsum("kga,ka->kg", f.jacobian(s_kd), u_kd) - v_kd
+    return jnp.stack([base[0], jnp.sum(nwt_k[:, None] * res_k * res_k), base[1], base[2]])
+
+
+# ---- argument handling ----------------------------------------------------------------------
+def _check_method(method):
+    if not isinstance(method, str) or method.replace("_", "-").lower() not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    return method.replace("_", "-").lower()
+
+
+def _check_options(method, options):
+    params = inspect.signature(_FUNCTIONS[method]).parameters
+    allowed = sorted(k for k, p in params.items() if k not in _SUPPLIED and
+                     p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD))
+    for key in options:
+        if key not in allowed:
+            raise TypeError(f"register(method={method!r}) got an unknown option {key!r}; "
+                            f"options of this method: {', '.join(allowed)}")
+    return dict(_DEFAULTS.get(method, {}), **options)
+
+
+def auto_normal_radius(points) -> float:
+    """4 times the median nearest-neighbour spacing of a cloud (a PCA radius that sees a patch)."""
+    pts = np.asarray(points, float)
+    best = np.full(len(pts), np.inf)
+    sq = np.sum(pts * pts, axis=1)
+    for start in range(0, len(pts), 1024):
+        blk = slice(start, start + 1024)
+        d2 = sq[blk, None] + sq[None, :] - 2.0 * pts[blk] @ pts.T
+        d2[np.arange(d2.shape[0]), np.arange(start, start + d2.shape[0])] = np.inf
+        best[blk] = np.min(d2, axis=1)
+    spacing = float(np.sqrt(np.maximum(np.median(best), 0.0)))
+    return 4.0 * spacing if spacing > 0 else 1.0
+
+
+def _normals_for(points, normals, sites, side, radius):
+    """``(sites, normals, ambiguous_any)`` of one side; ``normals="auto"`` estimates PCA normals."""
+    if isinstance(normals, str):
+        if normals != "auto":
+            raise ValueError(f"{side}_normals must be an array, 'auto' or None, got {normals!r}")
+        if not validate.is_concrete(points):
+            raise TypeError(f"{side}_normals='auto' needs concrete points (estimate the normals "
+                            "outside jit with tpsn_jax.clouds.estimate_normals)")
+        pts = np.asarray(points, float)
+        rad = auto_normal_radius(pts) if radius is None else radius
+        est = clouds.estimate_normals(pts, rad)
+        return jnp.asarray(pts, points.dtype), jnp.asarray(est.normals, points.dtype), bool(
+            np.any(est.ambiguous))
+    if normals is None:
+        raise ValueError(f"this method needs {side}_normals ((k, d) array or 'auto')")
+    if sites is None:
+        arr = validate.array(normals, f"{side}_normals", dtype=points.dtype)
+        if tuple(arr.shape) != tuple(points.shape):
+            raise ValueError(f"{side}_normals must be {tuple(points.shape)} (one per {side} point) "
+                             f"when {side}_sites is not given, got {tuple(arr.shape)}")
+        return points, arr, False
+    s = validate.cloud(sites, f"{side}_sites", dtype=points.dtype)
+    if s.shape[1] != points.shape[1]:
+        raise ValueError(f"{side}_sites must be (k, {points.shape[1]}), got {tuple(s.shape)}")
+    return s, validate.directions(normals, s.shape, points.dtype, f"{side}_normals"), False
+
+
+def _call(method, x_nd, y_md, xs, xu, ys, yv, opts, normalize):
+    """Runs the functional API (traceable); returns a Registration."""
+    fn = _FUNCTIONS[method]
+    d = x_nd.shape[1]
+    if method == "tps":
+        x_mask = opts.get("mask")
+        y_mask = x_mask
+    else:
+        x_mask, y_mask = opts.get("x_mask"), opts.get("y_mask")
+    x_mask_n = jnp.ones(x_nd.shape[0], bool) if x_mask is None else jnp.asarray(x_mask, bool)
+    y_mask_m = jnp.ones(y_md.shape[0], bool) if y_mask is None else jnp.asarray(y_mask, bool)
+    if normalize:
+        centre, side = unit_box(x_nd, y_md, x_mask_n, y_mask_m)
+        x_nd, y_md = (x_nd - centre) / side, (y_md - centre) / side
+        if xs is not None:
+            xs, ys = (xs - centre) / side, (ys - centre) / side
+    if method == "tps":
+        f = fn(x_nd, y_md, **opts)
+        wt = opts.get("weights")
+        wt_n = jnp.ones(x_nd.shape[0], x_nd.dtype) if wt is None else jnp.asarray(wt, x_nd.dtype)
+        wt_n = jnp.where(x_mask_n, wt_n, jnp.zeros_like(wt_n))
+        rot_d = jnp.broadcast_to(jnp.asarray(opts.get("rot_coef", 0.0), x_nd.dtype), (d,))
+        cost = _tps_cost(f, x_nd, y_md, wt_n, jnp.asarray(opts["bend_coef"], x_nd.dtype), rot_d)
+        corr = jnp.where(x_mask_n[:, None], jnp.eye(x_nd.shape[0], dtype=x_nd.dtype), 0.0)
+        res = anneal.RegistrationResult(f, None, corr, cost, None, None)
+    elif method == "tpsn":
+        f = fn(x_nd, y_md, xs, xu, yv, **opts)
+        k = xs.shape[0]
+        wt = opts.get("weights")
+        wt_n = jnp.ones(x_nd.shape[0], x_nd.dtype) if wt is None else jnp.asarray(wt, x_nd.dtype)
+        wt_n = jnp.where(x_mask_n, wt_n, jnp.zeros_like(wt_n))
+        nwt = opts.get("normal_weights")
+        nwt_k = jnp.ones(k, x_nd.dtype) if nwt is None else jnp.asarray(nwt, x_nd.dtype)
+        nmask = opts.get("normal_mask")
+        if nmask is not None:
+            nwt_k = jnp.where(jnp.asarray(nmask, bool), nwt_k, jnp.zeros_like(nwt_k))
+        nwt_k = jnp.asarray(opts.get("normal_coef", 1.0), x_nd.dtype) * nwt_k
+        rot_d = jnp.broadcast_to(jnp.asarray(opts.get("rot_coef", 0.0), x_nd.dtype), (d,))
+        cost = _tpsn_cost(f, x_nd, y_md, wt_n, xs, xu, yv, nwt_k,
+                          jnp.asarray(opts["bend_coef"], x_nd.dtype), rot_d)
+        corr = jnp.where(x_mask_n[:, None], jnp.eye(x_nd.shape[0], dtype=x_nd.dtype), 0.0)
+        res = anneal.RegistrationResult(f, None, corr, cost, None, jnp.eye(k, dtype=x_nd.dtype))
+    elif method in ("tps-rpm", "tps-rpm-bij"):
+        res = fn(x_nd, y_md, **opts)
+    else:
+        res = fn(x_nd, y_md, xs, xu, ys, yv, **opts)
+    f, g = res.f, res.g
+    if normalize:
+        f = _wrap(f, centre, side)
+        g = None if g is None else _wrap(g, centre, side)
+    return Registration(warp=f, inverse=g, correspondence=res.corr,
+                        normal_correspondence=res.normal_corr, cost=res.cost, trace=res.trace,
+                        source_mask=x_mask_n, method=method)
+
+
+def _prepare(method, source, target, source_normals, target_normals, source_sites, target_sites,
+             normal_radius, options):
+    method = _check_method(method)
+    opts = _check_options(method, options)
+    same = method in KNOWN_CORRESPONDENCE
+    x_nd, y_md = validate.cloud_pair(source, "source", target, "target", same_length=same)
+    xs = xu = ys = yv = None
+    if method in NORMAL_METHODS:
+        xs, xu, amb_x = _normals_for(x_nd, source_normals, source_sites, "source", normal_radius)
+        if method == "tpsn":
+            if target_normals is None or isinstance(target_normals, str):
+                raise ValueError("method='tpsn' needs target_normals: one (k, d) array matching "
+                                 "source_normals (known normal correspondences)")
+            yv = validate.directions(target_normals, xs.shape, x_nd.dtype, "target_normals",
+                                     nonzero=False)
+            ys, amb_y = xs, False
+        else:
+            ys, yv, amb_y = _normals_for(y_md, target_normals, target_sites, "target",
+                                         normal_radius)
+        if (amb_x or amb_y) and method in ("tpsn-rpm", "tps-rpm-then-tpsn"):
+            opts.setdefault("sign_invariant", True)
+    elif source_normals is not None or target_normals is not None:
+        raise ValueError(f"method={method!r} uses no normals; pick one of {NORMAL_METHODS} or "
+                         "drop source_normals/target_normals")
+    return method, x_nd, y_md, xs, xu, ys, yv, opts
+
+
+def register(source, target, *, method: str = "tps-rpm-bij", source_normals=None,
+             target_normals=None, source_sites=None, target_sites=None, normalize: bool = False,
+             normal_radius: Optional[float] = None, **options) -> Registration:
+    r"""Registers ``source`` onto ``target``; the result warps any points.
+
+    Methods (``method=``):
+
+    ============================ ===============================================
+    ``"tps"``                    known correspondences ``source[i] <-> target[i]``
+                                 (:func:`~tpsn_jax.fit_tps`; default ``bend_coef=1e-4``)
+    ``"tps-rpm"``                TPS-RPM (:func:`~tpsn_jax.tps_rpm`)
+    ``"tps-rpm-bij"`` (default)  bidirectional TPS-RPM (:func:`~tpsn_jax.tps_rpm_bij`)
+    ``"tpsn"``                   known point and normal correspondences
+                                 (:func:`~tpsn_jax.fit_tpsn`)
+    ``"tpsn-rpm"``               TPSN-RPM, paper Algorithm 2 (:func:`~tpsn_jax.tpsn_rpm`)
+    ``"tps-rpm-then-tpsn"``      baseline (:func:`~tpsn_jax.tps_rpm_then_tpsn`)
+    ``"tps-rpma"``               baseline with artificial points
+                                 (:func:`~tpsn_jax.tps_rpma`, default ``eps=0.01``)
+    ============================ ===============================================
+
+    Normal methods need normals: ``(n, d)`` arrays (one per point, sites =
+    the points), ``(k, d)`` arrays with ``*_sites``, or ``"auto"`` (PCA
+    normals within ``normal_radius``, default 4 times the median point
+    spacing, oriented away from the centroid; if any sign is ambiguous the
+    methods that can are run with ``sign_invariant=True``).
+
+    Args:
+      source: ``(n, d)`` source (demonstration) cloud, numpy or JAX, ``d`` in
+        {2, 3}, metres for the defaults.
+      target: ``(m, d)`` target (test) cloud (``m = n`` for ``tps``/``tpsn``).
+      method: one of the names above (``_`` accepted for ``-``).
+      source_normals, target_normals: see above (``tpsn``: ``target_normals``
+        is the ``(k, d)`` image of each source normal).
+      source_sites, target_sites: ``(k, d)`` normal sites (default the points).
+      normalize: register in the unit box and map the result back (see the
+        module docstring; hyper-parameters are then in unit-box units).
+      normal_radius: PCA radius for ``"auto"`` normals (cloud units).
+      **options: passed on to the method's function (``n_iter``,
+        ``bend_init``, ``temp_final``, ``x_mask``, ``bend_coef``, ...);
+        unknown names raise ``TypeError``.
+
+    Returns:
+      A :class:`Registration`.
+
+    >>> import numpy as np
+    >>> x = np.random.default_rng(0).uniform(size=(30, 3))
+    >>> reg = register(x, x + 0.01, n_iter=5)
+    >>> reg.transform(np.zeros((2, 3))).shape
+    (2, 3)
+    """
+    method, x_nd, y_md, xs, xu, ys, yv, opts = _prepare(
+        method, source, target, source_normals, target_normals, source_sites, target_sites,
+        normal_radius, options)
+    return _call(method, x_nd, y_md, xs, xu, ys, yv, opts, bool(normalize))
+
+
+def _as_list(value, count, name):
+    if value is None or isinstance(value, str):
+        return [value] * count
+    if isinstance(value, (list, tuple)) or (hasattr(value, "ndim") and value.ndim == 3):
+        items = list(value)
+        if len(items) != count:
+            raise ValueError(f"{name} must have one entry per source ({count}), got {len(items)}")
+        return items
+    raise ValueError(f"{name} must be a list with one (k, d) array per source")
+
+
+def register_batch(sources, target, *, method: str = "tps-rpm-bij", source_normals=None,
+                   target_normals=None, source_sites=None, target_sites=None,
+                   normalize: bool = False, normal_radius: Optional[float] = None,
+                   buckets=None, **options) -> Registration:
+    """Registers many sources (demonstrations) against one target in one ``vmap``.
+
+    Sources (and their normal sites) of different sizes are padded to one
+    bucket size with masks (:func:`tpsn_jax.clouds.pad_clouds`); padded
+    points carry no mass, so every item equals :func:`register` on the
+    unpadded source (up to float rounding).
+
+    Args:
+      sources: a list of ``(n_i, d)`` clouds, or a ``(b, n, d)`` array.
+      target: ``(m, d)`` cloud.
+      source_normals, source_sites: lists with one entry per source (or
+        ``"auto"``); ``target_normals``/``target_sites`` as in :func:`register`.
+      buckets: bucket sizes for the padding (default powers of two).
+      method, normalize, normal_radius, **options: as in :func:`register`
+        (``x_mask`` / ``mask`` / ``x_normal_mask`` are set by the padding).
+
+    Returns:
+      A :class:`Registration` with a leading batch axis ``b`` on every array;
+      ``reg[i]`` is the i-th, ``reg.transform(p)`` is ``(b, ..., d)``.
+    """
+    method = _check_method(method)
+    for key in ("x_mask", "mask", "x_normal_mask", "normal_mask"):
+        if key in options:
+            raise TypeError(f"register_batch sets {key!r} from the padding; pass unpadded clouds")
+    if isinstance(sources, (jax.Array, np.ndarray)) and getattr(sources, "ndim", 0) == 3:
+        sources = list(np.asarray(sources))
+    if not isinstance(sources, (list, tuple)) or not sources:
+        raise ValueError("sources must be a non-empty list of (n, d) clouds or a (b, n, d) array")
+    count = len(sources)
+    normal_list = _as_list(source_normals, count, "source_normals")
+    site_list = _as_list(source_sites, count, "source_sites")
+    prepared = [_prepare(method, s, target, nrm, target_normals, st, target_sites, normal_radius,
+                         dict(options)) for s, nrm, st in zip(sources, normal_list, site_list)]
+    _, _, y_md, _, _, ys, yv, opts = prepared[0]
+    if any(p[7].get("sign_invariant") for p in prepared):
+        opts["sign_invariant"] = True
+    dt = y_md.dtype
+    if method in KNOWN_CORRESPONDENCE:  # one target row per source row: no padding possible
+        if len({p[1].shape[0] for p in prepared}) != 1:
+            raise ValueError(f"method={method!r} needs sources of one size (the target's)")
+        size = prepared[0][1].shape[0]
+    else:
+        size = clouds.bucket_size(max(p[1].shape[0] for p in prepared), buckets)
+    pad = clouds.pad_clouds([np.asarray(p[1]) for p in prepared], size=size, dtype=dt)
+    x_bnd, mask_bn = jnp.asarray(pad.points), jnp.asarray(pad.mask)
+    mask_key = "mask" if method in KNOWN_CORRESPONDENCE else "x_mask"
+    if method in NORMAL_METHODS:
+        ksize = (prepared[0][3].shape[0] if method == "tpsn" else
+                 clouds.bucket_size(max(p[3].shape[0] for p in prepared), buckets))
+        spad = clouds.pad_clouds([np.asarray(p[3]) for p in prepared], size=ksize, dtype=dt)
+        npad = clouds.pad_clouds([np.asarray(p[4]) for p in prepared], size=ksize, dtype=dt)
+        xs_bkd, xu_bkd = jnp.asarray(spad.points), jnp.asarray(npad.points)
+        nmask_bk = jnp.asarray(spad.mask)
+        if method == "tpsn":
+            yv_bkd = jnp.stack([p[6] for p in prepared])
+        nmask_key = "normal_mask" if method == "tpsn" else "x_normal_mask"
+
+        def one(x, mx, xs, xu, mk, *rest):
+            o = dict(opts, **{mask_key: mx, nmask_key: mk})
+            yv_ = rest[0] if rest else yv
+            return _call(method, x, y_md, xs, xu, ys if method != "tpsn" else xs, yv_, o,
+                         bool(normalize))
+
+        args = (x_bnd, mask_bn, xs_bkd, xu_bkd, nmask_bk) + ((yv_bkd,) if method == "tpsn" else ())
+        if method == "tpsn":
+            y_bnd = jnp.stack([p[2] for p in prepared])
+            out = jax.vmap(lambda x, mx, xs, xu, mk, yv_, y: _call(
+                method, x, y, xs, xu, xs, yv_, dict(opts, **{mask_key: mx, nmask_key: mk}),
+                bool(normalize)))(*args, y_bnd)
+        else:
+            out = jax.vmap(one)(*args)
+    else:
+        out = jax.vmap(lambda x, mx: _call(method, x, y_md, None, None, None, None,
+                                           dict(opts, **{mask_key: mx}), bool(normalize)))(
+            x_bnd, mask_bn)
+    return dataclasses.replace(out, batch_size=count)
