@@ -10,6 +10,13 @@ methods, with progress bars; it prints both tables and writes every output to
 onto a perturbed test scene with bidirectional TPS-RPM, prints a summary and
 writes a PNG.  ``--data`` takes any ``.npz`` with ``source`` and ``target``
 ``(n, 3)``/``(m, 3)`` arrays (and optionally ``truth``, the true warped source).
+
+``tpsn-jax register SRC TGT [--method M] [--normals auto|file] --out warp.npz
+[--plot warp.png]`` registers two clouds or meshes and saves the warp;
+``tpsn-jax warp warp.npz POINTS --out OUT`` applies it to any points, clouds
+(normals included) or ``(t, 4, 4)`` poses; ``tpsn-jax toy2d`` compares TPS-RPM
+and TPSN-RPM on the paper's 2-D toy shapes.  Bad input exits with status 2 and
+a one-line message.
 """
 
 from __future__ import annotations
@@ -109,6 +116,227 @@ def _insertion(args) -> int:
     return 0
 
 
+# ---- register / warp / toy2d commands and user-error handling ---------------------------------
+class UserError(Exception):
+    """Bad input from the command line: reported as one line, exit status 2."""
+
+
+USER_ERRORS = (UserError, ValueError, TypeError, FileNotFoundError, IsADirectoryError,
+               PermissionError, KeyError)
+
+
+def sample_path(name: str) -> str:
+    """Path (a string) of a shipped sample file (``sample_source.ply``, ...)."""
+    from tpsn_jax._src.assets import asset_path
+
+    return str(asset_path(name))
+
+
+def _progress(total, desc):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, leave=False, disable=not sys.stderr.isatty())
+
+
+def _register(args) -> int:
+    import tpsn_jax as tj
+    from tpsn_jax import clouds
+
+    method = args.method
+    needs_normals = method in ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
+    bar = _progress(4, "register")
+    src = clouds.load_cloud(args.source, n_points=args.n_points, seed=0)
+    tgt = clouds.load_cloud(args.target, n_points=args.n_points, seed=1)
+    if args.voxel:
+        src = clouds.voxel_downsample(src.points, args.voxel, normals=src.normals) \
+            if src.normals is not None else clouds.Cloud(clouds.voxel_downsample(src.points, args.voxel))
+        tgt = clouds.voxel_downsample(tgt.points, args.voxel, normals=tgt.normals) \
+            if tgt.normals is not None else clouds.Cloud(clouds.voxel_downsample(tgt.points, args.voxel))
+    bar.update()
+    kw = {}
+    if needs_normals:
+        for side, cloud in (("source", src), ("target", tgt)):
+            if args.normals == "file":
+                if cloud.normals is None:
+                    raise UserError(f"--normals file: {getattr(args, side)} has no normals "
+                                    "(use --normals auto)")
+                kw[f"{side}_normals"] = cloud.normals.astype(np.float32)
+            else:
+                kw[f"{side}_normals"] = "auto"
+    elif args.normals == "file":
+        raise UserError(f"--normals only applies to the normal methods, not {method}")
+    bar.update()
+    if args.n_iter is not None and method not in ("tps", "tpsn"):
+        kw["n_iter"] = args.n_iter
+    x, y = src.points.astype(np.float32), tgt.points.astype(np.float32)
+    if method in ("tps", "tpsn") and len(x) != len(y):
+        raise UserError(f"--method {method} needs corresponding points: {len(x)} source vs "
+                        f"{len(y)} target points")
+    if method == "tpsn":
+        kw["target_normals"] = kw.pop("target_normals") if isinstance(
+            kw.get("target_normals"), np.ndarray) else _auto(y)
+    t0 = time.perf_counter()
+    reg = tj.register(x, y, method=method, normalize=args.normalize, **kw)
+    warped = np.asarray(reg.transform(x))
+    elapsed = time.perf_counter() - t0
+    bar.update()
+    reg.save(args.out)
+    bar.update()
+    bar.close()
+    d2 = np.sum((warped[:, None, :] - y[None, :, :]) ** 2, axis=-1)
+    chamfer = 0.5 * (np.mean(np.sqrt(d2.min(axis=1))) + np.mean(np.sqrt(d2.min(axis=0))))
+    print(f"{method}: {len(x)} source -> {len(y)} target points in {elapsed:.2f} s "
+          f"(compile included)")
+    print(f"  mean nearest-neighbour distance after warping: {chamfer:.4g} (file units)")
+    print(f"  warp: {args.out}")
+    if args.plot:
+        import tpsn_jax.plot as tp
+
+        if x.shape[1] == 2:
+            tp.plot_warp_2d(x, y, reg.warp, correspondence=reg.correspondence, path=args.plot)
+        else:
+            tp.plot_registration(x, y, reg.warp, path=args.plot, title=f"{method}")
+        print(f"  figure: {args.plot}")
+    return 0
+
+
+def _auto(points):
+    from tpsn_jax import clouds
+    from tpsn_jax._src.register import auto_normal_radius
+
+    return clouds.estimate_normals(points, auto_normal_radius(points)).normals.astype(np.float32)
+
+
+def _warp(args) -> int:
+    import os as _os
+
+    import tpsn_jax as tj
+    from tpsn_jax import clouds
+
+    if not _os.path.isfile(args.warp):
+        raise FileNotFoundError(f"no such file: {args.warp}")
+    try:
+        reg = tj.Registration.load(args.warp)
+    except (OSError, KeyError) as err:
+        raise UserError(f"{args.warp} is not a saved registration ({err})") from err
+    suffix = _os.path.splitext(args.points)[1].lower()
+    if suffix == ".npy" and np.load(args.points).ndim == 3:  # (t, d+1, d+1) poses
+        poses = np.load(args.points)
+        out = np.asarray(reg.transform_poses(poses.astype(np.float32)))
+        if not args.out.lower().endswith(".npy"):
+            raise UserError("poses (a (t, 4, 4) .npy) are written to a .npy --out")
+        np.save(args.out, out)
+        print(f"warped {len(poses)} poses -> {args.out}")
+        return 0
+    cloud = clouds.load_cloud(args.points)
+    pts = cloud.points.astype(np.float32)
+    if pts.shape[1] != reg.dim:
+        raise UserError(f"{args.points} has {pts.shape[1]}-D points, the warp is {reg.dim}-D")
+    warped = np.asarray(reg.transform(pts), float)
+    nrm = None
+    if cloud.normals is not None:
+        nrm = np.asarray(reg.transform_normals(pts, cloud.normals.astype(np.float32)), float)
+    clouds.save_cloud(args.out, warped, nrm)
+    print(f"warped {len(pts)} points{' and normals' if nrm is not None else ''} -> {args.out}")
+    return 0
+
+
+def _toy2d(args) -> int:
+    import tpsn_jax as tj
+    import tpsn_jax.plot as tp
+    from tpsn_jax._src import toys
+
+    scenes = toys.fig2_scenes()
+    names = list(scenes) if args.scene == "all" else [args.scene]
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(names), 2, figsize=(10, 5 * len(names)), squeeze=False)
+    from tqdm.auto import tqdm
+
+    for row, name in enumerate(tqdm(names, desc="toy2d", disable=not sys.stderr.isatty())):
+        src, tgt = scenes[name]
+        f32 = lambda a: np.asarray(a, np.float32)
+        x, y = f32(src.points), f32(tgt.points)
+        common = dict(n_iter=args.n_iter, temp_init=1e-2, bend_init=0.1, temp_final=1e-4,
+                      bend_final=1e-4)
+        runs = {
+            "TPS-RPM": tj.register(x, y, method="tps-rpm", **common),
+            "TPSN-RPM": tj.register(x, y, method="tpsn-rpm", source_sites=f32(src.sites),
+                                    source_normals=f32(src.normals), target_sites=f32(tgt.sites),
+                                    target_normals=f32(tgt.normals), beta_final=0.1,
+                                    beta_init=1e-3, **common),
+        }
+        for col, (label, reg) in enumerate(runs.items()):
+            err = np.linalg.norm(np.asarray(reg.transform(f32(src.corners))) - tgt.corners, axis=1)
+            print(f"{name:14s} {label:9s} corner error {np.mean(err) * 100:.2f} units "
+                  f"(1 unit = 1 cm), total cost {float(reg.total_cost):.3g}")
+            tp.plot_warp_2d(x, y, reg.warp, source_sites=src.sites, source_normals=src.normals,
+                            target_sites=tgt.sites, target_normals=tgt.normals,
+                            ax=axes[row, col], title=f"{name}: {label}")
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=100)
+    print(f"figure: {args.out}")
+    return 0
+
+
+def add_ux_commands(sub) -> None:
+    """Adds ``register``, ``warp`` and ``toy2d`` to the subparsers."""
+    from tpsn_jax._src.register import METHODS
+
+    reg = sub.add_parser("register", help="register a source cloud/mesh onto a target; save the warp",
+                         description="Register SRC onto TGT (.ply/.obj/.stl/.off meshes, .npy, "
+                         ".npz, .xyz text) and save the warp to an .npz that `tpsn-jax warp` "
+                         "applies to any points.")
+    reg.add_argument("source", help="source (demonstration) cloud or mesh")
+    reg.add_argument("target", help="target (test) cloud or mesh")
+    reg.add_argument("--method", choices=METHODS, default="tps-rpm-bij", help="registration method")
+    reg.add_argument("--normals", choices=("auto", "file"), default="auto",
+                     help="normals for the normal methods: PCA estimates or the file's own")
+    reg.add_argument("--n-points", type=int, default=None,
+                     help="sample this many surface points from meshes (default: vertices)")
+    reg.add_argument("--voxel", type=float, default=None, help="voxel-downsample first (file units)")
+    reg.add_argument("--normalize", action="store_true",
+                     help="register in the unit box (clouds far from metre scale)")
+    reg.add_argument("--n-iter", type=int, default=None, help="annealing iterations")
+    reg.add_argument("--out", default="warp.npz", help="warp file to write (.npz)")
+    reg.add_argument("--plot", default=None, help="PNG figure to write (optional)")
+    warp = sub.add_parser("warp", help="apply a saved warp to points, a cloud or poses",
+                          description="Apply a warp saved by `tpsn-jax register` to POINTS (any "
+                          "cloud format; normals are warped too; a (t, 4, 4) .npy is read as "
+                          "poses).")
+    warp.add_argument("warp", help="warp .npz written by `tpsn-jax register`")
+    warp.add_argument("points", help="points / cloud / mesh / (t, 4, 4) poses .npy")
+    warp.add_argument("--out", required=True, help="output file (.npy, .npz, .xyz, .txt, .ply)")
+    toy = sub.add_parser("toy2d", help="TPS-RPM vs TPSN-RPM on the paper's 2-D toy shapes (Fig. 2)")
+    toy.add_argument("--scene", choices=("vase", "square_circle", "all"), default="all")
+    toy.add_argument("--n-iter", type=int, default=20, help="annealing iterations")
+    toy.add_argument("--out", default="toy2d.png", help="PNG figure to write")
+
+
+UX_COMMANDS = {"register": _register, "warp": _warp, "toy2d": _toy2d}
+
+
+def _run_reporting_user_errors(fn, args) -> int:
+    """Runs a command; bad input becomes ``tpsn-jax: error: ...`` on stderr and exit status 2.
+
+    Set ``TPSN_JAX_DEBUG=1`` to get the traceback instead.
+    """
+    try:
+        return fn(args)
+    except USER_ERRORS as err:
+        if os.environ.get("TPSN_JAX_DEBUG"):
+            raise
+        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if isinstance(err, KeyError):
+            msg = f"missing key {msg}"
+        print(f"tpsn-jax {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+# ---- end register / warp / toy2d ----------------------------------------------------------------
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="tpsn-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -125,11 +353,11 @@ def main(argv=None) -> int:
     ins.add_argument("--device", choices=("cpu", "gpu"), default=None,
                      help="JAX platform (default: JAX's choice)")
     ins.add_argument("--toy", action="store_true", help=argparse.SUPPRESS)
+    add_ux_commands(sub)
     args = parser.parse_args(argv)
-    if args.command == "demo":
-        return _demo(args)
-    if args.command == "insertion":
-        return _insertion(args)
+    commands = dict(UX_COMMANDS, demo=_demo, insertion=_insertion)
+    if args.command in commands:
+        return _run_reporting_user_errors(commands[args.command], args)
     return 2  # pragma: no cover
 
 

@@ -182,9 +182,14 @@ class Registration:
     @classmethod
     def load(cls, path) -> "Registration":
         """Reads a :meth:`save` file (every spline type, compositions and traces)."""
-        with np.load(path, allow_pickle=False) as data:
-            flat = {k: data[k] for k in data.keys()}
-        if flat.get("format") is None or str(flat["format"]) != _FORMAT:
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                flat = {k: data[k] for k in data.keys()}
+        except FileNotFoundError:
+            raise
+        except (ValueError, OSError, AttributeError) as err:
+            raise ValueError(f"{path} is not a saved tpsn_jax Registration (.npz)") from err
+        if not isinstance(flat, dict) or flat.get("format") is None or str(flat["format"]) != _FORMAT:
             raise ValueError(f"{path} is not a saved tpsn_jax Registration")
         batch = int(flat["batch_size"])
         fields = {name: _decode(flat, name) for name in (
