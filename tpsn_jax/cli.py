@@ -126,10 +126,16 @@ USER_ERRORS = (UserError, ValueError, TypeError, FileNotFoundError, IsADirectory
 
 
 def sample_path(name: str) -> str:
-    """Path (a string) of a shipped sample file (``sample_source.ply``, ...)."""
+    """Path (a string) of a shipped sample file (``sample_source.ply``, ...).
+
+    A source checkout's own ``assets/`` comes first, then the installed package data.
+    """
+    import pathlib
+
     from tpsn_jax._src.assets import asset_path
 
-    return str(asset_path(name))
+    local = pathlib.Path(__file__).resolve().parents[1] / "assets" / name
+    return str(local) if local.is_file() else str(asset_path(name))
 
 
 def _progress(total, desc):
