@@ -243,3 +243,15 @@ def test_inputs_are_not_mutated():
     np.testing.assert_array_equal(x, X)
     np.testing.assert_array_equal(y, Y)
     assert dataclasses.is_dataclass(reg)
+
+
+def test_batched_normal_method_equals_looped_with_padded_sites():
+    sources, normals = [X, X[:17]], [U, U[:17]]
+    batch = tj.register_batch(sources, Y, method="tpsn-rpm", source_normals=normals,
+                              target_normals=V, **IT)
+    assert batch.normal_correspondence.shape == (2, 32, 20)
+    for i, (src, nrm) in enumerate(zip(sources, normals)):
+        one = tj.register(src, Y, method="tpsn-rpm", source_normals=nrm, target_normals=V, **IT)
+        np.testing.assert_allclose(batch.transform(P)[i], one.transform(P), rtol=1e-4, atol=2e-5)
+        np.testing.assert_allclose(batch[i].normal_correspondence[:len(src)],
+                                   one.normal_correspondence, atol=2e-5)

@@ -542,33 +542,26 @@ def register_batch(sources, target, *, method: str = "tps-rpm-bij", source_norma
     pad = clouds.pad_clouds([np.asarray(p[1]) for p in prepared], size=size, dtype=dt)
     x_bnd, mask_bn = jnp.asarray(pad.points), jnp.asarray(pad.mask)
     mask_key = "mask" if method in KNOWN_CORRESPONDENCE else "x_mask"
+    y_bmd = jnp.stack([p[2] for p in prepared])  # the target (tps/tpsn: one copy per source)
     if method in NORMAL_METHODS:
         ksize = (prepared[0][3].shape[0] if method == "tpsn" else
                  clouds.bucket_size(max(p[3].shape[0] for p in prepared), buckets))
         spad = clouds.pad_clouds([np.asarray(p[3]) for p in prepared], size=ksize, dtype=dt)
         npad = clouds.pad_clouds([np.asarray(p[4]) for p in prepared], size=ksize, dtype=dt)
-        xs_bkd, xu_bkd = jnp.asarray(spad.points), jnp.asarray(npad.points)
-        nmask_bk = jnp.asarray(spad.mask)
-        if method == "tpsn":
-            yv_bkd = jnp.stack([p[6] for p in prepared])
         nmask_key = "normal_mask" if method == "tpsn" else "x_normal_mask"
+        # tpsn: the target normals are one per source normal; else the shared target's
+        yv_b = (jnp.stack([p[6] for p in prepared]) if method == "tpsn" else
+                jnp.broadcast_to(yv, (count,) + yv.shape))
 
-        def one(x, mx, xs, xu, mk, *rest):
+        def one(x, mx, y, xs, xu, mk, yv_):
             o = dict(opts, **{mask_key: mx, nmask_key: mk})
-            yv_ = rest[0] if rest else yv
-            return _call(method, x, y_md, xs, xu, ys if method != "tpsn" else xs, yv_, o,
+            return _call(method, x, y, xs, xu, xs if method == "tpsn" else ys, yv_, o,
                          bool(normalize))
 
-        args = (x_bnd, mask_bn, xs_bkd, xu_bkd, nmask_bk) + ((yv_bkd,) if method == "tpsn" else ())
-        if method == "tpsn":
-            y_bnd = jnp.stack([p[2] for p in prepared])
-            out = jax.vmap(lambda x, mx, xs, xu, mk, yv_, y: _call(
-                method, x, y, xs, xu, xs, yv_, dict(opts, **{mask_key: mx, nmask_key: mk}),
-                bool(normalize)))(*args, y_bnd)
-        else:
-            out = jax.vmap(one)(*args)
+        out = jax.vmap(one)(x_bnd, mask_bn, y_bmd, jnp.asarray(spad.points),
+                            jnp.asarray(npad.points), jnp.asarray(spad.mask), yv_b)
     else:
-        out = jax.vmap(lambda x, mx: _call(method, x, y_md, None, None, None, None,
-                                           dict(opts, **{mask_key: mx}), bool(normalize)))(
-            x_bnd, mask_bn)
+        out = jax.vmap(lambda x, mx, y: _call(method, x, y, None, None, None, None,
+                                              dict(opts, **{mask_key: mx}), bool(normalize)))(
+            x_bnd, mask_bn, y_bmd)
     return dataclasses.replace(out, batch_size=count)
