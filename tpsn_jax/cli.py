@@ -277,8 +277,14 @@ def _toy2d(args) -> int:
         }
         for col, (label, reg) in enumerate(runs.items()):
             err = np.linalg.norm(np.asarray(reg.transform(f32(src.corners))) - tgt.corners, axis=1)
+            # normal error: warped source normal vs the normal of the nearest target site
+            ws = np.asarray(reg.transform(f32(src.sites)))
+            wu = np.asarray(reg.transform_normals(f32(src.sites), f32(src.normals)))
+            near = np.argmin(np.sum((ws[:, None] - tgt.sites[None]) ** 2, axis=-1), axis=1)
+            ang = np.degrees(np.arccos(np.clip(np.sum(wu * tgt.normals[near], axis=1), -1, 1)))
             print(f"{name:14s} {label:9s} corner error {np.mean(err) * 100:.2f} units "
-                  f"(1 unit = 1 cm), total cost {float(reg.total_cost):.3g}")
+                  f"(1 unit = 1 cm), normal error {np.mean(ang):.1f} deg, "
+                  f"total cost {float(reg.total_cost):.3g}")
             tp.plot_warp_2d(x, y, reg.warp, source_sites=src.sites, source_normals=src.normals,
                             target_sites=tgt.sites, target_normals=tgt.normals,
                             ax=axes[row, col], title=f"{name}: {label}")
@@ -316,7 +322,11 @@ def add_ux_commands(sub) -> None:
     warp.add_argument("warp", help="warp .npz written by `tpsn-jax register`")
     warp.add_argument("points", help="points / cloud / mesh / (t, 4, 4) poses .npy")
     warp.add_argument("--out", required=True, help="output file (.npy, .npz, .xyz, .txt, .ply)")
-    toy = sub.add_parser("toy2d", help="TPS-RPM vs TPSN-RPM on the paper's 2-D toy shapes (Fig. 2)")
+    toy = sub.add_parser("toy2d", help="TPS-RPM vs TPSN-RPM on the paper's 2-D toy shapes (Fig. 2)",
+                         description="TPS-RPM vs TPSN-RPM on the paper's Fig. 2 shapes with one "
+                         "fixed setting each (the grid-searched reproduction is "
+                         "benchmarks/fig2_toys.py); prints corner and normal errors and writes "
+                         "a figure.")
     toy.add_argument("--scene", choices=("vase", "square_circle", "all"), default="all")
     toy.add_argument("--n-iter", type=int, default=20, help="annealing iterations")
     toy.add_argument("--out", default="toy2d.png", help="PNG figure to write")

@@ -71,7 +71,8 @@ class Registration:
       normal_correspondence: ``(k, k')`` normal correspondence of the normal
         methods (``tpsn``: identity), else None.
       cost: objective terms of the final fit (see each method; ``tps``:
-        ``[data, bend, rot]``, ``tpsn``: ``[data, normal, bend, rot]``).
+        ``[data, bend, rot]``, ``tpsn``: ``[data, normal, bend, rot]``), in
+        unit-box units when registered with ``normalize=True``.
       trace: annealing trace (:class:`~tpsn_jax.RPMTrace` /
         :class:`~tpsn_jax.TPSNTrace`), None for known correspondences.
       source_mask: ``(n,)`` bool, False on padded source rows.
