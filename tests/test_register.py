@@ -99,21 +99,52 @@ def test_warp_applies_to_new_points_poses_vectors_and_normals():
         np.testing.assert_allclose(r64.jacobian(p), fd, rtol=1e-6, atol=1e-7)
 
 
-def test_unit_box_normalisation_is_the_conjugated_functional_result():
-    scale = 1000.0  # millimetre clouds
-    reg = tj.register(X * scale, Y * scale, normalize=True, **IT)
-    both = np.concatenate([X, Y]).astype(float) * scale
+def _unit_box(*clouds_):
+    both = np.concatenate(clouds_).astype(float)
     lo, hi = both.min(axis=0), both.max(axis=0)
-    c, s = 0.5 * (lo + hi), np.max(hi - lo)
-    ref = tj.tps_rpm_bij(((X * scale - c) / s).astype(np.float32),
-                         ((Y * scale - c) / s).astype(np.float32), **IT)
-    want = s * np.asarray(ref.f(((P * scale - c) / s).astype(np.float32)), float) + c
-    np.testing.assert_allclose(reg.transform(P * scale), want, rtol=1e-5, atol=1e-3)
+    return 0.5 * (lo + hi), np.max(hi - lo)
+
+
+@pytest.mark.parametrize("method", ["tps-rpm-bij", "tpsn-rpm", "tps-rpm-2d"])
+def test_unit_box_normalisation_is_the_conjugated_functional_result(method):
+    scale = 1000.0  # millimetre clouds
+    if method == "tps-rpm-2d":  # the r^2 log r kernel: the log s term goes into the translation
+        rng = np.random.default_rng(3)
+        x = rng.uniform(0.0, 0.3, (15, 2)).astype(np.float32)
+        y, p, kw = (x * 1.1).astype(np.float32), x[:4] + np.float32(0.01), dict(method="tps-rpm")
+    else:
+        x, y, p = X, Y, P
+        kw = dict(method=method)
+        if method == "tpsn-rpm":
+            kw.update(source_normals=U, target_normals=V)
+    reg = tj.register(x * scale, y * scale, normalize=True, **kw, **IT)
+    c, s = _unit_box(x * scale, y * scale)
+    unit = lambda a: ((a * scale - c) / s).astype(np.float32)
+    if method == "tpsn-rpm":
+        ref = tj.tpsn_rpm(unit(x), unit(y), unit(x), U, unit(y), V, **IT)
+    else:
+        ref = (tj.tps_rpm if method == "tps-rpm-2d" else tj.tps_rpm_bij)(unit(x), unit(y), **IT)
+    want = s * np.asarray(ref.f(unit(p)), float) + c
+    assert type(reg.warp) is type(ref.f)  # rewritten exactly on the original coordinates
+    np.testing.assert_allclose(reg.transform(p * scale), want, rtol=1e-5, atol=2e-3)
     np.testing.assert_allclose(reg.correspondence, ref.corr, atol=1e-4)  # float32 rounding
+    np.testing.assert_allclose(reg.jacobian(p * scale), ref.f.jacobian(unit(p)), rtol=1e-4,
+                               atol=1e-4)
     assert "unit-box" in repr(reg)
-    # the inverse maps the target back near the source
-    back = np.asarray(reg.inverse(reg.transform(X * scale)))
-    assert np.sqrt(np.mean((back - X * scale) ** 2)) < 0.05 * s
+    if reg.inverse is not None:  # the inverse maps the target back near the source
+        back = np.asarray(reg.inverse(reg.transform(x * scale)))
+        assert np.sqrt(np.mean((back - x * scale) ** 2)) < 0.05 * s
+
+
+def test_save_and_load_round_trip_a_composition(tmp_path):
+    reg = _reg("tps")
+    shift = tj.AffineMap(np.float32(np.diag([1.0, 2.0, 1.0])), np.float32([0.1, 0.0, 0.0]))
+    composed = dataclasses.replace(reg, warp=tj.compose(shift, reg.warp))
+    composed.save(tmp_path / "c.npz")
+    back = tj.Registration.load(tmp_path / "c.npz")
+    assert isinstance(back.warp, tj.Composition)
+    np.testing.assert_array_equal(back.transform(P), composed.transform(P))
+    np.testing.assert_allclose(back.jacobian(P), composed.jacobian(P))
 
 
 @pytest.mark.parametrize("method, normalize", [

@@ -12,11 +12,12 @@ which saves to / loads from ``.npz``.
 With ``normalize=True`` both clouds are mapped to the unit box
 ``p' = (p - c) / s`` (``c`` the centre of the union's bounding box, ``s`` its
 largest side), registered there, and the result is the warp
-``p -> s f((p - c) / s) + c`` in the original units (a
-:class:`~tpsn_jax.Composition` of two :class:`~tpsn_jax.AffineMap` and the
-spline).  Hyper-parameters are then in unit-box units; use it for clouds far
-from metre scale (millimetre CAD meshes, say).  Normals are unchanged by the
-(uniform) scaling.
+``p -> s f((p - c) / s) + c`` in the original units, rewritten exactly as a
+spline of the same type on the original coordinates (the kernels are
+homogeneous: ``-r`` and ``r^3`` scale by a power of ``s``, ``r^2 log r`` up to
+a term the side conditions turn into a constant).  Hyper-parameters are then
+in unit-box units; use it for clouds far from metre scale (millimetre CAD
+meshes, say).  Normals are unchanged by the (uniform) scaling.
 
 :func:`register_batch` registers many sources against one target in one
 ``vmap``: sources of different sizes are padded to one bucket with masks
@@ -34,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax._src import anneal, clouds, normal_anneal, normals, tps, trajectory, validate
-from tpsn_jax._src.linalg import einsum
+from tpsn_jax._src.linalg import einsum, mm
 
 METHODS = ("tps", "tps-rpm", "tps-rpm-bij", "tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
 NORMAL_METHODS = ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
@@ -62,9 +63,10 @@ class Registration:
     """The result of :func:`register` (a pytree; ``method`` and ``batch_size`` are static).
 
     Attributes:
-      warp: the source -> target warp: a :class:`~tpsn_jax.ThinPlateSpline`,
-        a :class:`~tpsn_jax.TPSNSpline`, or their :class:`~tpsn_jax.Composition`
-        with the unit-box normalisation.
+      warp: the source -> target warp: a :class:`~tpsn_jax.ThinPlateSpline`
+        or a :class:`~tpsn_jax.TPSNSpline` (any warp of
+        :mod:`tpsn_jax._src.trajectory`, e.g. a :class:`~tpsn_jax.Composition`,
+        also works and saves).
       inverse: the target -> source warp of ``tps-rpm-bij``, else None.
       correspondence: ``(n, m)`` soft correspondence (``tps``/``tpsn``: the
         identity of the given pairs); zero rows on padded source points.
@@ -79,6 +81,7 @@ class Registration:
       method: the method name.
       batch_size: None, or the leading batch axis of every array
         (:func:`register_batch`).
+      normalized: registered in the unit box (``normalize=True``).
     """
 
     warp: Any
@@ -90,6 +93,7 @@ class Registration:
     source_mask: jax.Array
     method: str = _static(default="tps-rpm-bij")
     batch_size: Optional[int] = _static(default=None)
+    normalized: bool = _static(default=False)
 
     # ---- applying the warp -------------------------------------------------------------
     @property
@@ -157,7 +161,7 @@ class Registration:
     def __repr__(self) -> str:
         shape = self.correspondence.shape
         kind = type(_core_warp(self.warp)).__name__
-        normalised = isinstance(self.warp, trajectory.Composition)
+        normalised = self.normalized
         try:
             cost = np.asarray(self.total_cost)
             cost_s = (f"{float(cost):.4g}" if cost.ndim == 0 else
@@ -174,7 +178,8 @@ class Registration:
     def save(self, path) -> None:
         """Writes every array and the warp's structure to an ``.npz`` (no pickle)."""
         out = {"format": np.array(_FORMAT), "method": np.array(self.method),
-               "batch_size": np.array(-1 if self.batch_size is None else self.batch_size)}
+               "batch_size": np.array(-1 if self.batch_size is None else self.batch_size),
+               "normalized": np.array(bool(self.normalized))}
         for name in ("warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
                      "source_mask"):
             _encode(getattr(self, name), name, out)
@@ -196,7 +201,8 @@ class Registration:
         fields = {name: _decode(flat, name) for name in (
             "warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
             "source_mask")}
-        return cls(**fields, method=str(flat["method"]), batch_size=None if batch < 0 else batch)
+        return cls(**fields, method=str(flat["method"]), batch_size=None if batch < 0 else batch,
+                   normalized=bool(flat.get("normalized", False)))
 
 
 _FORMAT = "tpsn_jax.Registration/1"
@@ -263,12 +269,16 @@ def unit_box(x_nd, y_md, x_mask_n, y_mask_m):
     return 0.5 * (lo + hi), side
 
 
-def _wrap(f, centre, side):
-    d = centre.shape[0]
-    eye = jnp.eye(d, dtype=centre.dtype)
-    to_unit = trajectory.AffineMap(eye / side, -centre / side)
-    back = trajectory.AffineMap(eye * side, centre)
-    return trajectory.Composition((to_unit, f, back))
+def denormalize(f, centre, side):
+    """The spline ``p -> s f((p - c) / s) + c`` of the same type on the original coordinates."""
+    if isinstance(f, tps.ThinPlateSpline):
+        return anneal.denormalize_spline(f, centre, side)
+    # TPSN: r^3 is homogeneous of degree 3 and psi_k of degree 2, exactly
+    lin = f.aff_Dd[1:]
+    trans = side * f.aff_Dd[0] - mm(centre, lin) + centre
+    return normals.TPSNSpline(f.ctrl_nd * side + centre[None, :], f.sites_kd * side + centre[None, :],
+                              f.dirs_kd, f.w_nd / (side * side), f.v_kd / side,
+                              jnp.concatenate([trans[None, :], lin], axis=0))
 
 
 # ---- cost terms of the known-correspondence fits ----------------------------------------------
@@ -357,9 +367,10 @@ def _call(method, x_nd, y_md, xs, xu, ys, yv, opts, normalize):
     y_mask_m = jnp.ones(y_md.shape[0], bool) if y_mask is None else jnp.asarray(y_mask, bool)
     if normalize:
         centre, side = unit_box(x_nd, y_md, x_mask_n, y_mask_m)
-        x_nd, y_md = (x_nd - centre) / side, (y_md - centre) / side
+        unit = lambda p: (p - centre[None, :]) / side
+        x_nd, y_md = unit(x_nd), unit(y_md)
         if xs is not None:
-            xs, ys = (xs - centre) / side, (ys - centre) / side
+            xs, ys = unit(xs), unit(ys)
     if method == "tps":
         f = fn(x_nd, y_md, **opts)
         wt = opts.get("weights")
@@ -392,11 +403,11 @@ def _call(method, x_nd, y_md, xs, xu, ys, yv, opts, normalize):
         res = fn(x_nd, y_md, xs, xu, ys, yv, **opts)
     f, g = res.f, res.g
     if normalize:
-        f = _wrap(f, centre, side)
-        g = None if g is None else _wrap(g, centre, side)
+        f = denormalize(f, centre, side)
+        g = None if g is None else denormalize(g, centre, side)
     return Registration(warp=f, inverse=g, correspondence=res.corr,
                         normal_correspondence=res.normal_corr, cost=res.cost, trace=res.trace,
-                        source_mask=x_mask_n, method=method)
+                        source_mask=x_mask_n, method=method, normalized=normalize)
 
 
 def _prepare(method, source, target, source_normals, target_normals, source_sites, target_sites,
