@@ -277,10 +277,14 @@ def test_inputs_are_not_mutated():
 
 
 def test_batched_normal_method_equals_looped_with_padded_sites():
-    sources, normals = [X, X[:17]], [U, U[:17]]
+    # 24 points padded to the bucket of 32 (sources of mixed sizes: the test above); the
+    # permuted copy keeps the loop on the shapes compiled already
+    perm = np.random.default_rng(8).permutation(24)
+    sources, normals = [X, X[perm]], [U, U[perm]]
     batch = tj.register_batch(sources, Y, method="tpsn-rpm", source_normals=normals,
                               target_normals=V, **IT)
     assert batch.normal_correspondence.shape == (2, 32, 20)
+    assert batch.correspondence.shape == (2, 32, 20)
     for i, (src, nrm) in enumerate(zip(sources, normals)):
         one = tj.register(src, Y, method="tpsn-rpm", source_normals=nrm, target_normals=V, **IT)
         np.testing.assert_allclose(batch.transform(P)[i], one.transform(P), rtol=1e-4, atol=2e-5)
