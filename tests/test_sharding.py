@@ -39,6 +39,7 @@ def test_sharded_equals_unsharded(checks):
     assert checks["equal_max_abs"] < 1e-4                # float32: rounding of the annealing only
     assert checks["odd_shape"] == [6, 24, 3]             # padded to 8, sliced back to 6
     assert checks["odd_max_abs"] < 1e-4
+    assert checks["register_batch_max_abs"] < 1e-4       # tj.register_batch(..., mesh=...)
 
 
 def test_bad_batches_and_meshes_are_rejected(checks):

@@ -48,6 +48,12 @@ def main():
     checks["odd_shape"] = list(jax.tree.leaves(odd)[0].shape)
     checks["odd_max_abs"] = max(float(np.max(np.abs(np.asarray(u) - np.asarray(v)[:6])))
                                 for u, v in zip(jax.tree.leaves(odd), jax.tree.leaves(plain)))
+    # the high-level batched form: several sources against one target
+    sources = [demos[i, :int(masks[i].sum())] for i in range(5)]
+    reg_plain = tj.register_batch(sources, test, n_iter=6)
+    reg_shard = tj.register_batch(sources, test, n_iter=6, mesh=tj.batch_mesh())
+    checks["register_batch_max_abs"] = float(np.max(np.abs(
+        np.asarray(reg_plain.transform(test)) - np.asarray(reg_shard.transform(test)))))
     errors = []
     for bad in (lambda: mapped(demos, masks[:5], test), lambda: tj.batch_mesh(99),
                 lambda: tj.sharded_vmap(one, tj.batch_mesh(), in_axes=(0, 1, None))(demos, masks, test)):

@@ -504,10 +504,19 @@ def _as_list(value, count, name):
     raise ValueError(f"{name} must be a list with one (k, d) array per source")
 
 
+def _batched(fn, mesh):
+    """``vmap(fn)``, or its sharded form over ``mesh``."""
+    if mesh is None:
+        return jax.vmap(fn)
+    from tpsn_jax._src import sharding
+
+    return sharding.sharded_vmap(fn, mesh)
+
+
 def register_batch(sources, target, *, method: str = "tps-rpm-bij", source_normals=None,
                    target_normals=None, source_sites=None, target_sites=None,
                    normalize: bool = False, normal_radius: Optional[float] = None,
-                   buckets=None, **options) -> Registration:
+                   buckets=None, mesh=None, **options) -> Registration:
     """Registers many sources (demonstrations) against one target in one ``vmap``.
 
     Sources (and their normal sites) of different sizes are padded to one
@@ -521,6 +530,9 @@ def register_batch(sources, target, *, method: str = "tps-rpm-bij", source_norma
       source_normals, source_sites: lists with one entry per source (or
         ``"auto"``); ``target_normals``/``target_sites`` as in :func:`register`.
       buckets: bucket sizes for the padding (default powers of two).
+      mesh: optional 1-D device mesh (:func:`tpsn_jax.batch_mesh`): the
+        sources are split across its devices (``shard_map``), with results
+        equal to the single-device ``vmap``.
       method, normalize, normal_radius, **options: as in :func:`register`
         (``x_mask`` / ``mask`` / ``x_normal_mask`` are set by the padding).
 
@@ -570,10 +582,10 @@ def register_batch(sources, target, *, method: str = "tps-rpm-bij", source_norma
             return _call(method, x, y, xs, xu, xs if method == "tpsn" else ys, yv_, o,
                          bool(normalize))
 
-        out = jax.vmap(one)(x_bnd, mask_bn, y_bmd, jnp.asarray(spad.points),
-                            jnp.asarray(npad.points), jnp.asarray(spad.mask), yv_b)
+        out = _batched(one, mesh)(x_bnd, mask_bn, y_bmd, jnp.asarray(spad.points),
+                                  jnp.asarray(npad.points), jnp.asarray(spad.mask), yv_b)
     else:
-        out = jax.vmap(lambda x, mx, y: _call(method, x, y, None, None, None, None,
-                                              dict(opts, **{mask_key: mx}), bool(normalize)))(
-            x_bnd, mask_bn, y_bmd)
+        out = _batched(lambda x, mx, y: _call(method, x, y, None, None, None, None,
+                                              dict(opts, **{mask_key: mx}), bool(normalize)),
+                       mesh)(x_bnd, mask_bn, y_bmd)
     return dataclasses.replace(out, batch_size=count)
