@@ -48,6 +48,9 @@ from tpsn_jax._src import assign, kernels, tps, validate
 from tpsn_jax._src.linalg import loglinspace, masked_extent, masked_median, mm
 
 
+_UNROLL = 1
+
+
 class RPMTrace(NamedTuple):
     """One row per outer iteration (leading axis ``t``, length ``n_iter``).
 
@@ -171,10 +174,11 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     prior = jnp.zeros((n, m), dt) if log_prior_nm is None else log_prior_nm
 
     def em_step(carry, bend, temp):
-        f, g = carry[0], carry[1]
-        fwd_nm = kernels.pairwise_sqdist(tps.apply_functionals(sys_f, f.w_nd, f.aff_Dd), y_md)
+        # fx_nd = f(x), gy_md = g(y): the values of the last refit (one Gram product per fit)
+        f, g, fx_nd, gy_md = carry[0], carry[1], carry[5], carry[6]
+        fwd_nm = kernels.pairwise_sqdist(fx_nd, y_md)
         if bidirectional:
-            inv_nm = kernels.pairwise_sqdist(x_nd, tps.apply_functionals(sys_g, g.w_nd, g.aff_Dd))
+            inv_nm = kernels.pairwise_sqdist(x_nd, gy_md)
             num_nm = fwd_nm / n_valid + inv_nm / m_valid
             log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
         else:
@@ -183,25 +187,30 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
         targ_nd, wt_n = forward_targets(sk.corr_nm, y_md, x_mask_n)
         w_nd, aff_Dd = tps.solve_tps_system(sys_f, targ_nd, wt_n, bend)
         f = tps.ThinPlateSpline(x_nd, w_nd, aff_Dd)
-        cost = tps.tps_objective_terms(sys_f, f, targ_nd, wt_n, bend, params.rot_d)
+        fx_nd, cost = tps.fit_values_and_terms(sys_f, w_nd, aff_Dd, targ_nd, wt_n, bend,
+                                               params.rot_d)
         if bidirectional:
             targ_md, wt_m = forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
             w_md, aff_g = tps.solve_tps_system(sys_g, targ_md, wt_m, bend)
             g = tps.ThinPlateSpline(y_md, w_md, aff_g)
-            cost = jnp.concatenate(
-                [cost, tps.tps_objective_terms(sys_g, g, targ_md, wt_m, bend, params.rot_d)])
-        return (f, g, sk.corr_nm, cost, sk.col_error)
+            gy_md, cost_g = tps.fit_values_and_terms(sys_g, w_md, aff_g, targ_md, wt_m, bend,
+                                                     params.rot_d)
+            cost = jnp.concatenate([cost, cost_g])
+        return (f, g, sk.corr_nm, cost, sk.col_error, fx_nd, gy_md)
 
     def outer(carry, sched):
         bend, temp = sched
         carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp), carry)
-        f, g, corr, cost, err = carry
+        f, g, corr, cost, err = carry[:5]
         return carry, RPMTrace(temp, bend, cost, err)
 
     n_terms = 6 if bidirectional else 3
+    fx0_nd = tps.apply_functionals(sys_f, f0.w_nd, f0.aff_Dd)
+    gy0_md = tps.apply_functionals(sys_g, g0.w_nd, g0.aff_Dd) if bidirectional else None
     init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
-            jnp.zeros((), dt))
-    (f, g, corr, cost, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t))
+            jnp.zeros((), dt), fx0_nd, gy0_md)
+    (f, g, corr, cost, _, _, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t),
+                                                      unroll=_UNROLL)
     return RegistrationResult(f, g, corr, cost, trace)
 
 

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from tpsn_jax._src import validate
+from tpsn_jax._src.linalg import mm
 
 
 class SinkhornResult(NamedTuple):
@@ -61,9 +62,101 @@ def _safe_lse(x, valid, axis):
     return jnp.squeeze(out, axis=axis)
 
 
+def _outlier_problem(log_p_nm, row_prior_n, col_prior_m, outlier_frac, row_mask_n, col_mask_m):
+    """The ``(n + 1, m + 1)`` log-matrix, its validity pattern and log-marginals."""
+    n, m = log_p_nm.shape
+    dt = log_p_nm.dtype
+    neg_inf = jnp.asarray(-jnp.inf, dt)
+    n_valid = jnp.sum(row_mask_n.astype(dt))
+    m_valid = jnp.sum(col_mask_m.astype(dt))
+    safe_row_prior = jnp.where(row_mask_n, row_prior_n, jnp.ones_like(row_prior_n))
+    safe_col_prior = jnp.where(col_mask_m, col_prior_m, jnp.ones_like(col_prior_m))
+    log_row_prior = jnp.where(row_mask_n, jnp.log(safe_row_prior), neg_inf)
+    log_col_prior = jnp.where(col_mask_m, jnp.log(safe_col_prior), neg_inf)
+    sum_row = jnp.sum(jnp.where(row_mask_n, row_prior_n, jnp.zeros_like(row_prior_n)))
+    sum_col = jnp.sum(jnp.where(col_mask_m, col_prior_m, jnp.zeros_like(col_prior_m)))
+    log_corner = 0.5 * (jnp.log(sum_row) + jnp.log(sum_col))
+    pair_nm = row_mask_n[:, None] & col_mask_m[None, :]
+    log_P = jnp.concatenate([
+        jnp.concatenate([jnp.where(pair_nm, log_p_nm, neg_inf), log_row_prior[:, None]], axis=1),
+        jnp.concatenate([log_col_prior, log_corner[None]])[None, :],
+    ], axis=0)
+    valid_N = jnp.concatenate([row_mask_n, jnp.ones((1,), bool)])
+    valid_M = jnp.concatenate([col_mask_m, jnp.ones((1,), bool)])
+    log_a_N = jnp.concatenate([jnp.zeros((n,), dt), jnp.log(m_valid * outlier_frac)[None]])
+    log_b_M = jnp.concatenate([jnp.zeros((m,), dt), jnp.log(n_valid * outlier_frac)[None]])
+    return log_P, valid_N, valid_M, log_a_N, log_b_M
+
+
+def _finish(full_NM, valid_M, log_b_M, n, m) -> SinkhornResult:
+    col_sum_M = jnp.sum(full_NM, axis=0)
+    b_M = jnp.exp(log_b_M)
+    col_error = jnp.sum(jnp.where(valid_M, jnp.abs(col_sum_M - b_M), jnp.zeros_like(b_M)))
+    return SinkhornResult(full_NM[:n, :m], full_NM[:n, m], full_NM[n, :m], col_error)
+
+
+def _safe_div(num, den, valid):
+    """``num / den`` where ``valid & (den > 0)``, else 0 (value and gradient finite)."""
+    ok = valid & (den > 0)
+    return jnp.where(ok, num / jnp.where(ok, den, jnp.ones_like(den)), jnp.zeros_like(num))
+
+
 def outlier_sinkhorn_full(log_p_nm, row_prior_n, col_prior_m, outlier_frac, n_iter: int,
                           row_mask_n, col_mask_m) -> SinkhornResult:
-    """Traceable core of :func:`outlier_sinkhorn` (priors already ``(n,)``/``(m,)``)."""
+    """Traceable core of :func:`outlier_sinkhorn` (priors already ``(n,)``/``(m,)``).
+
+    The first column update runs in the log domain; its scaled matrix
+    ``K = diag(e^{-u}) P diag(c_1)`` (``u`` the row maxima, so every row of
+    ``K`` has a largest entry 1 and every column keeps at least its share of
+    the mass) is then balanced in the exponential domain, where each further
+    sweep is two matrix-vector products instead of two log-sum-exps.  This is
+    the same recursion (``c_t / c_1 = b / (K^T rho_{t-1})``,
+    ``rho_t = e^u r_t = a / (K c_t / c_1)``), exact in real arithmetic; the
+    only entries that underflow are below ``tiny`` relative to their row's
+    largest entry after the first sweep, whose mass in the result is below
+    float rounding.
+    """
+    n, m = log_p_nm.shape
+    dt = log_p_nm.dtype
+    neg_inf = jnp.asarray(-jnp.inf, dt)
+    log_P, valid_N, valid_M, log_a_N, log_b_M = _outlier_problem(
+        log_p_nm, row_prior_n, col_prior_m, outlier_frac, row_mask_n, col_mask_m)
+    valid_NM = valid_N[:, None] & valid_M[None, :]
+    # first column update from r = 1, in the log domain
+    log_r0_N = jnp.where(valid_N, jnp.zeros((n + 1,), dt), neg_inf)
+    lse_M = _safe_lse(log_P + log_r0_N[:, None], valid_NM, axis=0)
+    log_c_M = jnp.where(valid_M, log_b_M - lse_M, neg_inf)
+    log_q_NM = jnp.where(valid_NM, log_P + log_c_M[None, :], neg_inf)
+    row_ok_N = jnp.any(valid_NM & (log_q_NM > neg_inf), axis=1)
+    u_N = jnp.where(row_ok_N, jnp.max(log_q_NM, axis=1), jnp.zeros((n + 1,), dt))
+    keep_NM = valid_NM & row_ok_N[:, None]
+    k_NM = jnp.where(keep_NM, jnp.exp(jnp.where(keep_NM, log_q_NM - u_N[:, None],
+                                                jnp.zeros_like(log_q_NM))),
+                     jnp.zeros_like(log_q_NM))
+    a_N = jnp.where(valid_N, jnp.exp(log_a_N), jnp.zeros_like(log_a_N))
+    b_M = jnp.where(valid_M, jnp.exp(log_b_M), jnp.zeros_like(log_b_M))
+    rho_N = _safe_div(a_N, jnp.sum(k_NM, axis=1), valid_N)
+
+    def sweep(rho_N, _):
+        gam_M = _safe_div(b_M, mm(rho_N, k_NM), valid_M)
+        rho_N = _safe_div(a_N, mm(k_NM, gam_M), valid_N)
+        return rho_N, gam_M
+
+    gam_M = jnp.where(valid_M, jnp.ones((m + 1,), dt), jnp.zeros((m + 1,), dt))
+    if n_iter > 1:
+        rho_N, gam_M = jax.lax.fori_loop(0, n_iter - 1, lambda _, c: sweep(c[0], None),
+                                         (rho_N, gam_M))
+    full_NM = rho_N[:, None] * k_NM * gam_M[None, :]
+    return _finish(full_NM, valid_M, log_b_M, n, m)
+
+
+def outlier_sinkhorn_log(log_p_nm, row_prior_n, col_prior_m, outlier_frac, n_iter: int,
+                          row_mask_n, col_mask_m) -> SinkhornResult:
+    """Every sweep in the log domain (the plain path; :func:`outlier_sinkhorn_full` is faster).
+
+    Same arguments and result as :func:`outlier_sinkhorn_full`; kept as the
+    reference the fast path is tested against.
+    """
     n, m = log_p_nm.shape
     dt = log_p_nm.dtype
     neg_inf = jnp.asarray(-jnp.inf, dt)

@@ -89,3 +89,52 @@ def softmin(x: jax.Array, temp, axis: int = -1) -> jax.Array:
     lse = jax.nn.logsumexp(-safe / temp, axis=axis, keepdims=True, where=use)
     out = jnp.where(any_finite, -temp * lse, jnp.full_like(lse, jnp.inf))
     return jnp.squeeze(out, axis=axis)
+
+
+def pivots_to_permutation(piv_n: jax.Array) -> jax.Array:
+    """Row permutation ``perm`` of LAPACK-style pivots: ``a[perm] = l @ u``.
+
+    The pivots mean "swap row ``i`` with row ``piv[i]``, for ``i = 0, 1, ...``".
+    Each swap is applied to the whole vector with two selects (no scatter), in
+    a loop unrolled by 4: on CPU this is several times faster than the
+    generic loop of ``jax.lax.linalg.lu`` (which dominated the time of a
+    ``(154, 154)`` solve inside an annealing loop).
+    """
+    n = piv_n.shape[-1]
+    idx_n = jnp.arange(n, dtype=piv_n.dtype)
+
+    def swap(i, perm_n):
+        j = piv_n[i]
+        at_i, at_j = perm_n[i], perm_n[j]
+        return jnp.where(idx_n == i, at_j, jnp.where(idx_n == j, at_i, perm_n))
+
+    return jax.lax.fori_loop(0, n, swap, idx_n, unroll=min(4, n))
+
+
+def lu_solve_square(a_nn: jax.Array, b_nk: jax.Array) -> jax.Array:
+    """Solves ``a x = b`` for a square ``(n, n)`` matrix and ``(n, k)`` right-hand sides.
+
+    The same result as ``jnp.linalg.solve`` (LU with partial pivoting, then two
+    triangular solves), with the row permutation built from the pivots by
+    :func:`pivots_to_permutation` on CPU.  Differentiable like ``jnp.linalg.solve``: the factors are
+    constants and gradients flow through ``jax.lax.custom_linear_solve``.
+    """
+    lu_nn, piv_n, lax_perm_n = jax.lax.linalg.lu(jax.lax.stop_gradient(a_nn))
+    # GPUs build the permutation in a kernel of their own; CPUs get the select loop
+    perm_n = jax.lax.platform_dependent(piv_n, lax_perm_n, cpu=lambda p, _: pivots_to_permutation(p),
+                                        default=lambda _, q: q)
+    inv_perm_n = jnp.zeros_like(perm_n).at[perm_n].set(jnp.arange(perm_n.shape[0],
+                                                                   dtype=perm_n.dtype))
+    tri = jax.lax.linalg.triangular_solve
+
+    def solve(_, rhs_nk):
+        z = tri(lu_nn, rhs_nk[perm_n], left_side=True, lower=True, unit_diagonal=True)
+        return tri(lu_nn, z, left_side=True, lower=False)
+
+    def transpose_solve(_, rhs_nk):
+        z = tri(lu_nn, rhs_nk, left_side=True, lower=False, transpose_a=True)
+        z = tri(lu_nn, z, left_side=True, lower=True, unit_diagonal=True, transpose_a=True)
+        return z[inv_perm_n]
+
+    return jax.lax.custom_linear_solve(lambda x: mm(a_nn, x), b_nk, solve=solve,
+                                       transpose_solve=transpose_solve)

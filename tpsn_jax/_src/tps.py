@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 
 from tpsn_jax._src import kernels
-from tpsn_jax._src.linalg import einsum, homogeneous, mm
+from tpsn_jax._src.linalg import einsum, homogeneous, lu_solve_square, mm
 from tpsn_jax._src import validate
 
 
@@ -206,7 +206,7 @@ def build_system(k_NN, p_raw_ND, p_ND, mask_N, rot_d, centre_d, scale_d) -> TPSS
     k_reg = k_NN + jnp.diag(eps_k + (1.0 - mf_N))
     b0 = jnp.block([[k_reg, p_ND], [p_ND.T, -delta * jnp.eye(big_d, dtype=dt)]])
     rhs = jnp.concatenate([jnp.zeros((big_n, big_d), dt), jnp.eye(big_d, dtype=dt)], axis=0)
-    z_ND = jnp.linalg.solve(b0, rhs)[:big_n]
+    z_ND = lu_solve_square(b0, rhs)[:big_n]
     return TPSSystem(k_NN, p_raw_ND, p_ND, z_ND * rot_D[None, :], a0_Dd, centre_d, scale_d,
                      delta)
 
@@ -239,7 +239,7 @@ def solve_tps_system(system: TPSSystem, y_nd: jax.Array, wt_n: jax.Array,
     lhs = jnp.concatenate([top, bottom], axis=0)
     a0_Dd = s.a0_Dd
     rhs = jnp.concatenate([wt_n[:, None] * y_nd + mm(s.zr_ND, a0_Dd), -s.delta * a0_Dd], axis=0)
-    sol = jnp.linalg.solve(lhs, rhs)
+    sol = lu_solve_square(lhs, rhs)
     w_nd, a_scaled_Dd = sol[:n], sol[n:]
     lin_dd = a_scaled_Dd[1:] / s.scale_d[:, None]
     trans_d = a_scaled_Dd[0] - mm(s.centre_d / s.scale_d, a_scaled_Dd[1:])
@@ -266,13 +266,24 @@ def apply_functionals(system: TPSSystem, w_Nd: jax.Array, aff_Dd: jax.Array) -> 
 
 def objective_terms(system: TPSSystem, w_Nd, aff_Dd, y_Nd, wt_N, bend, rot_d) -> jax.Array:
     """Weighted residual, bend term ``bend * c^T K c`` and rotation term (``(3,)``)."""
+    return fit_values_and_terms(system, w_Nd, aff_Dd, y_Nd, wt_N, bend, rot_d)[1]
+
+
+def fit_values_and_terms(system: TPSSystem, w_Nd, aff_Dd, y_Nd, wt_N, bend, rot_d):
+    """The functionals' values ``(N, d)`` and :func:`objective_terms` ``(3,)`` together.
+
+    One product with the Gram matrix serves both the values (which the next
+    E-step of an annealing loop needs) and the bend term.
+    """
     d = y_Nd.shape[-1]
-    res = apply_functionals(system, w_Nd, aff_Dd) - y_Nd
+    kw_Nd = mm(system.k_NN, w_Nd)
+    vals_Nd = kw_Nd + mm(system.p_raw_ND, aff_Dd)
+    res = vals_Nd - y_Nd
     data = jnp.sum(wt_N[:, None] * res * res)
-    bend_term = bend * jnp.sum(w_Nd * mm(system.k_NN, w_Nd))
+    bend_term = bend * jnp.sum(w_Nd * kw_Nd)
     lin_dev = aff_Dd[1:] - jnp.eye(d, dtype=y_Nd.dtype)
     rot_term = jnp.sum(rot_d[:, None] * lin_dev * lin_dev)
-    return jnp.stack([data, bend_term, rot_term])
+    return vals_Nd, jnp.stack([data, bend_term, rot_term])
 
 
 def tps_objective_terms(system: TPSSystem, f: ThinPlateSpline, y_nd: jax.Array,
