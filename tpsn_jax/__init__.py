@@ -53,3 +53,11 @@ from tpsn_jax._src.tps import fit_tps as fit_tps
 
 __version__ = "0.1.0"
 
+
+# ---- batched registration against a bank of demonstrations -----------------------------
+from tpsn_jax._src.batch import DemoBank as DemoBank  # noqa: E402
+from tpsn_jax._src.batch import bucket_size as bucket_size  # noqa: E402
+from tpsn_jax._src.batch import pad_clouds as pad_clouds  # noqa: E402
+from tpsn_jax._src.batch import prepare_demos as prepare_demos  # noqa: E402
+from tpsn_jax._src.batch import register_many as register_many  # noqa: E402
+from tpsn_jax._src.batch import register_to_demos as register_to_demos  # noqa: E402

@@ -100,18 +100,25 @@ class RegistrationResult:
         return jnp.sum(self.cost, axis=-1)
 
 
-def median_scale_init(x_nd, y_md, x_mask_n, y_mask_m):
+def cloud_stats(p_nd, mask_n):
+    """Per-axis extent and median of a masked cloud: ``(ext_d, med_d)`` (for the init)."""
+    return masked_extent(p_nd, mask_n), masked_median(p_nd, mask_n)
+
+
+def median_scale_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats=None, y_stats=None):
     """The reference's initial affine map: per-axis extent ratio and median alignment.
+
+    ``x_stats``/``y_stats`` are optional precomputed :func:`cloud_stats`.
 
     Returns:
       ``(scale_d, trans_d)`` with ``f0(x) = scale * x + trans``.
     """
-    ext_x = masked_extent(x_nd, x_mask_n)
-    ext_y = masked_extent(y_md, y_mask_m)
+    ext_x, med_x = cloud_stats(x_nd, x_mask_n) if x_stats is None else x_stats
+    ext_y, med_y = cloud_stats(y_md, y_mask_m) if y_stats is None else y_stats
     ok = (ext_x > 0) & (ext_y > 0)
     scale_d = jnp.where(ok, ext_y / jnp.where(ok, ext_x, jnp.ones_like(ext_x)),
                         jnp.ones_like(ext_x))
-    trans_d = masked_median(y_md, y_mask_m) - masked_median(x_nd, x_mask_n) * scale_d
+    trans_d = med_y - med_x * scale_d
     return scale_d, trans_d
 
 
@@ -156,8 +163,15 @@ def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters):
 
 def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, *,
                  n_iter: int, em_iter: int, sinkhorn_iters: int,
-                 bidirectional: bool) -> RegistrationResult:
-    """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated."""
+                 bidirectional: bool, sys_f=None, sys_g=None, x_stats=None,
+                 y_stats=None) -> RegistrationResult:
+    """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated.
+
+    ``sys_f``/``sys_g`` (:func:`tps.prepare_tps_system` of ``x``/``y`` with
+    ``params.rot_d``) and ``x_stats``/``y_stats`` (:func:`cloud_stats`) may be
+    passed precomputed, e.g. once per demonstration cloud for a batch of test
+    clouds (:mod:`tpsn_jax._src.batch`); the result is the same.
+    """
     n, d = x_nd.shape
     m = y_md.shape[0]
     dt = x_nd.dtype
@@ -166,11 +180,15 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     n_valid = jnp.sum(x_mask_n.astype(dt))
     m_valid = jnp.sum(y_mask_m.astype(dt))
 
-    scale_d, trans_d = median_scale_init(x_nd, y_md, x_mask_n, y_mask_m)
+    scale_d, trans_d = median_scale_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats, y_stats)
     f0 = tps.affine_spline(x_nd, jnp.diag(scale_d), trans_d)
     g0 = tps.affine_spline(y_md, jnp.diag(1.0 / scale_d), -trans_d / scale_d)
-    sys_f = tps.prepare_tps_system(x_nd, x_mask_n, params.rot_d)
-    sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d) if bidirectional else None
+    if sys_f is None:
+        sys_f = tps.prepare_tps_system(x_nd, x_mask_n, params.rot_d)
+    if not bidirectional:
+        sys_g = None
+    elif sys_g is None:
+        sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d)
     prior = jnp.zeros((n, m), dt) if log_prior_nm is None else log_prior_nm
 
     def em_step(carry, bend, temp):

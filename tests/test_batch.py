@@ -1,0 +1,190 @@
+"""Fast paths equal the plain paths: the exp-domain Sinkhorn against the all-log-domain
+one, the LU solve against NumPy, the select-loop permutation against LAPACK's, the
+demonstration bank against one ``tps_rpm_bij`` per pair, and every matrix product of the
+registration at HIGHEST precision."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import tpsn_jax as tj
+from tpsn_jax._src import anneal, assign, batch, linalg
+from tpsn_jax._src.synthetic import perturbed_copy
+
+SMALL = dict(n_iter=6, temp_init=0.01, temp_final=5e-4, bend_init=0.1, bend_final=1e-3)
+
+
+def _demo_set(seed=0, sizes=(18, 23, 20), d=3):
+    rng = np.random.default_rng(seed)
+    return [rng.uniform(0, 0.3, size=(n, d)) + 0.5 for n in sizes]
+
+
+def _test_cloud(demo, seed=1):
+    y, _, _ = perturbed_copy(demo, outlier_frac=0.1, missing_frac=0.1, seed=seed)
+    return y
+
+
+# ---- Sinkhorn: exp domain after one log sweep == every sweep in the log domain ------------
+
+@pytest.mark.parametrize("n_iter", [1, 2, 10])
+@pytest.mark.parametrize("temp", [0.05, 1e-6])
+def test_exp_domain_sinkhorn_equals_log_domain(n_iter, temp):
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(size=(11, 2)), rng.uniform(size=(9, 2))
+    y[:7] = x[:7] + rng.normal(scale=2e-3, size=(7, 2))
+    log_p = -((x[:, None] - y[None]) ** 2).sum(-1) / (2 * temp)
+    rp, cp = rng.uniform(0.05, 0.2, 11), rng.uniform(0.05, 0.2, 9)
+    rm = np.arange(11) < 10
+    cm = np.arange(9) != 4
+    args = (rp, cp, 0.05, n_iter, rm, cm)
+    with jax.enable_x64(True):
+        fast = assign.outlier_sinkhorn_full(jnp.asarray(log_p), *map(jnp.asarray, args[:3]),
+                                            n_iter, jnp.asarray(rm), jnp.asarray(cm))
+        plain = assign.outlier_sinkhorn_log(jnp.asarray(log_p), *map(jnp.asarray, args[:3]),
+                                            n_iter, jnp.asarray(rm), jnp.asarray(cm))
+    for a, b in zip(fast, plain):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13)
+    f32 = [jnp.asarray(a, jnp.float32) for a in (log_p, rp, cp)]
+    fast32 = assign.outlier_sinkhorn_full(*f32, jnp.float32(0.05), n_iter, rm, cm)
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in fast32)
+    np.testing.assert_allclose(fast32.corr_nm, plain.corr_nm, atol=2e-5)
+
+
+def test_exp_domain_sinkhorn_gradients():
+    rng = np.random.default_rng(4)
+    with jax.enable_x64(True):
+        log_p = jnp.asarray(rng.normal(size=(5, 4)))
+        rm, cm = jnp.ones(5, bool), jnp.asarray([True, True, False, True])
+
+        def corr(lp, frac):
+            return assign.outlier_sinkhorn_full(lp, jnp.full(5, 0.1), jnp.full(4, 0.1), frac, 4,
+                                                rm, cm).corr_nm
+        check_grads(corr, (log_p, jnp.asarray(0.05)), order=1, modes=["rev"])
+        g = jax.grad(lambda lp: jnp.sum(corr(lp, 0.05) ** 2))(log_p)
+        g_log = jax.grad(lambda lp: jnp.sum(assign.outlier_sinkhorn_log(
+            lp, jnp.full(5, 0.1), jnp.full(4, 0.1), 0.05, 4, rm, cm).corr_nm ** 2))(log_p)
+        np.testing.assert_allclose(g, g_log, rtol=1e-9, atol=1e-12)
+        assert np.all(np.asarray(g)[:, 2] == 0)
+
+
+# ---- LU solve and the pivot permutation ------------------------------------------------------
+
+@pytest.mark.parametrize("n", [1, 2, 5, 37])
+def test_pivot_permutation_matches_lapack(n):
+    rng = np.random.default_rng(n)
+    a = jnp.asarray(rng.normal(size=(n, n)), jnp.float32)
+    _, piv, perm = jax.lax.linalg.lu(a)
+    np.testing.assert_array_equal(linalg.pivots_to_permutation(piv), perm)
+
+
+def test_lu_solve_matches_numpy_and_differentiates():
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(9, 9)) + 3 * np.eye(9)
+    b = rng.normal(size=(9, 2))
+    want = np.linalg.solve(a, b)
+    with jax.enable_x64(True):
+        got = jax.jit(linalg.lu_solve_square)(jnp.asarray(a), jnp.asarray(b))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        check_grads(linalg.lu_solve_square, (jnp.asarray(a), jnp.asarray(b)), order=1,
+                    modes=["rev", "fwd"])
+        batched = jax.vmap(linalg.lu_solve_square)(jnp.stack([a, a.T]), jnp.stack([b, b]))
+        np.testing.assert_allclose(batched[1], np.linalg.solve(a.T, b), rtol=1e-12, atol=1e-12)
+
+
+# ---- the demonstration bank == one tps_rpm_bij per pair -----------------------------------
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_register_to_demos_equals_one_registration_per_demo_x64(d):
+    demos = _demo_set(d=d)
+    y = _test_cloud(demos[1])
+    with jax.enable_x64(True):
+        x, m = tj.pad_clouds(demos)
+        bank = tj.prepare_demos(x, m)
+        res = tj.register_to_demos(bank, y, **SMALL)
+        for k, demo in enumerate(demos):
+            # the plain path on the padded cloud (one compile), and once unpadded
+            want = tj.tps_rpm_bij(x[k], y, x_mask=m[k], **SMALL)
+            if k == 0:
+                unpadded = tj.tps_rpm_bij(demo, y, **SMALL)
+                np.testing.assert_allclose(unpadded.cost, want.cost, rtol=1e-9, atol=1e-12)
+            got_f = jax.tree.map(lambda a: a[k], res.f)
+            np.testing.assert_allclose(got_f(jnp.asarray(demo)), want.f(jnp.asarray(demo)),
+                                       rtol=1e-9, atol=1e-10)
+            np.testing.assert_allclose(res.cost[k], want.cost, rtol=1e-8, atol=1e-12)
+            np.testing.assert_allclose(res.corr[k], want.corr, atol=1e-10)
+            assert np.all(np.asarray(res.corr[k, len(demo):]) == 0)
+            assert np.all(np.asarray(res.f.w_nd[k, len(demo):]) == 0)
+    assert int(np.argmin(res.total_cost)) == 1
+
+
+def test_register_many_equals_register_to_demos_float32():
+    demos = _demo_set(seed=2, sizes=(15, 19))
+    tests = [_test_cloud(demos[0], seed=3), _test_cloud(demos[1], seed=4)[:-2]]
+    x, m = tj.pad_clouds(demos)
+    y, ym = tj.pad_clouds(tests)
+    x, y = x.astype(np.float32), y.astype(np.float32)
+    bank = tj.prepare_demos(x, m)
+    many = tj.register_many(bank, y, y_mask=ym, **SMALL)
+    assert many.cost.shape == (2, 2, 6) and many.cost.dtype == jnp.float32
+    for b in range(len(tests)):
+        one = tj.register_to_demos(bank, y[b], y_mask=ym[b], **SMALL)
+        np.testing.assert_allclose(many.cost[b], one.cost, rtol=2e-4, atol=1e-7)
+    plain = tj.tps_rpm_bij(x[1], y[1], x_mask=m[1], y_mask=ym[1], **SMALL)
+    got = jax.tree.map(lambda a: a[1, 1], many.f)(x[1])
+    np.testing.assert_allclose(got, plain.f(x[1]), atol=2e-5)
+
+
+def test_bank_rejects_bad_input():
+    x, m = tj.pad_clouds(_demo_set())
+    with pytest.raises(ValueError, match="x must"):
+        tj.prepare_demos(x[0])
+    with pytest.raises(ValueError, match="mask must have shape"):
+        tj.prepare_demos(x, m[:, :-1])
+    bad = m.copy()
+    bad[1] = False
+    with pytest.raises(ValueError, match="all False"):
+        tj.prepare_demos(x, bad)
+    bank = tj.prepare_demos(x, m)
+    with pytest.raises(ValueError, match="y must"):
+        tj.register_to_demos(bank, x[0][:, :2])
+    with pytest.raises(ValueError, match="y must be"):
+        tj.register_many(bank, x[0])
+    with pytest.raises(TypeError, match="bank"):
+        tj.register_to_demos(x, x[0])
+    with pytest.raises(ValueError, match="size"):
+        tj.pad_clouds(_demo_set(), size=4)
+    assert tj.bucket_size(150) == 160 and tj.bucket_size(1) == 16
+
+
+# ---- HIGHEST precision on every product of the registration --------------------------------
+
+def _dot_precisions(jaxpr):
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            out.append(eqn.params["precision"])
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (tuple, list)) else [v]):
+                if hasattr(j, "jaxpr") and hasattr(j.jaxpr, "eqns"):
+                    out.extend(_dot_precisions(j.jaxpr))
+                elif hasattr(j, "eqns"):
+                    out.extend(_dot_precisions(j))
+    return out
+
+
+def test_every_registration_matmul_requests_highest_precision():
+    demos = _demo_set(sizes=(12, 10))
+    x, m = tj.pad_clouds(demos)
+    bank = tj.prepare_demos(x, m)
+    y = jnp.asarray(_test_cloud(demos[0]), jnp.float32)
+    _, _, _, _, rpm, counts = anneal.validate_rpm_args(
+        x[0], y, m[0], None, 3, 1, 0.1, 1e-3, 0.01, 1e-3, bank.rot_d, 0.1, 0.01, 4)
+    jaxpr = jax.make_jaxpr(lambda b, yy: batch.register_to_demos_core(
+        b, yy, jnp.ones(len(yy), bool), rpm, **counts))(bank, y)
+    precisions = _dot_precisions(jaxpr.jaxpr)
+    assert len(precisions) > 5
+    highest = jax.lax.Precision.HIGHEST
+    for p in precisions:
+        assert p is not None and all(q == highest for q in p), p

@@ -1,0 +1,300 @@
+r"""Batched bidirectional TPS-RPM: one or many test clouds against a bank of demonstrations.
+
+The demonstration clouds of a task are known long before a test cloud
+arrives.  :func:`prepare_demos` pads nothing and guesses nothing: it takes
+the clouds already padded to one bucket size (see :func:`pad_clouds`) and
+computes everything of the registration that depends on a demonstration
+alone, once:
+
+* the TPS system of each demonstration (kernel Gram matrix, the affine rows
+  in centred coordinates and the interpolation matrix ``Z R`` of
+  :mod:`tpsn_jax._src.tps`, which costs a ``(n + d + 1)``-square solve);
+* the extent and median the initial affine map uses.
+
+:func:`register_to_demos` then registers one test cloud against all of them
+(the test cloud's own TPS system and statistics are computed once and shared
+by every demonstration), and :func:`register_many` a batch of test clouds
+against all of them.  Both run exactly the annealing loop of
+:func:`tpsn_jax.tps_rpm_bij` (same conventions, same defaults, same
+result up to float rounding; ``tests/test_batch.py`` holds them to it), with
+the rotation coefficients fixed at preparation time because the systems
+depend on them.
+
+The traceable cores (:func:`register_to_demos_core`,
+:func:`register_many_core`) take validated arrays, so a caller can ``jit``
+them with its own static arguments.  Clouds of different sizes share a
+compiled program when padded to the same bucket (:func:`bucket_size`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tpsn_jax._src import anneal, tps, validate
+
+#: Default bucket sizes for :func:`bucket_size` (a cloud is padded to the first that fits).
+BUCKETS = (16, 32, 64, 96, 128, 160, 192, 256, 384, 512, 768, 1024, 1536, 2048, 3072, 4096,
+           6144, 8192)
+
+
+def bucket_size(n: int, buckets=BUCKETS) -> int:
+    """The smallest bucket ``>= n`` (multiples of 1024 beyond the last one).
+
+    Padding every cloud to one of a few sizes bounds the number of compiled
+    programs to the number of buckets used.
+
+    >>> bucket_size(150), bucket_size(148), bucket_size(9000)
+    (160, 160, 9216)
+    """
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    for size in buckets:
+        if size >= n:
+            return int(size)
+    return int(-(-n // 1024) * 1024)
+
+
+def pad_clouds(clouds, size=None):
+    """Stacks clouds of different lengths into a padded batch with masks.
+
+    Args:
+      clouds: sequence of ``(n_k, d)`` arrays of one dimension ``d``.
+      size: padded length (default :func:`bucket_size` of the longest).
+
+    Returns:
+      ``(x_knd, mask_kn)`` NumPy arrays: padded rows repeat the cloud's first
+      point (any finite value works; they carry no mass) and are False in the mask.
+    """
+    clouds = [np.asarray(c) for c in clouds]
+    if not clouds:
+        raise ValueError("clouds must hold at least one cloud")
+    for i, c in enumerate(clouds):
+        if c.ndim != 2 or c.shape[1] not in (2, 3) or c.shape[0] == 0:
+            raise ValueError(f"clouds[{i}] must be (n, d) with d in (2, 3) and n >= 1, "
+                             f"got shape {c.shape}")
+    d = clouds[0].shape[1]
+    if any(c.shape[1] != d for c in clouds):
+        raise ValueError(f"clouds must share one dimension, got {[c.shape for c in clouds]}")
+    longest = max(len(c) for c in clouds)
+    size = bucket_size(longest) if size is None else int(size)
+    if size < longest:
+        raise ValueError(f"size must be >= the longest cloud ({longest}), got {size}")
+    dt = np.result_type(*[c.dtype for c in clouds])
+    if not np.issubdtype(dt, np.floating):
+        dt = np.float32
+    x_knd = np.empty((len(clouds), size, d), dt)
+    mask_kn = np.zeros((len(clouds), size), bool)
+    for k, c in enumerate(clouds):
+        x_knd[k] = c[0]
+        x_knd[k, : len(c)] = c
+        mask_kn[k, : len(c)] = True
+    return x_knd, mask_kn
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DemoBank:
+    """Per-demonstration precomputation of the bidirectional registration (a pytree).
+
+    Attributes:
+      x_knd: ``(k, n, d)`` padded demonstration clouds.
+      mask_kn: ``(k, n)`` bool, False on padding.
+      sys_k: :class:`tpsn_jax._src.tps.TPSSystem` with a leading ``k`` axis.
+      ext_kd: ``(k, d)`` per-axis extent of each cloud.
+      med_kd: ``(k, d)`` per-axis median of each cloud.
+      rot_d: ``(d,)`` rotation coefficients the systems were built with.
+    """
+
+    x_knd: jax.Array
+    mask_kn: jax.Array
+    sys_k: tps.TPSSystem
+    ext_kd: jax.Array
+    med_kd: jax.Array
+    rot_d: jax.Array
+
+    @property
+    def num_demos(self) -> int:
+        """Number of demonstrations ``k``."""
+        return self.x_knd.shape[0]
+
+
+def prepare_demos_core(x_knd, mask_kn, rot_d) -> DemoBank:
+    """Traceable core of :func:`prepare_demos` (validated arrays)."""
+    sys_k = jax.vmap(tps.prepare_tps_system, in_axes=(0, 0, None))(x_knd, mask_kn, rot_d)
+    ext_kd, med_kd = jax.vmap(anneal.cloud_stats)(x_knd, mask_kn)
+    return DemoBank(x_knd, mask_kn, sys_k, ext_kd, med_kd, rot_d)
+
+
+_prepare_jit = jax.jit(prepare_demos_core)
+
+
+def prepare_demos(x, mask=None, *, rot_coef=None) -> DemoBank:
+    """Precomputes the demonstration-only part of bidirectional TPS-RPM.
+
+    Args:
+      x: ``(k, n, d)`` demonstration clouds padded to one length ``n``
+        (:func:`pad_clouds`), ``d`` in {2, 3}, e.g. metres.
+      mask: ``(k, n)`` bool, False on padded rows (default all True); every
+        demonstration needs at least one valid point.
+      rot_coef: scalar or ``(d,)`` rotation coefficients (default the
+        reference's ``(1e-4, 1e-4, 1e-1)`` in 3-D, ``(1e-4, 1e-4)`` in 2-D), as in
+        :func:`tpsn_jax.tps_rpm_bij`.
+
+    Returns:
+      A :class:`DemoBank`.
+
+    >>> import numpy as np
+    >>> x, m = pad_clouds([np.random.default_rng(0).uniform(size=(n, 3)) for n in (20, 25)])
+    >>> prepare_demos(x, m).x_knd.shape
+    (2, 32, 3)
+    """
+    arr = validate._as_array(x, "x")
+    if arr.ndim != 3 or arr.shape[-1] not in (2, 3) or 0 in arr.shape:
+        raise ValueError(f"x must be a non-empty (k, n, d) array with d in (2, 3), "
+                         f"got shape {tuple(arr.shape)}")
+    k, n, d = arr.shape
+    dt = validate.float_dtype(arr, "x")
+    x_knd = jnp.asarray(arr, dt)
+    validate._check_finite(x_knd, "x")
+    if mask is None:
+        mask_kn = jnp.ones((k, n), bool)
+    else:
+        marr = validate._as_array(mask, "mask")
+        if tuple(marr.shape) != (k, n):
+            raise ValueError(f"mask must have shape ({k}, {n}), got {tuple(marr.shape)}")
+        if not (marr.dtype == jnp.bool_ or jnp.issubdtype(marr.dtype, jnp.integer)):
+            raise TypeError(f"mask must be boolean, got dtype {marr.dtype}")
+        mask_kn = jnp.asarray(marr).astype(bool)
+        if validate.is_concrete(mask_kn) and not bool(np.all(np.any(np.asarray(mask_kn), 1))):
+            empty = np.flatnonzero(~np.any(np.asarray(mask_kn), axis=1))[:5].tolist()
+            raise ValueError(f"mask is all False for demonstrations {empty}")
+    rot_d = validate.rot_coef(anneal.default_rot(d) if rot_coef is None else rot_coef, d, dt)
+    return _prepare_jit(x_knd, mask_kn, rot_d)
+
+
+def register_to_demos_core(bank: DemoBank, y_md, y_mask_m, params: anneal.RPMParams, *,
+                           n_iter: int, em_iter: int, sinkhorn_iters: int
+                           ) -> anneal.RegistrationResult:
+    """Traceable core of :func:`register_to_demos`; ``params.rot_d`` must be ``bank.rot_d``."""
+    sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d)
+    y_stats = anneal.cloud_stats(y_md, y_mask_m)
+
+    def one(x_nd, x_mask_n, sys_f, ext_d, med_d):
+        return anneal.tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params, None, n_iter=n_iter,
+                                   em_iter=em_iter, sinkhorn_iters=sinkhorn_iters,
+                                   bidirectional=True, sys_f=sys_f, sys_g=sys_g,
+                                   x_stats=(ext_d, med_d), y_stats=y_stats)
+
+    return jax.vmap(one)(bank.x_knd, bank.mask_kn, bank.sys_k, bank.ext_kd, bank.med_kd)
+
+
+def register_many_core(bank: DemoBank, y_bmd, y_mask_bm, params: anneal.RPMParams, *,
+                       n_iter: int, em_iter: int, sinkhorn_iters: int
+                       ) -> anneal.RegistrationResult:
+    """Traceable core of :func:`register_many` (leading axes ``(b, k)`` on the result)."""
+    def one_test(y_md, y_mask_m):
+        return register_to_demos_core(bank, y_md, y_mask_m, params, n_iter=n_iter,
+                                      em_iter=em_iter, sinkhorn_iters=sinkhorn_iters)
+
+    return jax.vmap(one_test)(y_bmd, y_mask_bm)
+
+
+_STATIC = ("n_iter", "em_iter", "sinkhorn_iters")
+_to_demos_jit = jax.jit(register_to_demos_core, static_argnames=_STATIC)
+_many_jit = jax.jit(register_many_core, static_argnames=_STATIC)
+
+
+def _validated(bank, y, y_mask, kw, batched: bool):
+    if not isinstance(bank, DemoBank):
+        raise TypeError(f"bank must be a DemoBank (from prepare_demos), got {type(bank).__name__}")
+    arr = validate._as_array(y, "y")
+    want = 3 if batched else 2
+    if arr.ndim != want:
+        shape = "(b, m, d)" if batched else "(m, d)"
+        raise ValueError(f"y must be {shape}, got shape {tuple(arr.shape)}")
+    d = bank.x_knd.shape[-1]
+    dt = bank.x_knd.dtype
+    first = arr[0] if batched else arr
+    if first.shape[-1] != d:
+        raise ValueError(f"y must have the demonstrations' dimension {d}, got shape "
+                         f"{tuple(arr.shape)}")
+    x0 = bank.x_knd[0]
+    _, y0, _, ym0, params, counts = anneal.validate_rpm_args(
+        x0, jnp.asarray(first, dt), bank.mask_kn[0], None if y_mask is None or batched
+        else y_mask, kw["n_iter"], kw["em_iter"], kw["bend_init"], kw["bend_final"],
+        kw["temp_init"], kw["temp_final"], bank.rot_d, kw["outlier_prior"],
+        kw["outlier_frac"], kw["sinkhorn_iters"])
+    if not batched:
+        return y0, ym0, params, counts
+    y_bmd = validate.array(arr, "y", ndim=3, dtype=dt)
+    b, m = y_bmd.shape[:2]
+    if y_mask is None:
+        y_mask_bm = jnp.ones((b, m), bool)
+    else:
+        marr = validate._as_array(y_mask, "y_mask")
+        if tuple(marr.shape) != (b, m):
+            raise ValueError(f"y_mask must have shape ({b}, {m}), got {tuple(marr.shape)}")
+        if not (marr.dtype == jnp.bool_ or jnp.issubdtype(marr.dtype, jnp.integer)):
+            raise TypeError(f"y_mask must be boolean, got dtype {marr.dtype}")
+        y_mask_bm = jnp.asarray(marr).astype(bool)
+        if validate.is_concrete(y_mask_bm) and not bool(np.all(np.any(np.asarray(y_mask_bm), 1))):
+            raise ValueError("y_mask is all False for some test cloud")
+    return y_bmd, y_mask_bm, params, counts
+
+
+_DEFAULTS = dict(n_iter=20, em_iter=1, bend_init=0.1, bend_final=1e-4, temp_init=0.01,
+                 temp_final=1e-4, outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10)
+
+
+def register_to_demos(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
+                      bend_final=1e-4, temp_init=0.01, temp_final=1e-4, outlier_prior=0.1,
+                      outlier_frac=1e-2, sinkhorn_iters=10) -> anneal.RegistrationResult:
+    """Bidirectional TPS-RPM of every demonstration of ``bank`` onto one test cloud.
+
+    The same registration as ``tps_rpm_bij(bank.x_knd[i], y, x_mask=bank.mask_kn[i],
+    rot_coef=bank.rot_d, ...)`` for each ``i``, with the demonstrations' systems
+    taken from the bank and the test cloud's computed once for all of them.
+
+    Args:
+      bank: a :class:`DemoBank` (:func:`prepare_demos`).
+      y: ``(m, d)`` test cloud, same units as the demonstrations.
+      y_mask: ``(m,)`` bool, False on padded rows.
+      n_iter, em_iter, bend_init, bend_final, temp_init, temp_final, outlier_prior,
+        outlier_frac, sinkhorn_iters: as in :func:`tpsn_jax.tps_rpm_bij`.
+
+    Returns:
+      A :class:`RegistrationResult` whose fields have a leading ``k`` axis
+      (``result.total_cost`` is ``(k,)``: the demonstration-selection score).
+    """
+    kw = dict(n_iter=n_iter, em_iter=em_iter, bend_init=bend_init, bend_final=bend_final,
+              temp_init=temp_init, temp_final=temp_final, outlier_prior=outlier_prior,
+              outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters)
+    y_md, y_mask_m, params, counts = _validated(bank, y, y_mask, kw, batched=False)
+    return _to_demos_jit(bank, y_md, y_mask_m, params, **counts)
+
+
+def register_many(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
+                  bend_final=1e-4, temp_init=0.01, temp_final=1e-4, outlier_prior=0.1,
+                  outlier_frac=1e-2, sinkhorn_iters=10) -> anneal.RegistrationResult:
+    """:func:`register_to_demos` for a batch of test clouds: ``(b, m, d)`` -> ``(b, k)`` results.
+
+    Args:
+      bank: a :class:`DemoBank`.
+      y: ``(b, m, d)`` test clouds padded to one length (:func:`pad_clouds`).
+      y_mask: ``(b, m)`` bool, False on padded rows.
+      n_iter, em_iter, bend_init, bend_final, temp_init, temp_final, outlier_prior,
+        outlier_frac, sinkhorn_iters: as in :func:`tpsn_jax.tps_rpm_bij`.
+
+    Returns:
+      A :class:`RegistrationResult` with leading ``(b, k)`` axes.
+    """
+    kw = dict(n_iter=n_iter, em_iter=em_iter, bend_init=bend_init, bend_final=bend_final,
+              temp_init=temp_init, temp_final=temp_final, outlier_prior=outlier_prior,
+              outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters)
+    y_bmd, y_mask_bm, params, counts = _validated(bank, y, y_mask, kw, batched=True)
+    return _many_jit(bank, y_bmd, y_mask_bm, params, **counts)
