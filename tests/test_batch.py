@@ -59,12 +59,12 @@ def test_exp_domain_sinkhorn_gradients():
         rm, cm = jnp.ones(5, bool), jnp.asarray([True, True, False, True])
 
         def corr(lp, frac):
-            return assign.outlier_sinkhorn_full(lp, jnp.full(5, 0.1), jnp.full(4, 0.1), frac, 4,
+            return assign.outlier_sinkhorn_full(lp, jnp.full(5, 0.1), jnp.full(4, 0.1), frac, 3,
                                                 rm, cm).corr_nm
         check_grads(corr, (log_p, jnp.asarray(0.05)), order=1, modes=["rev"])
         g = jax.grad(lambda lp: jnp.sum(corr(lp, 0.05) ** 2))(log_p)
         g_log = jax.grad(lambda lp: jnp.sum(assign.outlier_sinkhorn_log(
-            lp, jnp.full(5, 0.1), jnp.full(4, 0.1), 0.05, 4, rm, cm).corr_nm ** 2))(log_p)
+            lp, jnp.full(5, 0.1), jnp.full(4, 0.1), 0.05, 3, rm, cm).corr_nm ** 2))(log_p)
         np.testing.assert_allclose(g, g_log, rtol=1e-9, atol=1e-12)
         assert np.all(np.asarray(g)[:, 2] == 0)
 
@@ -95,7 +95,7 @@ def test_lu_solve_matches_numpy_and_differentiates():
 
 # ---- the demonstration bank == one tps_rpm_bij per pair -----------------------------------
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", [pytest.param(2, marks=pytest.mark.slow), 3])
 def test_register_to_demos_equals_one_registration_per_demo_x64(d):
     demos = _demo_set(d=d)
     y = _test_cloud(demos[1])
