@@ -288,6 +288,21 @@ def bench_scaling(sizes, repeat):
     return rows
 
 
+def bench_ceilings():
+    """Measured device ceilings: float32 HIGHEST matmul FLOP/s and copy bandwidth."""
+    gpu = jax.devices()[0].platform != "cpu"
+    n = 8192 if gpu else 1024
+    a = jnp.ones((n, n), jnp.float32)
+    mm = jax.jit(lambda u, v: jnp.matmul(u, v, precision=jax.lax.Precision.HIGHEST))
+    st, _ = time_compiled(mm, (a, a), 5)
+    flops = 2 * n ** 3 / st["min_s"]
+    size = (1 << 28) if gpu else (1 << 24)
+    b = jnp.ones((size,), jnp.float32)
+    st2, _ = time_compiled(lambda u: u * 2.0, (b,), 5)
+    bw = 2 * 4 * size / st2["min_s"]
+    return dict(matmul_f32_highest_flops=flops, copy_bytes_per_s=bw, matmul_n=n)
+
+
 def _fmt_bytes(b):
     return "-" if b is None else f"{b / 2**20:.1f} MiB"
 
@@ -320,7 +335,7 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
     parser.add_argument("--out", default=None, help="JSON file (default benchmarks/results/"
                         "perf_<platform>.json)")
-    parser.add_argument("--cases", default="single,tpsn,bank,many,scaling,accuracy")
+    parser.add_argument("--cases", default="single,tpsn,bank,many,scaling,ceilings,accuracy")
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd installed (optional baseline)")
     parser.add_argument("--tests", type=int, default=None, help="test clouds in the many case")
@@ -361,6 +376,9 @@ def main(argv=None):
         log(bench_scaling(sizes, max(2, repeat // 4)))
         if not gpu and args.cpd_python and not args.quick:
             log([bench_cpd(1000, 1, args.cpd_python)])
+    if "ceilings" in cases:
+        result["ceilings"] = bench_ceilings()
+        print("  ceilings:", result["ceilings"], flush=True)
     if "accuracy" in cases:
         result["f32_vs_f64"] = f32_vs_f64()
     print_table(result)
