@@ -198,10 +198,11 @@ def _params(x0, y0, m0):
     return params, counts
 
 
-def bench_bank(n_demos, n, repeat, with_plain_vmap=True):
+def bench_bank(n_demos, n, repeat, with_plain_vmap=True, uniform=False):
     """One test cloud against ``n_demos`` demonstrations, test preprocessing included."""
     x_knd, mask_kn = _bank_inputs(n_demos, n)
-    bank = tj.prepare_demos(x_knd, mask_kn)
+    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform)
+    tag = " uniform weights" if uniform else ""
     _, y, _ = scene(n - 10, seed=7)
     y = y.astype(np.float32)
     params, counts = _params(x_knd[0], y, mask_kn[0])
@@ -212,7 +213,7 @@ def bench_bank(n_demos, n, repeat, with_plain_vmap=True):
 
     rows = []
     stats, cost = time_compiled(fast, (bank, y, ym), repeat)
-    stats.update(case=f"1 test vs {n_demos} demos", variant="register_to_demos (bank)", n=n,
+    stats.update(case=f"1 test vs {n_demos} demos", variant="register_to_demos (bank)" + tag, n=n,
                  demos=n_demos, fits_per_s=n_demos / stats["median_s"])
     rows.append(stats)
     if with_plain_vmap:
@@ -224,16 +225,17 @@ def bench_bank(n_demos, n, repeat, with_plain_vmap=True):
                       max_rel_cost_diff=float(np.max(np.abs(np.asarray(cost2) - np.asarray(cost))
                                                      / np.abs(np.asarray(cost2)))))
         rows.append(stats2)
-    prep = time_compiled(lambda x, m: tj.prepare_demos(x, m), (x_knd, mask_kn), repeat)[0]
-    prep.update(case=f"prepare {n_demos} demos (once)", variant="prepare_demos", n=n,
+    prep = time_compiled(lambda x, m: tj.prepare_demos(x, m, uniform_weights=uniform),
+                         (x_knd, mask_kn), repeat)[0]
+    prep.update(case=f"prepare {n_demos} demos (once)", variant="prepare_demos" + tag, n=n,
                 demos=n_demos)
     rows.append(prep)
     return rows
 
 
-def bench_many(n_demos, n_tests, n, repeat, chunk=None):
+def bench_many(n_demos, n_tests, n, repeat, chunk=None, uniform=False):
     x_knd, mask_kn = _bank_inputs(n_demos, n)
-    bank = tj.prepare_demos(x_knd, mask_kn)
+    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform)
     tests = [scene(n - 10, seed=200 + b)[1] for b in range(n_tests)]
     y_bmd, ym_bm = batch.pad_clouds(tests, n)
     y_bmd = y_bmd.astype(np.float32)
@@ -248,7 +250,7 @@ def bench_many(n_demos, n_tests, n, repeat, chunk=None):
 
     stats, cost = time_compiled(fast, (bank, y_bmd, ym_bm), repeat)
     stats.update(case=f"{n_tests} tests x {n_demos} demos", variant="register_many (bank)"
-                 + ("" if chunk is None else f", chunks of {chunk} tests"), n=n,
+                 + (" uniform weights" if uniform else "") + ("" if chunk is None else f", chunks of {chunk} tests"), n=n,
                  demos=n_demos, tests=n_tests,
                  fits_per_s=n_demos * n_tests / stats["median_s"])
     return [stats]
@@ -335,7 +337,8 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
     parser.add_argument("--out", default=None, help="JSON file (default benchmarks/results/"
                         "perf_<platform>.json)")
-    parser.add_argument("--cases", default="single,tpsn,bank,many,scaling,ceilings,accuracy")
+    parser.add_argument("--cases",
+                        default="single,tpsn,bank,uniform,many,scaling,ceilings,accuracy")
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd installed (optional baseline)")
     parser.add_argument("--tests", type=int, default=None, help="test clouds in the many case")
@@ -363,10 +366,15 @@ def main(argv=None):
         log(bench_tpsn(150, 100, repeat))
     if "bank" in cases:
         log(bench_bank(148, 150, repeat, with_plain_vmap=True))
+    if "uniform" in cases:
+        log(bench_bank(148, 150, repeat, with_plain_vmap=False, uniform=True))
     if "many" in cases:
         n_tests = args.tests or (512 if gpu else 4)
         log(bench_many(148, n_tests, 150, max(3, repeat // 4),
                        chunk=args.chunk or (64 if gpu else None)))
+        if "uniform" in cases:
+            log(bench_many(148, n_tests, 150, max(3, repeat // 4),
+                           chunk=args.chunk or (64 if gpu else None), uniform=True))
     if "scaling" in cases:
         if args.sizes:
             sizes = [int(s) for s in args.sizes.split(",")]

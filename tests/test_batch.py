@@ -188,3 +188,27 @@ def test_every_registration_matmul_requests_highest_precision():
     highest = jax.lax.Precision.HIGHEST
     for p in precisions:
         assert p is not None and all(q == highest for q in p), p
+
+
+def test_uniform_weight_bank_equals_the_plain_uniform_loop_x64():
+    demos = _demo_set(seed=5, sizes=(16, 21))
+    y = _test_cloud(demos[0], seed=6)
+    with jax.enable_x64(True):
+        x, m = tj.pad_clouds(demos)
+        bank = tj.prepare_demos(x, m, uniform_weights=True, n_iter=SMALL["n_iter"],
+                                bend_init=SMALL["bend_init"], bend_final=SMALL["bend_final"])
+        res = tj.register_to_demos(bank, y, **SMALL)
+        _, _, _, _, params, counts = anneal.validate_rpm_args(
+            x[0], y, m[0], None, SMALL["n_iter"], 1, SMALL["bend_init"], SMALL["bend_final"],
+            SMALL["temp_init"], SMALL["temp_final"], bank.rot_d, 0.1, 1e-2, 10)
+        for k in range(len(demos)):
+            plain = anneal.tps_rpm_core(jnp.asarray(x[k]), jnp.asarray(y), jnp.asarray(m[k]),
+                                        jnp.ones(len(y), bool), params, None, bidirectional=True,
+                                        uniform_weights=True, **counts)
+            got = jax.tree.map(lambda a: a[k], res.f)
+            np.testing.assert_allclose(got(jnp.asarray(x[k])), plain.f(jnp.asarray(x[k])),
+                                       rtol=1e-9, atol=1e-10)
+            np.testing.assert_allclose(res.cost[k], plain.cost, rtol=1e-8, atol=1e-12)
+            assert np.all(np.asarray(res.f.w_nd[k, len(demos[k]):]) == 0)
+        with pytest.raises(ValueError, match="bank's schedule"):
+            tj.register_to_demos(bank, y, n_iter=SMALL["n_iter"] + 1)

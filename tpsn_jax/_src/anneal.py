@@ -48,9 +48,6 @@ from tpsn_jax._src import assign, kernels, tps, validate
 from tpsn_jax._src.linalg import loglinspace, masked_extent, masked_median, mm
 
 
-_UNROLL = 1
-
-
 class RPMTrace(NamedTuple):
     """One row per outer iteration (leading axis ``t``, length ``n_iter``).
 
@@ -139,6 +136,24 @@ def forward_targets(corr_nm, y_md, x_mask_n):
     return targ_nd, wt_n
 
 
+def uniform_targets(corr_nm, y_md, fx_nd, x_mask_n):
+    """Targets and weights of the uniform-weight M-step (the reference GPU path's fit).
+
+    Every valid point gets weight ``1 / n``; its target is the correspondence
+    mean ``sum_j m_ij y_j`` completed by its outlier mass ``1 - sum_j m_ij``
+    at its current position ``f(x_i)`` (an unmatched point stays where it is).
+
+    Returns:
+      ``(targ_nd, wt_n)``.
+    """
+    dt = corr_nm.dtype
+    mass_n = jnp.sum(corr_nm, axis=1)
+    targ_nd = mm(corr_nm, y_md) + (1.0 - mass_n)[:, None] * fx_nd
+    targ_nd = jnp.where(x_mask_n[:, None], targ_nd, jnp.zeros_like(targ_nd))
+    n_valid = jnp.maximum(jnp.sum(x_mask_n.astype(dt)), 1.0)
+    return targ_nd, x_mask_n.astype(dt) / n_valid
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class RPMParams:
@@ -164,14 +179,23 @@ def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters):
 def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, *,
                  n_iter: int, em_iter: int, sinkhorn_iters: int,
                  bidirectional: bool, sys_f=None, sys_g=None, x_stats=None,
-                 y_stats=None) -> RegistrationResult:
+                 y_stats=None, uniform_weights: bool = False, proj_f=None,
+                 proj_g=None) -> RegistrationResult:
     """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated.
 
     ``sys_f``/``sys_g`` (:func:`tps.prepare_tps_system` of ``x``/``y`` with
     ``params.rot_d``) and ``x_stats``/``y_stats`` (:func:`cloud_stats`) may be
     passed precomputed, e.g. once per demonstration cloud for a batch of test
     clouds (:mod:`tpsn_jax._src.batch`); the result is the same.
+
+    ``uniform_weights`` (static) replaces the M-step by :func:`uniform_targets`
+    (weights ``1/n``, the reference GPU path's approximation); its fits then
+    depend on the targets only through a fixed affine map per iteration, which
+    ``proj_f``/``proj_g`` may pass precomputed (``(g_tNn, h_tNd)`` stacked over
+    the ``n_iter`` iterations, :func:`tps.tps_projection` of the bend schedule).
     """
+    if (proj_f is not None or proj_g is not None) and not uniform_weights:
+        raise ValueError("proj_f / proj_g need uniform_weights=True")
     n, d = x_nd.shape
     m = y_md.shape[0]
     dt = x_nd.dtype
@@ -191,7 +215,12 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
         sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d)
     prior = jnp.zeros((n, m), dt) if log_prior_nm is None else log_prior_nm
 
-    def em_step(carry, bend, temp):
+    def fit(system, proj, targ, wt, bend):
+        if proj is not None:
+            return tps.apply_projection(system, proj, targ)
+        return tps.solve_tps_system(system, targ, wt, bend)
+
+    def em_step(carry, bend, temp, pf, pg):
         # fx_nd = f(x), gy_md = g(y): the values of the last refit (one Gram product per fit)
         f, g, fx_nd, gy_md = carry[0], carry[1], carry[5], carry[6]
         fwd_nm = kernels.pairwise_sqdist(fx_nd, y_md)
@@ -202,14 +231,20 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
         else:
             log_p_nm = -fwd_nm / (2.0 * temp)
         sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters)
-        targ_nd, wt_n = forward_targets(sk.corr_nm, y_md, x_mask_n)
-        w_nd, aff_Dd = tps.solve_tps_system(sys_f, targ_nd, wt_n, bend)
+        if uniform_weights:
+            targ_nd, wt_n = uniform_targets(sk.corr_nm, y_md, fx_nd, x_mask_n)
+        else:
+            targ_nd, wt_n = forward_targets(sk.corr_nm, y_md, x_mask_n)
+        w_nd, aff_Dd = fit(sys_f, pf, targ_nd, wt_n, bend)
         f = tps.ThinPlateSpline(x_nd, w_nd, aff_Dd)
         fx_nd, cost = tps.fit_values_and_terms(sys_f, w_nd, aff_Dd, targ_nd, wt_n, bend,
                                                params.rot_d)
         if bidirectional:
-            targ_md, wt_m = forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
-            w_md, aff_g = tps.solve_tps_system(sys_g, targ_md, wt_m, bend)
+            if uniform_weights:
+                targ_md, wt_m = uniform_targets(sk.corr_nm.T, x_nd, gy_md, y_mask_m)
+            else:
+                targ_md, wt_m = forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
+            w_md, aff_g = fit(sys_g, pg, targ_md, wt_m, bend)
             g = tps.ThinPlateSpline(y_md, w_md, aff_g)
             gy_md, cost_g = tps.fit_values_and_terms(sys_g, w_md, aff_g, targ_md, wt_m, bend,
                                                      params.rot_d)
@@ -217,8 +252,8 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
         return (f, g, sk.corr_nm, cost, sk.col_error, fx_nd, gy_md)
 
     def outer(carry, sched):
-        bend, temp = sched
-        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp), carry)
+        bend, temp, pf, pg = sched
+        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, pf, pg), carry)
         f, g, corr, cost, err = carry[:5]
         return carry, RPMTrace(temp, bend, cost, err)
 
@@ -227,8 +262,8 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     gy0_md = tps.apply_functionals(sys_g, g0.w_nd, g0.aff_Dd) if bidirectional else None
     init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
             jnp.zeros((), dt), fx0_nd, gy0_md)
-    (f, g, corr, cost, _, _, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t),
-                                                      unroll=_UNROLL)
+    (f, g, corr, cost, _, _, _), trace = jax.lax.scan(outer, init,
+                                                      (bends_t, temps_t, proj_f, proj_g))
     return RegistrationResult(f, g, corr, cost, trace)
 
 

@@ -29,12 +29,14 @@ compiled program when padded to the same bucket (:func:`bucket_size`).
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax._src import anneal, tps, validate
+from tpsn_jax._src.linalg import loglinspace
 
 #: Default bucket sizes for :func:`bucket_size` (a cloud is padded to the first that fits).
 BUCKETS = (16, 32, 64, 96, 128, 160, 192, 256, 384, 512, 768, 1024, 1536, 2048, 3072, 4096,
@@ -108,6 +110,10 @@ class DemoBank:
       ext_kd: ``(k, d)`` per-axis extent of each cloud.
       med_kd: ``(k, d)`` per-axis median of each cloud.
       rot_d: ``(d,)`` rotation coefficients the systems were built with.
+      bends_t: ``(t,)`` bend schedule of a uniform-weight bank, else None.
+      proj_k: uniform-weight banks: per demonstration and iteration the fit
+        as an affine map of the targets (:func:`tpsn_jax._src.tps.tps_projection`),
+        ``((k, t, n + d + 1, n), (k, t, n + d + 1, d))``; else None.
     """
 
     x_knd: jax.Array
@@ -116,6 +122,8 @@ class DemoBank:
     ext_kd: jax.Array
     med_kd: jax.Array
     rot_d: jax.Array
+    bends_t: Optional[jax.Array] = None
+    proj_k: Optional[tuple] = None
 
     @property
     def num_demos(self) -> int:
@@ -123,17 +131,28 @@ class DemoBank:
         return self.x_knd.shape[0]
 
 
-def prepare_demos_core(x_knd, mask_kn, rot_d) -> DemoBank:
-    """Traceable core of :func:`prepare_demos` (validated arrays)."""
+def projections(system, mask_n, bends_t):
+    """Uniform-weight fit maps of one cloud for every bend of a schedule (traceable)."""
+    dt = system.k_NN.dtype
+    wt_n = mask_n.astype(dt) / jnp.maximum(jnp.sum(mask_n.astype(dt)), 1.0)
+    return jax.vmap(tps.tps_projection, in_axes=(None, None, 0))(system, wt_n, bends_t)
+
+
+def prepare_demos_core(x_knd, mask_kn, rot_d, bends_t=None) -> DemoBank:
+    """Traceable core of :func:`prepare_demos` (validated arrays; ``bends_t`` for uniform)."""
     sys_k = jax.vmap(tps.prepare_tps_system, in_axes=(0, 0, None))(x_knd, mask_kn, rot_d)
     ext_kd, med_kd = jax.vmap(anneal.cloud_stats)(x_knd, mask_kn)
-    return DemoBank(x_knd, mask_kn, sys_k, ext_kd, med_kd, rot_d)
+    proj_k = None
+    if bends_t is not None:
+        proj_k = jax.vmap(projections, in_axes=(0, 0, None))(sys_k, mask_kn, bends_t)
+    return DemoBank(x_knd, mask_kn, sys_k, ext_kd, med_kd, rot_d, bends_t, proj_k)
 
 
 _prepare_jit = jax.jit(prepare_demos_core)
 
 
-def prepare_demos(x, mask=None, *, rot_coef=None) -> DemoBank:
+def prepare_demos(x, mask=None, *, rot_coef=None, uniform_weights=False, n_iter=20,
+                  bend_init=0.1, bend_final=1e-4) -> DemoBank:
     """Precomputes the demonstration-only part of bidirectional TPS-RPM.
 
     Args:
@@ -144,6 +163,14 @@ def prepare_demos(x, mask=None, *, rot_coef=None) -> DemoBank:
       rot_coef: scalar or ``(d,)`` rotation coefficients (default the
         reference's ``(1e-4, 1e-4, 1e-1)`` in 3-D, ``(1e-4, 1e-4)`` in 2-D), as in
         :func:`tpsn_jax.tps_rpm_bij`.
+      uniform_weights: build a uniform-weight bank: registrations against it
+        use the M-step of :func:`tpsn_jax._src.anneal.uniform_targets` (every
+        point weight ``1/n``, the reference GPU path's approximation), whose
+        fits are precomputed here for each demonstration and iteration, so
+        that no linear system is solved per iteration.  The bend schedule is
+        then fixed by ``n_iter``, ``bend_init`` and ``bend_final`` (they are
+        only used when ``uniform_weights`` is True).  Memory:
+        ``k * n_iter * (n + d + 1) * (n + d)`` floats.
 
     Returns:
       A :class:`DemoBank`.
@@ -174,7 +201,12 @@ def prepare_demos(x, mask=None, *, rot_coef=None) -> DemoBank:
             empty = np.flatnonzero(~np.any(np.asarray(mask_kn), axis=1))[:5].tolist()
             raise ValueError(f"mask is all False for demonstrations {empty}")
     rot_d = validate.rot_coef(anneal.default_rot(d) if rot_coef is None else rot_coef, d, dt)
-    return _prepare_jit(x_knd, mask_kn, rot_d)
+    bends_t = None
+    if uniform_weights:
+        n_iter = validate.count(n_iter, "n_iter")
+        b0, b1 = validate.schedule(bend_init, bend_final, "bend", dt)
+        bends_t = loglinspace(b0, b1, n_iter)
+    return _prepare_jit(x_knd, mask_kn, rot_d, bends_t)
 
 
 def register_to_demos_core(bank: DemoBank, y_md, y_mask_m, params: anneal.RPMParams, *,
@@ -183,14 +215,18 @@ def register_to_demos_core(bank: DemoBank, y_md, y_mask_m, params: anneal.RPMPar
     """Traceable core of :func:`register_to_demos`; ``params.rot_d`` must be ``bank.rot_d``."""
     sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d)
     y_stats = anneal.cloud_stats(y_md, y_mask_m)
+    uniform = bank.proj_k is not None
+    proj_g = projections(sys_g, y_mask_m, bank.bends_t) if uniform else None
 
-    def one(x_nd, x_mask_n, sys_f, ext_d, med_d):
+    def one(x_nd, x_mask_n, sys_f, ext_d, med_d, proj_f):
         return anneal.tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params, None, n_iter=n_iter,
                                    em_iter=em_iter, sinkhorn_iters=sinkhorn_iters,
                                    bidirectional=True, sys_f=sys_f, sys_g=sys_g,
-                                   x_stats=(ext_d, med_d), y_stats=y_stats)
+                                   x_stats=(ext_d, med_d), y_stats=y_stats,
+                                   uniform_weights=uniform, proj_f=proj_f, proj_g=proj_g)
 
-    return jax.vmap(one)(bank.x_knd, bank.mask_kn, bank.sys_k, bank.ext_kd, bank.med_kd)
+    return jax.vmap(one)(bank.x_knd, bank.mask_kn, bank.sys_k, bank.ext_kd, bank.med_kd,
+                         bank.proj_k)
 
 
 def register_many_core(bank: DemoBank, y_bmd, y_mask_bm, params: anneal.RPMParams, *,
@@ -229,6 +265,13 @@ def _validated(bank, y, y_mask, kw, batched: bool):
         else y_mask, kw["n_iter"], kw["em_iter"], kw["bend_init"], kw["bend_final"],
         kw["temp_init"], kw["temp_final"], bank.rot_d, kw["outlier_prior"],
         kw["outlier_frac"], kw["sinkhorn_iters"])
+    if bank.proj_k is not None:
+        bends_t = loglinspace(params.bend_init, params.bend_final, counts["n_iter"])
+        if bends_t.shape != bank.bends_t.shape or not bool(
+                jnp.allclose(bends_t, bank.bends_t, rtol=1e-6)):
+            raise ValueError("n_iter, bend_init and bend_final must match the uniform-weight "
+                             f"bank's schedule ({bank.bends_t.shape[0]} iterations from "
+                             f"{float(bank.bends_t[0])} to {float(bank.bends_t[-1])})")
     if not batched:
         return y0, ym0, params, counts
     y_bmd = validate.array(arr, "y", ndim=3, dtype=dt)

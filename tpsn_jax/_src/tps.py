@@ -221,6 +221,24 @@ def prepare_tps_system(x_nd: jax.Array, mask_n: jax.Array, rot_d: jax.Array) -> 
     return build_system(k_nn, p_raw, p_scaled, mask_n, rot_d, centre_d, scale_d)
 
 
+def _system_lhs(s: TPSSystem, wt_n: jax.Array, bend: jax.Array) -> jax.Array:
+    n = wt_n.shape[0]
+    dt = s.k_NN.dtype
+    D = s.p_ND.shape[1]
+    top = jnp.concatenate(
+        [wt_n[:, None] * s.k_NN + bend * jnp.eye(n, dtype=dt), wt_n[:, None] * s.p_ND + s.zr_ND],
+        axis=1)
+    bottom = jnp.concatenate([s.p_ND.T, -s.delta * jnp.eye(D, dtype=dt)], axis=1)
+    return jnp.concatenate([top, bottom], axis=0)
+
+
+def _unscale(s: TPSSystem, sol_Nd: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+    w_nd, a_scaled_Dd = sol_Nd[:n], sol_Nd[n:]
+    lin_dd = a_scaled_Dd[1:] / s.scale_d[:, None]
+    trans_d = a_scaled_Dd[0] - mm(s.centre_d / s.scale_d, a_scaled_Dd[1:])
+    return w_nd, jnp.concatenate([trans_d[None, :], lin_dd], axis=0)
+
+
 def solve_tps_system(system: TPSSystem, y_nd: jax.Array, wt_n: jax.Array,
                      bend: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Solves for kernel weights ``(N, d)`` and the affine part ``(d + 1, d)``.
@@ -228,23 +246,39 @@ def solve_tps_system(system: TPSSystem, y_nd: jax.Array, wt_n: jax.Array,
     ``y_nd`` holds one target per functional (points, then derivative
     targets for TPSN); ``wt_n`` must already be 0 on masked functionals.
     """
-    n, d = y_nd.shape
-    dt = y_nd.dtype
-    D = d + 1
+    n = y_nd.shape[0]
     s = system
-    top = jnp.concatenate(
-        [wt_n[:, None] * s.k_NN + bend * jnp.eye(n, dtype=dt), wt_n[:, None] * s.p_ND + s.zr_ND],
-        axis=1)
-    bottom = jnp.concatenate([s.p_ND.T, -s.delta * jnp.eye(D, dtype=dt)], axis=1)
-    lhs = jnp.concatenate([top, bottom], axis=0)
-    a0_Dd = s.a0_Dd
-    rhs = jnp.concatenate([wt_n[:, None] * y_nd + mm(s.zr_ND, a0_Dd), -s.delta * a0_Dd], axis=0)
-    sol = lu_solve_square(lhs, rhs)
-    w_nd, a_scaled_Dd = sol[:n], sol[n:]
-    lin_dd = a_scaled_Dd[1:] / s.scale_d[:, None]
-    trans_d = a_scaled_Dd[0] - mm(s.centre_d / s.scale_d, a_scaled_Dd[1:])
-    aff_Dd = jnp.concatenate([trans_d[None, :], lin_dd], axis=0)
-    return w_nd, aff_Dd
+    lhs = _system_lhs(s, wt_n, bend)
+    rhs = jnp.concatenate([wt_n[:, None] * y_nd + mm(s.zr_ND, s.a0_Dd), -s.delta * s.a0_Dd],
+                          axis=0)
+    return _unscale(s, lu_solve_square(lhs, rhs), n)
+
+
+def tps_projection(system: TPSSystem, wt_n: jax.Array, bend: jax.Array):
+    """The fit of :func:`solve_tps_system` as an affine map of the targets, for fixed weights.
+
+    With the weights and bend fixed, the solution is ``G @ y + h``: one solve
+    with ``n + d`` right-hand sides gives ``G`` (``(n + d + 1, n)``) and ``h``
+    (``(n + d + 1, d)``), after which every refit of the same centres, weights
+    and bend is one matrix product (:func:`apply_projection`).
+
+    Returns:
+      ``(g_Nn, h_Nd)``, in the system's scaled affine coordinates.
+    """
+    n = wt_n.shape[0]
+    s = system
+    D = s.p_ND.shape[1]
+    dt = s.k_NN.dtype
+    sel_Nn = jnp.concatenate([jnp.diag(wt_n), jnp.zeros((D, n), dt)], axis=0)
+    c_Nd = jnp.concatenate([mm(s.zr_ND, s.a0_Dd), -s.delta * s.a0_Dd], axis=0)
+    sol = lu_solve_square(_system_lhs(s, wt_n, bend), jnp.concatenate([sel_Nn, c_Nd], axis=1))
+    return sol[:, :n], sol[:, n:]
+
+
+def apply_projection(system: TPSSystem, proj, y_nd: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(w_nd, aff_Dd)`` of the fit to targets ``y_nd`` from :func:`tps_projection`."""
+    g_Nn, h_Nd = proj
+    return _unscale(system, mm(g_Nn, y_nd) + h_Nd, y_nd.shape[0])
 
 
 def fit_tps_masked(x_nd: jax.Array, y_nd: jax.Array, wt_n: jax.Array, mask_n: jax.Array,
