@@ -124,7 +124,8 @@ def forward_targets(corr_nm, y_md, x_mask_n):
 
     Returns:
       ``(targ_nd, wt_n)``: ``targ_i = sum_j m_ij y_j / w_i`` (0 where
-      ``w_i == 0``) and ``wt_i = w_i / n`` with ``n`` the valid count.
+      ``w_i == 0``) and ``wt_i = w_i / n`` with ``n`` the valid count; weights
+      below ``eps^2`` times the largest are set to 0.
     """
     dt = corr_nm.dtype
     wt_n = jnp.sum(corr_nm, axis=1)
@@ -133,6 +134,10 @@ def forward_targets(corr_nm, y_md, x_mask_n):
     targ_nd = jnp.where(pos[:, None], targ_nd, jnp.zeros_like(targ_nd))
     n_valid = jnp.maximum(jnp.sum(x_mask_n.astype(dt)), 1.0)
     wt_n = jnp.where(x_mask_n, wt_n, jnp.zeros_like(wt_n)) / n_valid
+    # weights below eps^2 of the largest change the fit by less than rounding; flushing them
+    # keeps subnormal numbers (100x slower on CPUs) out of the linear solve
+    eps = jnp.finfo(dt).eps
+    wt_n = jnp.where(wt_n > eps * eps * jnp.max(wt_n), wt_n, jnp.zeros_like(wt_n))
     return targ_nd, wt_n
 
 

@@ -130,9 +130,11 @@ def outlier_sinkhorn_full(log_p_nm, row_prior_n, col_prior_m, outlier_frac, n_it
     row_ok_N = jnp.any(valid_NM & (log_q_NM > neg_inf), axis=1)
     u_N = jnp.where(row_ok_N, jnp.max(log_q_NM, axis=1), jnp.zeros((n + 1,), dt))
     keep_NM = valid_NM & row_ok_N[:, None]
-    k_NM = jnp.where(keep_NM, jnp.exp(jnp.where(keep_NM, log_q_NM - u_N[:, None],
-                                                jnp.zeros_like(log_q_NM))),
-                     jnp.zeros_like(log_q_NM))
+    # entries below the smallest normal number (relative to their row's largest, 1) carry
+    # no mass at this precision; flushing them keeps subnormal arithmetic out of the sweeps
+    shifted_NM = jnp.where(keep_NM, log_q_NM - u_N[:, None], jnp.zeros_like(log_q_NM))
+    keep_NM = keep_NM & (shifted_NM > jnp.log(jnp.finfo(dt).tiny))
+    k_NM = jnp.where(keep_NM, jnp.exp(shifted_NM), jnp.zeros_like(log_q_NM))
     a_N = jnp.where(valid_N, jnp.exp(log_a_N), jnp.zeros_like(log_a_N))
     b_M = jnp.where(valid_M, jnp.exp(log_b_M), jnp.zeros_like(log_b_M))
     rho_N = _safe_div(a_N, jnp.sum(k_NM, axis=1), valid_N)
