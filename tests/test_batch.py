@@ -201,10 +201,11 @@ def test_uniform_weight_bank_equals_the_plain_uniform_loop_x64():
         _, _, _, _, params, counts = anneal.validate_rpm_args(
             x[0], y, m[0], None, SMALL["n_iter"], 1, SMALL["bend_init"], SMALL["bend_final"],
             SMALL["temp_init"], SMALL["temp_final"], bank.rot_d, 0.1, 1e-2, 10)
+        plain_loop = jax.jit(lambda a, am: anneal.tps_rpm_core(
+            a, jnp.asarray(y), am, jnp.ones(len(y), bool), params, None, bidirectional=True,
+            uniform_weights=True, **counts))
         for k in range(len(demos)):
-            plain = anneal.tps_rpm_core(jnp.asarray(x[k]), jnp.asarray(y), jnp.asarray(m[k]),
-                                        jnp.ones(len(y), bool), params, None, bidirectional=True,
-                                        uniform_weights=True, **counts)
+            plain = plain_loop(jnp.asarray(x[k]), jnp.asarray(m[k]))
             got = jax.tree.map(lambda a: a[k], res.f)
             np.testing.assert_allclose(got(jnp.asarray(x[k])), plain.f(jnp.asarray(x[k])),
                                        rtol=1e-9, atol=1e-10)
