@@ -1,7 +1,11 @@
 r"""Soft correspondences: Sinkhorn balancing with an outlier row and column.
 
-Semantics of the reference ``balance_matrix3`` (lfd), computed in the log
-domain so that float32 does not underflow at low temperature.  The
+Semantics of the reference ``balance_matrix3`` (lfd).  The first sweep runs in
+the log domain, so that float32 does not underflow at low temperature; the
+matrix it leaves is scaled to unit row maxima and the remaining sweeps run as
+matrix-vector products in the exponential domain (the same recursion, see
+:func:`outlier_sinkhorn_full`; :func:`outlier_sinkhorn_log` keeps every sweep
+in the log domain).  The
 ``(n + 1, m + 1)`` matrix is
 
 .. math:: P = \begin{bmatrix} p_{nm} & \rho^{row}_n \\
@@ -207,8 +211,8 @@ def outlier_sinkhorn(log_p, *, row_prior, col_prior, outlier_frac, n_iter=10, ro
                      col_mask=None) -> jax.Array:
     r"""Balances correspondence probabilities with an outlier row and column.
 
-    The reference ``balance_matrix3`` (see module docstring) in the log domain:
-    ``log_p`` are log-probabilities (for TPS-RPM ``-d^2 / (2 T)``), so very
+    The reference ``balance_matrix3`` (see module docstring), stabilised in
+    the log domain: ``log_p`` are log-probabilities (for TPS-RPM ``-d^2 / (2 T)``), so very
     low temperatures do not underflow before balancing.
 
     Args:
