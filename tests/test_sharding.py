@@ -40,6 +40,9 @@ def test_sharded_equals_unsharded(checks):
     assert checks["odd_shape"] == [6, 24, 3]             # padded to 8, sliced back to 6
     assert checks["odd_max_abs"] < 1e-4
     assert checks["register_batch_max_abs"] < 1e-4       # tj.register_batch(..., mesh=...)
+    assert checks["bank_to_demos_max_abs"] < 1e-4        # tj.register_to_demos(..., mesh=...)
+    assert checks["bank_many_max_abs"] < 1e-4            # tj.register_many(..., mesh=...)
+    assert checks["bank_many_shape"] == [5, 6, 6]
 
 
 def test_bad_batches_and_meshes_are_rejected(checks):

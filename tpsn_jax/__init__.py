@@ -68,3 +68,9 @@ from tpsn_jax import clouds as clouds  # noqa: E402
 
 __version__ = "0.1.0"
 
+
+# ---- batched registration against a bank of demonstrations -----------------------------
+from tpsn_jax._src.batch import DemoBank as DemoBank  # noqa: E402
+from tpsn_jax._src.batch import prepare_demos as prepare_demos  # noqa: E402
+from tpsn_jax._src.batch import register_many as register_many  # noqa: E402
+from tpsn_jax._src.batch import register_to_demos as register_to_demos  # noqa: E402

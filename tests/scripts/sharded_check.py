@@ -54,6 +54,15 @@ def main():
     reg_shard = tj.register_batch(sources, test, n_iter=6, mesh=tj.batch_mesh())
     checks["register_batch_max_abs"] = float(np.max(np.abs(
         np.asarray(reg_plain.transform(test)) - np.asarray(reg_shard.transform(test)))))
+    # the demonstration bank: demos split over devices / test clouds split over devices
+    bank = tj.prepare_demos(demos[:6], masks[:6])
+    kw = dict(n_iter=6)
+    a, c = tj.register_to_demos(bank, test, **kw), tj.register_to_demos(bank, test, mesh=tj.batch_mesh(), **kw)
+    checks["bank_to_demos_max_abs"] = float(np.max(np.abs(np.asarray(a.cost) - np.asarray(c.cost))))
+    tests_b = np.stack([test, test[::-1], test + 0.01, test - 0.01, test * 1.01])
+    a, c = tj.register_many(bank, tests_b, **kw), tj.register_many(bank, tests_b, mesh=tj.batch_mesh(), **kw)
+    checks["bank_many_max_abs"] = float(np.max(np.abs(np.asarray(a.cost) - np.asarray(c.cost))))
+    checks["bank_many_shape"] = list(c.cost.shape)
     errors = []
     for bad in (lambda: mapped(demos, masks[:5], test), lambda: tj.batch_mesh(99),
                 lambda: tj.sharded_vmap(one, tj.batch_mesh(), in_axes=(0, 1, None))(demos, masks, test)):

@@ -97,18 +97,25 @@ class RegistrationResult:
         return jnp.sum(self.cost, axis=-1)
 
 
-def median_scale_init(x_nd, y_md, x_mask_n, y_mask_m):
+def cloud_stats(p_nd, mask_n):
+    """Per-axis extent and median of a masked cloud: ``(ext_d, med_d)`` (for the init)."""
+    return masked_extent(p_nd, mask_n), masked_median(p_nd, mask_n)
+
+
+def median_scale_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats=None, y_stats=None):
     """The reference's initial affine map: per-axis extent ratio and median alignment.
+
+    ``x_stats``/``y_stats`` are optional precomputed :func:`cloud_stats`.
 
     Returns:
       ``(scale_d, trans_d)`` with ``f0(x) = scale * x + trans``.
     """
-    ext_x = masked_extent(x_nd, x_mask_n)
-    ext_y = masked_extent(y_md, y_mask_m)
+    ext_x, med_x = cloud_stats(x_nd, x_mask_n) if x_stats is None else x_stats
+    ext_y, med_y = cloud_stats(y_md, y_mask_m) if y_stats is None else y_stats
     ok = (ext_x > 0) & (ext_y > 0)
     scale_d = jnp.where(ok, ext_y / jnp.where(ok, ext_x, jnp.ones_like(ext_x)),
                         jnp.ones_like(ext_x))
-    trans_d = masked_median(y_md, y_mask_m) - masked_median(x_nd, x_mask_n) * scale_d
+    trans_d = med_y - med_x * scale_d
     return scale_d, trans_d
 
 
@@ -117,7 +124,8 @@ def forward_targets(corr_nm, y_md, x_mask_n):
 
     Returns:
       ``(targ_nd, wt_n)``: ``targ_i = sum_j m_ij y_j / w_i`` (0 where
-      ``w_i == 0``) and ``wt_i = w_i / n`` with ``n`` the valid count.
+      ``w_i == 0``) and ``wt_i = w_i / n`` with ``n`` the valid count; weights
+      below ``eps^2`` times the largest are set to 0.
     """
     dt = corr_nm.dtype
     wt_n = jnp.sum(corr_nm, axis=1)
@@ -126,7 +134,29 @@ def forward_targets(corr_nm, y_md, x_mask_n):
     targ_nd = jnp.where(pos[:, None], targ_nd, jnp.zeros_like(targ_nd))
     n_valid = jnp.maximum(jnp.sum(x_mask_n.astype(dt)), 1.0)
     wt_n = jnp.where(x_mask_n, wt_n, jnp.zeros_like(wt_n)) / n_valid
+    # weights below eps^2 of the largest change the fit by less than rounding; flushing them
+    # keeps subnormal numbers (100x slower on CPUs) out of the linear solve
+    eps = jnp.finfo(dt).eps
+    wt_n = jnp.where(wt_n > eps * eps * jnp.max(wt_n), wt_n, jnp.zeros_like(wt_n))
     return targ_nd, wt_n
+
+
+def uniform_targets(corr_nm, y_md, fx_nd, x_mask_n):
+    """Targets and weights of the uniform-weight M-step (the reference GPU path's fit).
+
+    Every valid point gets weight ``1 / n``; its target is the correspondence
+    mean ``sum_j m_ij y_j`` completed by its outlier mass ``1 - sum_j m_ij``
+    at its current position ``f(x_i)`` (an unmatched point stays where it is).
+
+    Returns:
+      ``(targ_nd, wt_n)``.
+    """
+    dt = corr_nm.dtype
+    mass_n = jnp.sum(corr_nm, axis=1)
+    targ_nd = mm(corr_nm, y_md) + (1.0 - mass_n)[:, None] * fx_nd
+    targ_nd = jnp.where(x_mask_n[:, None], targ_nd, jnp.zeros_like(targ_nd))
+    n_valid = jnp.maximum(jnp.sum(x_mask_n.astype(dt)), 1.0)
+    return targ_nd, x_mask_n.astype(dt) / n_valid
 
 
 @jax.tree_util.register_dataclass
@@ -153,13 +183,24 @@ def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters):
 
 def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, *,
                  n_iter: int, em_iter: int, sinkhorn_iters: int,
-                 bidirectional: bool, remat: bool = False) -> RegistrationResult:
+                 bidirectional: bool, sys_f=None, sys_g=None, x_stats=None,
+                 y_stats=None, uniform_weights: bool = False, proj_f=None,
+                 proj_g=None, remat: bool = False) -> RegistrationResult:
     """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated.
 
-    ``remat=True`` wraps each outer iteration in ``jax.checkpoint`` (same
-    values; reverse mode stores one carry per iteration and recomputes the
-    rest, see :mod:`tpsn_jax._src.implicit`).
+    ``sys_f``/``sys_g`` (:func:`tps.prepare_tps_system` of ``x``/``y`` with
+    ``params.rot_d``) and ``x_stats``/``y_stats`` (:func:`cloud_stats`) may be
+    passed precomputed, e.g. once per demonstration cloud for a batch of test
+    clouds (:mod:`tpsn_jax._src.batch`); the result is the same.
+
+    ``uniform_weights`` (static) replaces the M-step by :func:`uniform_targets`
+    (weights ``1/n``, the reference GPU path's approximation); its fits then
+    depend on the targets only through a fixed affine map per iteration, which
+    ``proj_f``/``proj_g`` may pass precomputed (``(g_tNn, h_tNd)`` stacked over
+    the ``n_iter`` iterations, :func:`tps.tps_projection` of the bend schedule).
     """
+    if (proj_f is not None or proj_g is not None) and not uniform_weights:
+        raise ValueError("proj_f / proj_g need uniform_weights=True")
     n, d = x_nd.shape
     m = y_md.shape[0]
     dt = x_nd.dtype
@@ -168,47 +209,68 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     n_valid = jnp.sum(x_mask_n.astype(dt))
     m_valid = jnp.sum(y_mask_m.astype(dt))
 
-    scale_d, trans_d = median_scale_init(x_nd, y_md, x_mask_n, y_mask_m)
+    scale_d, trans_d = median_scale_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats, y_stats)
     f0 = tps.affine_spline(x_nd, jnp.diag(scale_d), trans_d)
     g0 = tps.affine_spline(y_md, jnp.diag(1.0 / scale_d), -trans_d / scale_d)
-    sys_f = tps.prepare_tps_system(x_nd, x_mask_n, params.rot_d)
-    sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d) if bidirectional else None
+    if sys_f is None:
+        sys_f = tps.prepare_tps_system(x_nd, x_mask_n, params.rot_d)
+    if not bidirectional:
+        sys_g = None
+    elif sys_g is None:
+        sys_g = tps.prepare_tps_system(y_md, y_mask_m, params.rot_d)
     prior = jnp.zeros((n, m), dt) if log_prior_nm is None else log_prior_nm
 
-    def em_step(carry, bend, temp):
-        f, g = carry[0], carry[1]
-        fwd_nm = kernels.pairwise_sqdist(tps.apply_functionals(sys_f, f.w_nd, f.aff_Dd), y_md)
+    def fit(system, proj, targ, wt, bend):
+        if proj is not None:
+            return tps.apply_projection(system, proj, targ)
+        return tps.solve_tps_system(system, targ, wt, bend)
+
+    def em_step(carry, bend, temp, pf, pg):
+        # fx_nd = f(x), gy_md = g(y): the values of the last refit (one Gram product per fit)
+        f, g, fx_nd, gy_md = carry[0], carry[1], carry[5], carry[6]
+        fwd_nm = kernels.pairwise_sqdist(fx_nd, y_md)
         if bidirectional:
-            inv_nm = kernels.pairwise_sqdist(x_nd, tps.apply_functionals(sys_g, g.w_nd, g.aff_Dd))
+            inv_nm = kernels.pairwise_sqdist(x_nd, gy_md)
             num_nm = fwd_nm / n_valid + inv_nm / m_valid
             log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
         else:
             log_p_nm = -fwd_nm / (2.0 * temp)
         sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters)
-        targ_nd, wt_n = forward_targets(sk.corr_nm, y_md, x_mask_n)
-        w_nd, aff_Dd = tps.solve_tps_system(sys_f, targ_nd, wt_n, bend)
+        if uniform_weights:
+            targ_nd, wt_n = uniform_targets(sk.corr_nm, y_md, fx_nd, x_mask_n)
+        else:
+            targ_nd, wt_n = forward_targets(sk.corr_nm, y_md, x_mask_n)
+        w_nd, aff_Dd = fit(sys_f, pf, targ_nd, wt_n, bend)
         f = tps.ThinPlateSpline(x_nd, w_nd, aff_Dd)
-        cost = tps.tps_objective_terms(sys_f, f, targ_nd, wt_n, bend, params.rot_d)
+        fx_nd, cost = tps.fit_values_and_terms(sys_f, w_nd, aff_Dd, targ_nd, wt_n, bend,
+                                               params.rot_d)
         if bidirectional:
-            targ_md, wt_m = forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
-            w_md, aff_g = tps.solve_tps_system(sys_g, targ_md, wt_m, bend)
+            if uniform_weights:
+                targ_md, wt_m = uniform_targets(sk.corr_nm.T, x_nd, gy_md, y_mask_m)
+            else:
+                targ_md, wt_m = forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
+            w_md, aff_g = fit(sys_g, pg, targ_md, wt_m, bend)
             g = tps.ThinPlateSpline(y_md, w_md, aff_g)
-            cost = jnp.concatenate(
-                [cost, tps.tps_objective_terms(sys_g, g, targ_md, wt_m, bend, params.rot_d)])
-        return (f, g, sk.corr_nm, cost, sk.col_error)
+            gy_md, cost_g = tps.fit_values_and_terms(sys_g, w_md, aff_g, targ_md, wt_m, bend,
+                                                     params.rot_d)
+            cost = jnp.concatenate([cost, cost_g])
+        return (f, g, sk.corr_nm, cost, sk.col_error, fx_nd, gy_md)
 
     def outer(carry, sched):
-        bend, temp = sched
-        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp), carry)
-        f, g, corr, cost, err = carry
+        bend, temp, pf, pg = sched
+        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, pf, pg), carry)
+        f, g, corr, cost, err = carry[:5]
         return carry, RPMTrace(temp, bend, cost, err)
 
     if remat:  # hook for tpsn_jax._src.implicit (memory-light reverse mode)
         outer = jax.checkpoint(outer)
     n_terms = 6 if bidirectional else 3
+    fx0_nd = tps.apply_functionals(sys_f, f0.w_nd, f0.aff_Dd)
+    gy0_md = tps.apply_functionals(sys_g, g0.w_nd, g0.aff_Dd) if bidirectional else None
     init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
-            jnp.zeros((), dt))
-    (f, g, corr, cost, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t))
+            jnp.zeros((), dt), fx0_nd, gy0_md)
+    (f, g, corr, cost, _, _, _), trace = jax.lax.scan(outer, init,
+                                                      (bends_t, temps_t, proj_f, proj_g))
     return RegistrationResult(f, g, corr, cost, trace)
 
 

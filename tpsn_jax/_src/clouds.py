@@ -412,9 +412,10 @@ def select_normal_sites(points, near, radius: float = 0.05):
 def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 8) -> int:
     """The padded size for ``n`` points: the smallest bucket ``>= n``.
 
-    Default buckets are the powers of two from ``minimum`` (so clouds of 100
-    to 128 points share one compiled shape, and ``log2`` of the size range
-    bounds the number of compiles).
+    Default buckets are the powers of two and 1.5 times the powers of two
+    from ``minimum`` (8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, ...): at
+    most 1.5x padding (the dense ``N x N`` blocks cost at most 2.25x), and
+    ``2 log2`` of the size range bounds the number of compiled shapes.
 
     Raises:
       ValueError: ``n`` exceeds the largest explicit bucket.
@@ -422,7 +423,9 @@ def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
     if buckets is None:
-        return max(int(minimum), 1 << int(np.ceil(np.log2(n))))
+        size = max(int(minimum), 1 << int(np.ceil(np.log2(n))))
+        three_quarters = 3 * size // 4
+        return three_quarters if size >= 2 * int(minimum) and three_quarters >= n else size
     sizes = sorted(int(b) for b in buckets)
     for b in sizes:
         if b >= n:

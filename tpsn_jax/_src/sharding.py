@@ -83,8 +83,9 @@ class ShardedMap:
     (``lowered.compile()(*placed_args)``); ``unpad(out, b)`` drops the padding.
     """
 
-    def __init__(self, fn: Callable, mesh: Mesh, in_axes, axis_name: str):
+    def __init__(self, fn: Callable, mesh: Mesh, in_axes, axis_name: str, batched: bool = False):
         self.fn, self.mesh, self.in_axes, self.axis_name = fn, mesh, in_axes, axis_name
+        self.batched = batched
         self.n_devices = mesh.shape[axis_name]
         functools.update_wrapper(self, fn)
 
@@ -115,7 +116,7 @@ class ShardedMap:
         return placed, b
 
     def jitted(self, n_args: int):
-        return _compiled(self.fn, self.mesh, self.axis_name, self._axes(n_args))
+        return _compiled(self.fn, self.mesh, self.axis_name, self._axes(n_args), self.batched)
 
     def unpad(self, out, b: int):
         leaves = jax.tree.leaves(out)
@@ -134,7 +135,7 @@ class ShardedMap:
 
 
 def sharded_vmap(fn: Callable, mesh: Optional[Mesh] = None, *, in_axes=0,
-                 axis_name: str = AXIS) -> ShardedMap:
+                 axis_name: str = AXIS, batched: bool = False) -> ShardedMap:
     """``vmap(fn)`` with its batch split across the devices of ``mesh``.
 
     Args:
@@ -144,6 +145,9 @@ def sharded_vmap(fn: Callable, mesh: Optional[Mesh] = None, *, in_axes=0,
       in_axes: ``0`` (every positional argument batched along axis 0) or a
         tuple with ``0`` or ``None`` (replicated) per positional argument.
       axis_name: the mesh axis to split over.
+      batched: ``fn`` already maps over the leading axis of its batched
+        arguments (any length) and is applied to each device's shard as is,
+        instead of ``vmap(fn)``.
 
     Returns:
       A :class:`ShardedMap`: called with the batched arguments it returns
@@ -156,13 +160,14 @@ def sharded_vmap(fn: Callable, mesh: Optional[Mesh] = None, *, in_axes=0,
     mesh = batch_mesh(axis_name=axis_name) if mesh is None else mesh
     if axis_name not in mesh.shape:
         raise ValueError(f"mesh has no axis {axis_name!r}: axes {tuple(mesh.shape)}")
-    return ShardedMap(fn, mesh, in_axes, axis_name)
+    return ShardedMap(fn, mesh, in_axes, axis_name, batched)
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(fn, mesh, axis_name, axes):
+def _compiled(fn, mesh, axis_name, axes, batched=False):
     spec = PartitionSpec(axis_name)
     in_specs = tuple(spec if ax == 0 else PartitionSpec() for ax in axes)
-    mapped = jax.shard_map(jax.vmap(fn, in_axes=axes), mesh=mesh, in_specs=in_specs,
+    local = fn if batched else jax.vmap(fn, in_axes=axes)
+    mapped = jax.shard_map(local, mesh=mesh, in_specs=in_specs,
                            out_specs=spec, check_vma=False)
     return jax.jit(mapped)
