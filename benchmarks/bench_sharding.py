@@ -7,6 +7,9 @@ first k local devices (``tpsn_jax.batch_mesh(k)``):
   against a library of ``--demos`` padded demo clouds of ``--n`` points, split
   over the devices with ``tpsn_jax.sharded_vmap``; compile time, median/min of
   ``--repeat`` runs, fits/s and efficiency ``thr_k / (k thr_1)``;
+* **bank**: the same with the demonstration bank (``tj.prepare_demos`` once,
+  ``tj.register_to_demos(bank, test, mesh=...)``), demos split over devices
+  (first-call time includes compilation);
 * **grid** (``--grid quick|full``): wall time of ``tpsn-jax insertion``'s grid
   with every batch of episodes split over the mesh.
 
@@ -64,6 +67,23 @@ def bench_library(k, demos, masks, test, repeat):
                 run_min_s=float(np.min(times)), fits_per_s=float(b / np.median(times)))
 
 
+def bench_bank(k, demos, masks, test, repeat):
+    """The demonstration bank (per-demo precomputation) with its demos split over k devices."""
+    mesh = tj.batch_mesh(k)
+    bank = jax.block_until_ready(tj.prepare_demos(demos, masks))
+    t0 = time.perf_counter()
+    jax.block_until_ready(tj.register_to_demos(bank, test, mesh=mesh).cost)
+    first_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(tj.register_to_demos(bank, test, mesh=mesh).cost)
+        times.append(time.perf_counter() - t0)
+    b = demos.shape[0]
+    return dict(devices=k, demos=int(b), first_call_s=first_s, run_median_s=float(np.median(times)),
+                run_min_s=float(np.min(times)), fits_per_s=float(b / np.median(times)))
+
+
 def bench_grid(k, mode):
     from tpsn_jax.sim import experiment
 
@@ -95,6 +115,9 @@ def main(argv=None):
     rows = [bench_library(k, demos, masks, test, args.repeat) for k in counts]
     for r in rows:
         r["efficiency"] = r["fits_per_s"] / (r["devices"] * rows[0]["fits_per_s"])
+    banks = [bench_bank(k, demos, masks, test, args.repeat) for k in counts]
+    for r in banks:
+        r["efficiency"] = r["fits_per_s"] / (r["devices"] * banks[0]["fits_per_s"])
     grid = [bench_grid(k, args.grid) for k in counts] if args.grid != "none" else []
     for r in grid:
         r["efficiency"] = grid[0]["wall_s"] / (r["devices"] * r["wall_s"])
@@ -104,11 +127,15 @@ def main(argv=None):
     for r in rows:
         print(f"{r['devices']:>8} {r['compile_s']:>10.2f} {r['run_median_s'] * 1e3:>10.1f} "
               f"{r['fits_per_s']:>12.0f} {r['efficiency']:>11.2f}")
+    print("demonstration bank (tj.prepare_demos + tj.register_to_demos(..., mesh=...)):")
+    for r in banks:
+        print(f"{r['devices']:>8} {r['first_call_s']:>10.2f} {r['run_median_s'] * 1e3:>10.1f} "
+              f"{r['fits_per_s']:>12.0f} {r['efficiency']:>11.2f}")
     for r in grid:
         print(f"grid {r['mode']} on {r['devices']} device(s): {r['episodes']} episodes in "
               f"{r['wall_s']:.1f} s ({r['episodes_per_s']:.1f}/s, efficiency {r['efficiency']:.2f})")
     result = dict(device=device, jax=jax.__version__, demos=args.demos, n=args.n,
-                  library=rows, grid=grid, date=time.strftime("%Y-%m-%d"))
+                  library=rows, bank=banks, grid=grid, date=time.strftime("%Y-%m-%d"))
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                    f"sharding_{dev.platform}.json")
     os.makedirs(os.path.dirname(out), exist_ok=True)

@@ -171,7 +171,7 @@ def test_load_rejects_other_files(tmp_path):
 
 def test_batched_equals_looped_with_padding(tmp_path):
     sources = [X[:17], X]  # 17 and 24 points: one bucket of 32
-    batch = tj.register_batch(sources, Y, **IT)
+    batch = tj.register_batch(sources, Y, buckets=[32], **IT)
     assert len(batch) == 2 and batch.correspondence.shape == (2, 32, 20)
     got = np.asarray(batch.transform(P))
     for i, src in enumerate(sources):
@@ -282,7 +282,7 @@ def test_batched_normal_method_equals_looped_with_padded_sites():
     perm = np.random.default_rng(8).permutation(24)
     sources, normals = [X, X[perm]], [U, U[perm]]
     batch = tj.register_batch(sources, Y, method="tpsn-rpm", source_normals=normals,
-                              target_normals=V, **IT)
+                              target_normals=V, buckets=[32], **IT)
     assert batch.normal_correspondence.shape == (2, 32, 20)
     assert batch.correspondence.shape == (2, 32, 20)
     for i, (src, nrm) in enumerate(zip(sources, normals)):

@@ -50,9 +50,13 @@ def test_batched_pipeline_equals_the_stages_run_one_by_one(demos):
 
 
 def test_identical_demos_align_trivially(demos):
-    same = {key: (np.repeat(v[:1], 3, axis=0) if key in ("clouds", "poses", "forces") else v)
-            for key, v in demos.items()}
-    res = _run(same)
+    # float64: in float32 the batch elements may differ by rounding (~2e-5 m), which the DTW
+    # cost (sums of norms, velocities divided by dt) adds up to ~1e-2
+    with jax.enable_x64(True):
+        same = {key: (np.repeat(v[:1], 3, axis=0).astype(np.float64)
+                      if key in ("clouds", "poses", "forces") else v) for key, v in demos.items()}
+        same["test_cloud"] = same["test_cloud"].astype(np.float64)
+        res = _run(same)
     t = same["poses"].shape[1]
     np.testing.assert_array_equal(np.asarray(res.alignment), np.tile(np.arange(t), (3, 1)))
     np.testing.assert_allclose(res.dtw_cost, 0.0, atol=1e-6)
