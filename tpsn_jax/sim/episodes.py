@@ -85,6 +85,12 @@ def _execute_one(poses_w44, hole_offset_3, grasp_step):
     return jax.tree.map(lambda a: a[0], out)
 
 
+@functools.lru_cache(maxsize=8)
+def _sharded_execute(mesh, grasp_step: int):
+    """One sharded episode program per (mesh, grasp step): compiled once, reused by every method."""
+    return sharding.sharded_vmap(functools.partial(_execute_one, grasp_step=grasp_step), mesh)
+
+
 def test_observations(offsets, pad_shifts=None):
     """Stacked observations ``(points, sites, normals)`` and hole displacements for offsets."""
     offsets = np.asarray(offsets, float)
@@ -132,8 +138,7 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
         unpad = lambda out, n: out
     else:
         reg_map = sharding.sharded_vmap(warp_one, mesh)
-        exe_map = sharding.sharded_vmap(functools.partial(_execute_one, grasp_step=demo.grasp_step),
-                                        mesh)
+        exe_map = _sharded_execute(mesh, demo.grasp_step)
         reg_lower, exe_lower, unpad = reg_map.lower, exe_map.lower, reg_map.unpad
     timings = {}
     t0 = time.perf_counter()
