@@ -26,6 +26,9 @@ from tpsn_jax._src.kernels import kernel_hessian as kernel_hessian
 from tpsn_jax._src.kernels import kernel_matrix as kernel_matrix
 from tpsn_jax._src.kernels import kernel_value as kernel_value
 from tpsn_jax._src.kernels import pairwise_sqdist as pairwise_sqdist
+from tpsn_jax._src.large import SubsampledRegistration as SubsampledRegistration
+from tpsn_jax._src.large import farthest_point_indices as farthest_point_indices
+from tpsn_jax._src.large import tps_rpm_bij_subsampled as tps_rpm_bij_subsampled
 from tpsn_jax._src.linalg import loglinspace as loglinspace
 from tpsn_jax._src.multidemo import MultiDemoResult as MultiDemoResult
 from tpsn_jax._src.multidemo import MultiDemoTrace as MultiDemoTrace

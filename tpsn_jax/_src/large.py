@@ -1,0 +1,170 @@
+"""Clouds beyond the dense limit: register farthest-point subsets, refit on the full clouds.
+
+Every RPM iteration holds dense ``(n + 1) x (m + 1)`` correspondence blocks
+and solves ``(n + d + 1)^2`` spline systems, so time grows as ``N^3`` over
+the whole anneal.  For clouds of many thousands of points,
+:func:`tps_rpm_bij_subsampled` registers *farthest-point subsets* of at most
+``max_points`` points of each cloud with :func:`tpsn_jax.tps_rpm_bij`
+(farthest-point sampling spreads the subset over the whole cloud), then, with
+``refine=True``, runs one final E/M step on the **full** clouds at the final
+temperature and bend: soft correspondences of every source point (one dense
+``n x m`` outlier-Sinkhorn, once) and a weighted TPS fit to all ``n`` virtual
+targets whose kernel centres are the subset (a reduced basis: the
+``(s + d + 1)`` normal equations of the data term plus the bending energy
+``tr(w^T K_ss w)`` with ``P_s^T w = 0``, so the cost is ``O(n s^2)``).  The
+subset registration alone is limited by the sampling resolution (matched
+points of two independent subsets lie up to a sample spacing apart); the
+refit recovers most of the dense accuracy.  Measured in
+``benchmarks/bench_large.py`` (RMSE of the warped full cloud against the known
+warp, next to the dense registration where it fits).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+import jax.numpy as jnp
+
+from tpsn_jax._src import anneal, assign, kernels, tps, validate
+from tpsn_jax._src.linalg import homogeneous, mm
+
+
+def farthest_point_indices(points, count: int, start: int = 0) -> np.ndarray:
+    """Indices of ``count`` points chosen by greedy farthest-point sampling.
+
+    Starting from ``points[start]``, each next index is the point farthest
+    (Euclidean) from those chosen so far; ties go to the lowest index.
+
+    Args:
+      points: ``(n, d)`` array.
+      count: how many indices, ``1 <= count``; all ``n`` if ``count >= n``.
+      start: the first index.
+
+    Returns:
+      ``(min(count, n),)`` int array of distinct indices, in the order chosen.
+    """
+    pts = np.asarray(points, np.float64)
+    if pts.ndim != 2 or pts.shape[0] == 0:
+        raise ValueError(f"points must be a non-empty (n, d) array, got shape {pts.shape}")
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count must be a positive int, got {count!r}")
+    n = pts.shape[0]
+    if not 0 <= int(start) < n:
+        raise ValueError(f"start must be in [0, {n}), got {start}")
+    count = min(int(count), n)
+    chosen = np.empty(count, np.int64)
+    chosen[0] = int(start)
+    dist = np.sum((pts - pts[chosen[0]]) ** 2, axis=1)
+    for i in range(1, count):
+        chosen[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.sum((pts - pts[chosen[i]]) ** 2, axis=1))
+    return chosen
+
+
+class SubsampledRegistration(NamedTuple):
+    """Result of :func:`tps_rpm_bij_subsampled`.
+
+    Attributes:
+      result: the :class:`~tpsn_jax.RegistrationResult` of the subsets
+        (``result.f`` / ``result.g`` apply to any points; ``result.corr`` is
+        between the subsets).
+      x_index: ``(n_s,)`` indices of the source subset in ``x``.
+      y_index: ``(m_s,)`` indices of the target subset in ``y``.
+    """
+
+    result: anneal.RegistrationResult
+    x_index: np.ndarray
+    y_index: np.ndarray
+
+
+def refit_on_full_clouds(f: tps.ThinPlateSpline, x_nd, y_md, *, temp, bend, outlier_prior=0.1,
+                         outlier_frac=1e-2, sinkhorn_iters=10) -> tps.ThinPlateSpline:
+    """One E/M step of TPS-RPM on full clouds with the kernel centres of ``f`` kept.
+
+    Args:
+      f: a spline whose centres (``f.ctrl_nd``, ``s`` points) span the basis.
+      x_nd: ``(n, d)`` full source cloud; y_md: ``(m, d)`` full target cloud.
+      temp: temperature of the E-step (m^2); bend: bending coefficient.
+      outlier_prior, outlier_frac, sinkhorn_iters: as in :func:`tpsn_jax.tps_rpm`.
+
+    Returns:
+      A :class:`~tpsn_jax.ThinPlateSpline` on the same centres minimising
+      ``sum_i wt_i |t_i - f(x_i)|^2 + bend tr(w^T K_ss w)`` over all ``n``
+      virtual targets ``t_i`` (weights ``wt_i`` as in the reference M-step),
+      with ``P_s^T w = 0``.
+    """
+    n, d = x_nd.shape
+    m = y_md.shape[0]
+    dt = x_nd.dtype
+    log_p_nm = -kernels.pairwise_sqdist(f(x_nd), y_md) / (2.0 * temp)
+    sk = assign.outlier_sinkhorn_full(log_p_nm, jnp.full((n,), outlier_prior, dt),
+                                      jnp.full((m,), outlier_prior, dt), outlier_frac,
+                                      sinkhorn_iters, jnp.ones(n, bool), jnp.ones(m, bool))
+    targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, jnp.ones(n, bool))
+    ctrl_sd = f.ctrl_nd
+    s = ctrl_sd.shape[0]
+    p_sD = homogeneous(ctrl_sd)
+    q_ss, _ = jnp.linalg.qr(p_sD, mode="complete")
+    z_sr = q_ss[:, d + 1:]                                   # basis of {w : P_s^T w = 0}
+    basis_nb = jnp.concatenate([mm(kernels.kernel_matrix(x_nd, ctrl_sd, "tps"), z_sr),
+                                homogeneous(x_nd)], axis=1)   # (n, s) unknowns: z, affine
+    bend_rr = mm(z_sr.T, mm(kernels.kernel_matrix(ctrl_sd, ctrl_sd, "tps"), z_sr))
+    lhs_bb = mm(basis_nb.T, basis_nb * wt_n[:, None])
+    lhs_bb = lhs_bb.at[: s - d - 1, : s - d - 1].add(bend * bend_rr)
+    scale = jnp.max(jnp.abs(jnp.diagonal(lhs_bb)))
+    lhs_bb = lhs_bb + 100.0 * jnp.finfo(dt).eps * scale * jnp.eye(s, dtype=dt)
+    theta_bd = jnp.linalg.solve(lhs_bb, mm(basis_nb.T, targ_nd * wt_n[:, None]))
+    return tps.ThinPlateSpline(ctrl_sd, mm(z_sr, theta_bd[: s - d - 1]), theta_bd[s - d - 1:])
+
+
+def tps_rpm_bij_subsampled(x, y, *, max_points: int = 1000, refine: int = 3,
+                           **kwargs) -> SubsampledRegistration:
+    """Bidirectional TPS-RPM of farthest-point subsets of two large clouds.
+
+    Args:
+      x: ``(n, d)`` source cloud (metres), any size.
+      y: ``(m, d)`` target cloud.
+      max_points: largest subset of each cloud (clouds with at most this many
+        points are used whole).
+      refine: number of E/M steps on the full clouds at the final temperature
+        and bend (:func:`refit_on_full_clouds`, each one dense ``n x m``
+        E-step; 0 keeps the subsets' fit); the inverse ``g`` stays the
+        subsets' fit.
+      **kwargs: any keyword of :func:`tpsn_jax.tps_rpm_bij` except the masks.
+
+    Returns:
+      :class:`SubsampledRegistration`; ``.result.f(x)`` warps the full source.
+      With ``refine=0``, or clouds no larger than ``max_points``, the
+      result equals :func:`tpsn_jax.tps_rpm_bij` of the subsets.
+    """
+    for key in ("x_mask", "y_mask", "log_prior"):
+        if key in kwargs:
+            raise TypeError(f"tps_rpm_bij_subsampled does not take {key!r} (it picks the points)")
+    x_nd = validate.cloud(x, "x")
+    y_md = validate.cloud(y, "y", dtype=x_nd.dtype)
+    if x_nd.shape[1] != y_md.shape[1]:
+        raise ValueError(f"x and y must have the same dimension, got {x_nd.shape} and {y_md.shape}")
+    d = x_nd.shape[1]
+    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) \
+            or max_points < d + 1:
+        raise ValueError(f"max_points must be an int >= {d + 1}, got {max_points!r}")
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
+        raise ValueError(f"refine must be an int >= 0, got {refine!r}")
+    x_np, y_np = np.asarray(x_nd), np.asarray(y_md)
+    x_idx = farthest_point_indices(x_np, int(max_points))
+    y_idx = farthest_point_indices(y_np, int(max_points))
+    res = anneal.tps_rpm_bij(x_np[x_idx], y_np[y_idx], **kwargs)
+    if refine and (len(x_idx) < len(x_np) or len(y_idx) < len(y_np)):
+        f = res.f
+        for _ in range(int(refine)):
+            f = refit_on_full_clouds(
+                f, x_nd, y_md, temp=kwargs.get("temp_final", 1e-4),
+                bend=kwargs.get("bend_final", 1e-4),
+                outlier_prior=kwargs.get("outlier_prior", 0.1),
+                outlier_frac=kwargs.get("outlier_frac", 1e-2),
+                sinkhorn_iters=kwargs.get("sinkhorn_iters", 10))
+        res = dataclasses.replace(res, f=f)
+    return SubsampledRegistration(res, x_idx, y_idx)
