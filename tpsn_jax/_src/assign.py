@@ -166,27 +166,9 @@ def outlier_sinkhorn_log(log_p_nm, row_prior_n, col_prior_m, outlier_frac, n_ite
     n, m = log_p_nm.shape
     dt = log_p_nm.dtype
     neg_inf = jnp.asarray(-jnp.inf, dt)
-    n_valid = jnp.sum(row_mask_n.astype(dt))
-    m_valid = jnp.sum(col_mask_m.astype(dt))
-
-    safe_row_prior = jnp.where(row_mask_n, row_prior_n, jnp.ones_like(row_prior_n))
-    safe_col_prior = jnp.where(col_mask_m, col_prior_m, jnp.ones_like(col_prior_m))
-    log_row_prior = jnp.where(row_mask_n, jnp.log(safe_row_prior), neg_inf)
-    log_col_prior = jnp.where(col_mask_m, jnp.log(safe_col_prior), neg_inf)
-    sum_row = jnp.sum(jnp.where(row_mask_n, row_prior_n, jnp.zeros_like(row_prior_n)))
-    sum_col = jnp.sum(jnp.where(col_mask_m, col_prior_m, jnp.zeros_like(col_prior_m)))
-    log_corner = 0.5 * (jnp.log(sum_row) + jnp.log(sum_col))
-
-    pair_nm = row_mask_n[:, None] & col_mask_m[None, :]
-    log_P = jnp.concatenate([
-        jnp.concatenate([jnp.where(pair_nm, log_p_nm, neg_inf), log_row_prior[:, None]], axis=1),
-        jnp.concatenate([log_col_prior, log_corner[None]])[None, :],
-    ], axis=0)
-    valid_N = jnp.concatenate([row_mask_n, jnp.ones((1,), bool)])
-    valid_M = jnp.concatenate([col_mask_m, jnp.ones((1,), bool)])
+    log_P, valid_N, valid_M, log_a_N, log_b_M = _outlier_problem(
+        log_p_nm, row_prior_n, col_prior_m, outlier_frac, row_mask_n, col_mask_m)
     valid_NM = valid_N[:, None] & valid_M[None, :]
-    log_a_N = jnp.concatenate([jnp.zeros((n,), dt), jnp.log(m_valid * outlier_frac)[None]])
-    log_b_M = jnp.concatenate([jnp.zeros((m,), dt), jnp.log(n_valid * outlier_frac)[None]])
 
     def sweep(log_r_N, _):
         lse_M = _safe_lse(log_P + log_r_N[:, None], valid_NM, axis=0)
@@ -201,10 +183,7 @@ def outlier_sinkhorn_log(log_p_nm, row_prior_n, col_prior_m, outlier_frac, n_ite
     log_full = log_P + log_r_N[:, None] + log_c_M[None, :]
     full_NM = jnp.where(valid_NM, jnp.exp(jnp.where(valid_NM, log_full, jnp.zeros_like(log_full))),
                         jnp.zeros_like(log_full))
-    col_sum_M = jnp.sum(full_NM, axis=0)
-    b_M = jnp.exp(log_b_M)
-    col_error = jnp.sum(jnp.where(valid_M, jnp.abs(col_sum_M - b_M), jnp.zeros_like(b_M)))
-    return SinkhornResult(full_NM[:n, :m], full_NM[:n, m], full_NM[n, :m], col_error)
+    return _finish(full_NM, valid_M, log_b_M, n, m)
 
 
 def outlier_sinkhorn(log_p, *, row_prior, col_prior, outlier_frac, n_iter=10, row_mask=None,

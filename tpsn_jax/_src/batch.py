@@ -92,6 +92,22 @@ def prepare_demos_core(x_knd, mask_kn, rot_d, bends_t=None) -> DemoBank:
 _prepare_jit = jax.jit(prepare_demos_core)
 
 
+def _row_masks(mask, shape, name: str, rows: str):
+    """Checks a ``(b, n)`` boolean mask (None: all True); no row may be all False."""
+    if mask is None:
+        return jnp.ones(shape, bool)
+    marr = validate._as_array(mask, name)
+    if tuple(marr.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(marr.shape)}")
+    if not (marr.dtype == jnp.bool_ or jnp.issubdtype(marr.dtype, jnp.integer)):
+        raise TypeError(f"{name} must be boolean, got dtype {marr.dtype}")
+    mask_bn = jnp.asarray(marr).astype(bool)
+    if validate.is_concrete(mask_bn) and not bool(np.all(np.any(np.asarray(mask_bn), 1))):
+        empty = np.flatnonzero(~np.any(np.asarray(mask_bn), axis=1))[:5].tolist()
+        raise ValueError(f"{name} is all False for {rows} {empty}")
+    return mask_bn
+
+
 def prepare_demos(x, mask=None, *, rot_coef=None, uniform_weights=False, n_iter=20,
                   bend_init=0.1, bend_final=1e-4) -> DemoBank:
     """Precomputes the demonstration-only part of bidirectional TPS-RPM.
@@ -130,18 +146,7 @@ def prepare_demos(x, mask=None, *, rot_coef=None, uniform_weights=False, n_iter=
     dt = validate.float_dtype(arr, "x")
     x_knd = jnp.asarray(arr, dt)
     validate._check_finite(x_knd, "x")
-    if mask is None:
-        mask_kn = jnp.ones((k, n), bool)
-    else:
-        marr = validate._as_array(mask, "mask")
-        if tuple(marr.shape) != (k, n):
-            raise ValueError(f"mask must have shape ({k}, {n}), got {tuple(marr.shape)}")
-        if not (marr.dtype == jnp.bool_ or jnp.issubdtype(marr.dtype, jnp.integer)):
-            raise TypeError(f"mask must be boolean, got dtype {marr.dtype}")
-        mask_kn = jnp.asarray(marr).astype(bool)
-        if validate.is_concrete(mask_kn) and not bool(np.all(np.any(np.asarray(mask_kn), 1))):
-            empty = np.flatnonzero(~np.any(np.asarray(mask_kn), axis=1))[:5].tolist()
-            raise ValueError(f"mask is all False for demonstrations {empty}")
+    mask_kn = _row_masks(mask, (k, n), "mask", "demonstrations")
     rot_d = validate.rot_coef(anneal.default_rot(d) if rot_coef is None else rot_coef, d, dt)
     bends_t = None
     if uniform_weights:
@@ -249,17 +254,7 @@ def _validated(bank, y, y_mask, kw, batched: bool):
         return y0, ym0, params, counts
     y_bmd = validate.array(arr, "y", ndim=3, dtype=dt)
     b, m = y_bmd.shape[:2]
-    if y_mask is None:
-        y_mask_bm = jnp.ones((b, m), bool)
-    else:
-        marr = validate._as_array(y_mask, "y_mask")
-        if tuple(marr.shape) != (b, m):
-            raise ValueError(f"y_mask must have shape ({b}, {m}), got {tuple(marr.shape)}")
-        if not (marr.dtype == jnp.bool_ or jnp.issubdtype(marr.dtype, jnp.integer)):
-            raise TypeError(f"y_mask must be boolean, got dtype {marr.dtype}")
-        y_mask_bm = jnp.asarray(marr).astype(bool)
-        if validate.is_concrete(y_mask_bm) and not bool(np.all(np.any(np.asarray(y_mask_bm), 1))):
-            raise ValueError("y_mask is all False for some test cloud")
+    y_mask_bm = _row_masks(y_mask, (b, m), "y_mask", "test clouds")
     return y_bmd, y_mask_bm, params, counts
 
 

@@ -210,17 +210,9 @@ def tpsn_rpm_grad(x, y, x_sites, x_normals, y_sites, y_normals, *, grad_mode="re
     xs, xu, xm, ys, yv, ym = normal_anneal._validate_normals(
         x_nd, y_md, x_sites, x_normals, y_sites, y_normals, x_normal_mask, y_normal_mask)
     dt = x_nd.dtype
-    nt0, nt1 = validate.schedule(normal_temp_init, normal_temp_final, "normal_temp", dt)
-    beta_init = validate.positive_scalar(beta_init, "beta_init", dt)
-    beta_final = validate.positive_scalar(beta_final, "beta_final", dt)
-    if validate.is_concrete(beta_init) and validate.is_concrete(beta_final) and (
-            float(beta_init) > float(beta_final)):
-        raise ValueError(f"beta_init must be <= beta_final (beta increases), got "
-                         f"beta_init={float(beta_init)} > beta_final={float(beta_final)}")
-    nparams = normal_anneal.NormalParams(
-        nt0, nt1, beta_init, beta_final,
-        validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt),
-        validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt))
+    nparams = normal_anneal.validate_normal_params(normal_temp_init, normal_temp_final, beta_init,
+                                                   beta_final, normal_outlier_prior,
+                                                   normal_outlier_frac, dt)
     wk = None
     if normal_weights is not None:
         wk = validate.array(normal_weights, "normal_weights", shape=(xs.shape[0],), dtype=dt,

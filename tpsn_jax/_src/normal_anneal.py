@@ -292,6 +292,22 @@ _NORMAL_ARGS = r"""
         outlier_frac: point hyper-parameters, as in :func:`~tpsn_jax.tps_rpm`."""
 
 
+def validate_normal_params(normal_temp_init, normal_temp_final, beta_init, beta_final,
+                           normal_outlier_prior, normal_outlier_frac, dt) -> NormalParams:
+    """Checks TPSN-RPM's normal schedule, beta schedule and normal outlier parameters."""
+    ntemp_init, ntemp_final = validate.schedule(normal_temp_init, normal_temp_final,
+                                                "normal_temp", dt)
+    beta_init = validate.positive_scalar(beta_init, "beta_init", dt)
+    beta_final = validate.positive_scalar(beta_final, "beta_final", dt)
+    if validate.is_concrete(beta_init) and validate.is_concrete(beta_final) and (
+            float(beta_init) > float(beta_final)):
+        raise ValueError(f"beta_init must be <= beta_final (beta increases), got "
+                         f"beta_init={float(beta_init)} > beta_final={float(beta_final)}")
+    return NormalParams(ntemp_init, ntemp_final, beta_init, beta_final,
+                        validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt),
+                        validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt))
+
+
 def tpsn_rpm(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mask=None,
              x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
              bend_final=1e-4, temp_init=0.01, temp_final=1e-4, normal_temp_init=0.5,
@@ -316,18 +332,8 @@ def tpsn_rpm(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mas
         rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
     xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
                                                x_normal_mask, y_normal_mask)
-    dt = x_nd.dtype
-    ntemp_init, ntemp_final = validate.schedule(normal_temp_init, normal_temp_final,
-                                                "normal_temp", dt)
-    beta_init = validate.positive_scalar(beta_init, "beta_init", dt)
-    beta_final = validate.positive_scalar(beta_final, "beta_final", dt)
-    if validate.is_concrete(beta_init) and validate.is_concrete(beta_final) and (
-            float(beta_init) > float(beta_final)):
-        raise ValueError(f"beta_init must be <= beta_final (beta increases), got "
-                         f"beta_init={float(beta_init)} > beta_final={float(beta_final)}")
-    nparams = NormalParams(ntemp_init, ntemp_final, beta_init, beta_final,
-                           validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt),
-                           validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt))
+    nparams = validate_normal_params(normal_temp_init, normal_temp_final, beta_init, beta_final,
+                                     normal_outlier_prior, normal_outlier_frac, x_nd.dtype)
     return _tpsn_rpm_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, nparams,
                          sign_invariant=bool(sign_invariant), **counts)
 

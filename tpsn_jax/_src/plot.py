@@ -151,11 +151,7 @@ def plot_warp_2d(source, target, warp, *, source_sites=None, source_normals=None
                   angles="xy", scale_units="xy", scale=1, width=0.003)
     ax.set_aspect("equal")
     ax.legend(loc="best", fontsize=8)
-    if title:
-        ax.set_title(title)
-    if path is not None:
-        fig.savefig(path, dpi=110)
-    return fig
+    return _finish(fig, ax, title, path)
 
 
 def plot_clouds_3d(clouds, *, trajectories=None, ax=None, title=None, path=None, size=6):
@@ -186,11 +182,7 @@ def plot_clouds_3d(clouds, *, trajectories=None, ax=None, title=None, path=None,
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
     ax.legend(loc="upper left", fontsize=8)
-    if title:
-        ax.set_title(title)
-    if path is not None:
-        fig.savefig(path, dpi=110)
-    return fig
+    return _finish(fig, ax, title, path)
 
 
 def plot_success_curves(offsets, success, *, ax=None, xlabel="offset [cm]", title=None,
@@ -213,6 +205,11 @@ def plot_success_curves(offsets, success, *, ax=None, xlabel="offset [cm]", titl
     ax.set_ylabel("success rate")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    return _finish(fig, ax, title, path)
+
+
+def _finish(fig, ax, title, path):
+    """Titles ``ax``, saves ``fig`` as a PNG when ``path`` is given, returns ``fig``."""
     if title:
         ax.set_title(title)
     if path is not None:

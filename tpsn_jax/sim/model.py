@@ -129,7 +129,7 @@ def build_mjcf(facts: Optional[dict] = None) -> str:
     body_xml = []
     for name, link_names in chain:
         j = joints[name]
-        # a roll joint's 0.1 kg placeholder link is merged into the fixed link after it
+        # a roll joint's 0.1 kg connector link is merged into the fixed link after it
         main = link_names[-1]
         parts = [f'<body name="{main}" pos="{_vec(j["origin_xyz"])}" gravcomp="1">',
                  joint_xml(name), _inertial(links[main]), _capsule(links[main])]
