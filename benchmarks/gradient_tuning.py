@@ -23,9 +23,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import jax  # noqa: E402
-
-from tpsn_jax.sim import experiment, surrogate, tuning  # noqa: E402
+from tpsn_jax.sim import experiment, tuning  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 GRID_DIR = os.path.join(HERE, "results", "insertion")

@@ -10,7 +10,6 @@ import numpy as np
 
 import tpsn_jax as tj  # noqa: E402  (sets the CPU flags before jax starts)
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 
 def one(x_nd, mask_n, y_md):

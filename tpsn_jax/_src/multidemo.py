@@ -50,7 +50,7 @@ scan; initialised from K independent bidirectional TPS-RPM registrations
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

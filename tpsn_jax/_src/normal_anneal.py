@@ -245,7 +245,7 @@ def tps_rpma_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
                   y_nmask_l, params: anneal.RPMParams, eps, *, n_iter: int, em_iter: int,
                   sinkhorn_iters: int) -> anneal.RegistrationResult:
     """Traceable TPS-RPMA baseline (artificial points along the normals)."""
-    n, m, k = x_nd.shape[0], y_md.shape[0], xs_kd.shape[0]
+    n, m = x_nd.shape[0], y_md.shape[0]
     x_aug = jnp.concatenate([x_nd, xs_kd + eps * xu_kd])
     y_aug = jnp.concatenate([y_md, ys_ld + eps * yv_ld])
     rpm = anneal.tps_rpm_core(x_aug, y_aug, jnp.concatenate([x_mask_n, x_nmask_k]),

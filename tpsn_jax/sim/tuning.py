@@ -23,7 +23,6 @@ gradient through TPSN-RPM together with the hyper-parameters.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import NamedTuple, Optional
 
