@@ -116,6 +116,13 @@ of seed 000 §V-C, or the physical reason, it comes from):
   fingertips are within 4 mm of the table and the intended corner lies
   between the pads; *feasible* = reached and held (pinch); **success** =
   feasible and a grasp error of at most 2 cm.
+* Reporting: angles are averaged over the *tilted* scenes (amplitude >= 1.86
+  cm, where the table under a grasp tilts by up to 10-30 deg); a grid
+  setting's approach counts as perpendicular (vertical) when its mean angle
+  to the table normal (to the vertical) over those scenes is at most 3 deg.
+  Registration time: one un-batched, compiled registration of a scene on the
+  paper's table, mean and std of 10 runs, and the per-registration time of
+  the batched runs; selection time: per test scene, after compilation.
 
 Only this module's :func:`run` executes the experiment; the benchmark
 ``benchmarks/curved_table.py`` writes the tables, JSON and figures.
@@ -760,7 +767,7 @@ def time_registration(method: str, demo: tuple, test: tuple, hp: dict, repeat: i
 
 def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, seed: int = 1,
         physics: bool = True, variants: bool = True, progress: bool = False,
-        nthread: Optional[int] = None) -> dict:
+        nthread: Optional[int] = None, methods=METHODS) -> dict:
     """Runs the curved-table experiment for one task and returns every record.
 
     Args:
@@ -774,6 +781,7 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
         methods; TPSN-RPM with ``sign_invariant=True``), kinematics only.
       progress: print progress lines.
       nthread: MuJoCo threads.
+      methods: a subset of :data:`METHODS` (tests).
 
     Returns:
       dict with ``task``, ``mode``, ``amplitudes``, ``half_periods``,
@@ -810,11 +818,15 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
     gi = demos[0].grasp_index
     close_index = demos[0].close_index
     records, timing = [], {}
-    runs = [("protocol", m, "isotropic", False, list(range(len(grid[m])))) for m in METHODS]
+    methods = tuple(methods)
+    if not methods or any(m not in METHODS for m in methods):
+        raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {methods!r}")
+    runs = [("protocol", m, "isotropic", False, list(range(len(grid[m])))) for m in methods]
     if variants:
-        runs += [("lfd-rot-prior", m, "lfd", False, [headline(m, grid[m])]) for m in METHODS]
-        runs += [("sign-invariant", "tpsn_rpm", "isotropic", True,
-                  [headline("tpsn_rpm", grid["tpsn_rpm"])])]
+        runs += [("lfd-rot-prior", m, "lfd", False, [headline(m, grid[m])]) for m in methods]
+        if "tpsn_rpm" in methods:
+            runs += [("sign-invariant", "tpsn_rpm", "isotropic", True,
+                      [headline("tpsn_rpm", grid["tpsn_rpm"])])]
     for variant, method, rot, sign_inv, which in runs:
         b = len(scenes)
         rows = [(c, i) for c in which for i in range(b)]
@@ -854,7 +866,7 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
             records.append(rec)
     nominal = int(np.argmin([abs(c[0] - PAPER_AMPLITUDE) + abs(c[1] - PAPER_HALF_PERIOD)
                              for c in cells]))
-    for method in METHODS:
+    for method in methods:
         h = grid[method][headline(method, grid[method])]
         timing[f"single/{method}"] = time_registration(
             method, tuple(a[nominal:nominal + 1][0] for a in demo_in),
@@ -863,7 +875,8 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
 
     return dict(task=task, mode=mode, library_size=library_size, seed=seed,
                 amplitudes=list(map(float, amps)), half_periods=list(map(float, pers)),
-                per_cell=per_cell, grids=grid, headline={m: headline(m, grid[m]) for m in METHODS},
+                per_cell=per_cell, grids={m: grid[m] for m in methods}, methods=list(methods),
+                headline={m: headline(m, grid[m]) for m in methods},
                 ambiguous_normals=ambiguous, buckets=dict(points=pad.n, sites=pad.k),
                 cloud_sizes=dict(points=[len(o.points) for o in test_obs],
                                  sites=[len(o.sites) for o in test_obs],
