@@ -107,7 +107,7 @@ def headline_summary(result):
         tilted = [r for r in allr if r["amplitude"] >= TILTED - 1e-9]
         paper = [r for r in allr if np.isclose(r["amplitude"], ct.PAPER_AMPLITUDE)
                  and np.isclose(r["half_period"], ct.PAPER_HALF_PERIOD)]
-        single = result["timing"][f"single/{m}"]
+        single = result["timing"].get(f"single/{m}", dict(mean_s=np.nan, std_s=np.nan))
         batch = result["timing"][f"protocol/{m}"]
         out[m] = dict(
             scenes=len(allr), tilted_scenes=len(tilted),
@@ -353,7 +353,7 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
     import matplotlib.pyplot as plt
 
     tasks = list(results)
-    fig = plt.figure(figsize=(6.5 * len(tasks), 10))
+    fig = plt.figure(figsize=(6.5 * len(tasks), 8))
     for j, task in enumerate(tasks):
         res = results[task]
         shown = [m for m in ("tps_rpm", "tpsn_rpm") if m in _methods(res)]
@@ -386,7 +386,7 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
             corners = ct._finger_corners(pose)
             ax.scatter(*corners.T, s=4, color=COLORS[m])
         ax.set(title=f"{task}: A = {100 * table.amplitude:.2f} cm, P = "
-                     f"{100 * table.half_period:.2f} cm (tilt "
+                     f"{100 * table.half_period:.2f} cm\n(table tilt "
                      f"{heads[shown[0]][pick]['table_tilt_deg']:.0f} deg at the grasp)",
                xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
         ax.view_init(elev=12, azim=-10)
@@ -396,22 +396,26 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
         ax2 = fig.add_subplot(2, len(tasks), len(tasks) + j + 1)
         ys = np.linspace(table.crest_y - 0.3, table.crest_y + 0.3, 300)
         ax2.plot(ys, table.height(ys), color="tab:green", lw=2, label="table (cross-section)")
+        length = 0.06
         for m in shown:
-            first = True
             for i in on_table:
                 pose = np.asarray(heads[m][i]["grasp_pose"])
-                a = pose[:3, 2]
-                p = pose[:3, 3]
-                ax2.annotate("", xy=(p[1], p[2]), xytext=(p[1] - 0.07 * a[1], p[2] - 0.07 * a[2]),
-                             arrowprops=dict(arrowstyle="->", color=COLORS[m], lw=1.5))
-                if first:
-                    ax2.plot([], [], color=COLORS[m], label=f"{ct.LABELS[m]} approach")
-                    first = False
-        ax2.set(title=f"{task}: approach directions of the {len(on_table)} test scenes on the "
-                      f"A = {100 * amplitude:.2f} / P = {100 * half_period:.2f} cm table",
+                a, p = pose[:3, 2], pose[:3, 3]
+                ax2.annotate("", xy=(p[1], p[2]), xytext=(p[1] - length * a[1], p[2] - length * a[2]),
+                             arrowprops=dict(arrowstyle="->", color=COLORS[m], lw=1.3))
+                y0 = p[1]
+                ax2.plot([y0, y0 + 0.5 * length * table.normal(y0)[1]],
+                         [table.height(y0), table.height(y0) + 0.5 * length * table.normal(y0)[2]],
+                         color="tab:green", lw=0.8)
+            ax2.plot([], [], color=COLORS[m], label=f"{ct.LABELS[m]} approach")
+        ax2.plot([], [], color="tab:green", lw=0.8, label="table normal under the grasp")
+        ax2.set_xlim(ys[0], ys[-1])
+        ax2.set_ylim(table.top - table.amplitude - 0.01, table.top + table.amplitude + length + 0.02)
+        ax2.set_aspect("equal", adjustable="box")
+        ax2.set(title=f"{task}: {len(on_table)} test scenes, A = {100 * amplitude:.2f} cm, "
+                      f"P = {100 * half_period:.2f} cm (cross-section)",
                 xlabel="y (m)", ylabel="z (m)")
-        ax2.set_aspect("equal")
-        ax2.legend(fontsize=8)
+        ax2.legend(fontsize=6, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

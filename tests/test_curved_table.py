@@ -53,14 +53,19 @@ def test_draped_rope_keeps_its_link_length_and_lies_on_the_table():
     nodes = cs.rope_nodes(scene)
     np.testing.assert_allclose(np.linalg.norm(np.diff(nodes, axis=0), axis=1), cs.ROPE_SEGMENT,
                                atol=1e-7)
-    # every node's axis is a rope radius above the surface, along the normal
+    # every node's axis is a rope radius above the surface along the normal (depth_below is
+    # the normal distance to first order: O(h^2 curvature) = 0.5 mm at most here)
     depth = ct.depth_below(table, nodes)
-    np.testing.assert_allclose(-depth, cs.ROPE_RADIUS, atol=2e-5)
+    np.testing.assert_allclose(-depth, cs.ROPE_RADIUS, atol=1e-4)
+    yy = np.linspace(-0.6, 0.3, 900001)
+    curve = np.stack([yy, table.height(yy)], axis=1)
+    dist = np.array([np.min(np.linalg.norm(curve - p[1:], axis=1)) for p in nodes])
+    np.testing.assert_allclose(dist, cs.ROPE_RADIUS, atol=2e-6)
 
 
 def test_depth_below_matches_the_distance_to_the_sinusoid():
-    """For points near the surface, the depth along the normal is the signed distance to the
-    curve z(y) (brute force over a fine y grid)."""
+    """For points near the surface, the depth is the signed distance to the curve z(y) (brute
+    force over a fine y grid), to first order in the distance."""
     table = cs.Table(0.0386, 0.25)
     rng = np.random.default_rng(0)
     y = rng.uniform(-0.35, 0.05, 40)
@@ -69,7 +74,7 @@ def test_depth_below_matches_the_distance_to_the_sinusoid():
     yy = np.linspace(-0.5, 0.2, 700001)
     curve = np.stack([yy, table.height(yy)], axis=1)
     dist = np.array([np.min(np.linalg.norm(curve - p[1:], axis=1)) for p in pts])
-    np.testing.assert_allclose(np.abs(ct.depth_below(table, pts)), dist, atol=5e-5)
+    np.testing.assert_allclose(np.abs(ct.depth_below(table, pts)), dist, atol=1e-4)
     np.testing.assert_array_equal(np.sign(ct.depth_below(table, pts)), -np.sign(off))
 
 
@@ -101,8 +106,11 @@ def test_curved_observation_normals_follow_the_table():
     obs = cs.observe(scene)
     assert obs.ambiguous == 0
     cos = np.sum(obs.normals * table.normal(obs.sites[:, 1]), axis=1)
-    # a 5 cm PCA window over a 16-degree sinusoid: within 2 degrees of the analytic normal
-    assert np.degrees(np.arccos(np.clip(cos.min(), -1, 1))) < 2.0
+    # a 5 cm PCA window over a 16-degree sinusoid whose normal turns 1.6 deg/cm: on average
+    # within a degree of the analytic normal, within 3 where the window is one-sided (at the
+    # towel's edge, whose table points are occluded)
+    err = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    assert err.mean() < 1.0 and err.max() < 3.0
     assert np.all(obs.normals[:, 2] > 0)  # towards the camera
 
 
@@ -130,7 +138,7 @@ def test_commanded_penetration_of_a_vertical_grasp_on_a_slope():
     pose[:3, 3] = [0.55, y, table.height(y) + cs.TIP_AHEAD + cs.TIP_CLEARANCE]
     m = ct.kinematic_metrics(cs.Scene("towel", table, cs.towel_layout(None, 0), 0), pose)
     lateral = cs.FINGER_GAP / 2 + 2 * cs.FINGER_HALF[0]
-    yc = y - lateral * np.sign(table.slope(y))  # uphill side
+    yc = y + lateral * np.sign(table.slope(y))  # the uphill side
     expect = (table.height(yc) - (pose[2, 3] - cs.TIP_AHEAD)) * table.normal(yc)[2]
     np.testing.assert_allclose(m["commanded_penetration_m"], expect, rtol=1e-9)
     np.testing.assert_allclose(m["angle_normal_deg"], np.degrees(t), atol=0.05)
@@ -165,7 +173,10 @@ def test_a_vertical_approach_is_blocked_by_a_slope_where_a_perpendicular_one_rea
     close = cs.PHASES[0] + cs.PHASES[1]
     out = ct.simulate([scene, scene], poses, close, nthread=1)
     assert out["reached"][0] and not out["reached"][1]
-    assert out["shortfall_m"][1] > 0.01  # 2.8 cm * tan(30 deg) minus the clearance, roughly
+    # the commanded pose puts the uphill finger ~1.5 cm into the table; the compliant gripper
+    # stops short by most of it (a little is taken by the wrist's compliance, ~1 deg)
+    pen = ct.kinematic_metrics(scene, vert)["commanded_penetration_m"]
+    assert pen > 0.012 and out["shortfall_m"][1] > 0.5 * pen
     assert np.all(out["penetration_m"] < 0.003)  # the table stops the fingers
 
 
@@ -215,7 +226,7 @@ def test_a_rigidly_tilted_scene(method):
 def test_toy_run_and_benchmark_outputs(tmp_path):
     import curved_table as bench
 
-    res = ct.run("towel", "toy", methods=("tps_rpm",), variants=False)
+    res = ct.run("towel", "toy", methods=("tps_rpm",), variants=False, time_single=False)
     assert res["ambiguous_normals"] == 0
     assert len([r for r in res["records"] if r["variant"] == "protocol"]) == 2
     assert all("success" in r for r in res["records"])

@@ -372,7 +372,8 @@ def _finger_corners(pose_44, opening=cs.FINGER_GAP):
 
 
 def depth_below(table: cs.Table, pts):
-    """Depth of points below the table surface, along its normal (m; negative above)."""
+    """Depth of points below the table surface (m; negative above): the vertical gap times the
+    normal's z component, the distance along the normal to first order (error ``O(h^2 k)``)."""
     pts = np.asarray(pts, float)
     h = table.height(pts[..., 1])
     cosang = table.normal(pts[..., 1])[..., 2]
@@ -767,7 +768,7 @@ def time_registration(method: str, demo: tuple, test: tuple, hp: dict, repeat: i
 
 def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, seed: int = 1,
         physics: bool = True, variants: bool = True, progress: bool = False,
-        nthread: Optional[int] = None, methods=METHODS) -> dict:
+        nthread: Optional[int] = None, methods=METHODS, time_single: bool = True) -> dict:
     """Runs the curved-table experiment for one task and returns every record.
 
     Args:
@@ -782,6 +783,7 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
       progress: print progress lines.
       nthread: MuJoCo threads.
       methods: a subset of :data:`METHODS` (tests).
+      time_single: time one un-batched registration per method (:func:`time_registration`).
 
     Returns:
       dict with ``task``, ``mode``, ``amplitudes``, ``half_periods``,
@@ -866,7 +868,7 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
             records.append(rec)
     nominal = int(np.argmin([abs(c[0] - PAPER_AMPLITUDE) + abs(c[1] - PAPER_HALF_PERIOD)
                              for c in cells]))
-    for method in methods:
+    for method in methods if time_single else ():
         h = grid[method][headline(method, grid[method])]
         timing[f"single/{method}"] = time_registration(
             method, tuple(a[nominal:nominal + 1][0] for a in demo_in),
