@@ -324,8 +324,9 @@ def transfer(method: str, demo: tuple, test: tuple, poses, hyper: dict, *, rot_p
       chunk: registrations per compiled call (the last chunk is padded).
 
     Returns:
-      ``(warped (B, W, 4, 4) numpy, seconds)``: run time with the first call's
-      compilation excluded (``seconds["compile"]`` holds it).
+      ``(warped (B, W, 4, 4) numpy, seconds)``: ``compile`` (the first call
+      less a compiled chunk's time), ``run`` (the compiled chunks) and
+      ``per_registration`` (``run`` over the valid registrations it covers).
     """
     fixed = dict(rot_coef=ROT_PRIORS[rot_prior])
     if sign_invariant and method in ("tpsn_rpm", "tps_rpm_then_tpsn"):
@@ -338,22 +339,25 @@ def transfer(method: str, demo: tuple, test: tuple, poses, hyper: dict, *, rot_p
     args = [as_input(a) for a in demo + test] + [np.asarray(poses, np.float32)]
     hyp = {k: np.asarray(v, np.float32) for k, v in hyper.items()}
     outs = []
-    secs = dict(compile=0.0, run=0.0)
+    first = run = 0.0
     for lo in range(0, b, chunk):
         n = min(chunk, b - lo)
         pad = lambda a: np.concatenate([a[lo:lo + n], np.repeat(a[lo + n - 1:lo + n], chunk - n, 0)])
         call = [jnp.asarray(pad(a)) for a in args] + [{k: jnp.asarray(pad(v)) for k, v in hyp.items()}]
         t0 = time.perf_counter()
         out = np.asarray(jax.block_until_ready(prog(*call)))
-        secs["compile" if lo == 0 else "run"] += time.perf_counter() - t0
+        if lo == 0:
+            first = time.perf_counter() - t0
+        else:
+            run += time.perf_counter() - t0
         outs.append(out[:n])
-    if b <= chunk:  # one call: time it again, compiled
+    timed = b - chunk  # valid registrations in the chunks after the first
+    if timed <= 0:  # one chunk: call it again, compiled
         t0 = time.perf_counter()
         jax.block_until_ready(prog(*call))
-        secs["run"] = time.perf_counter() - t0
-        secs["compile"] -= secs["run"]
-    secs["per_registration"] = secs["run"] / max(b - (chunk if b > chunk else 0), 1) if b > chunk \
-        else secs["run"] / b
+        run, timed = time.perf_counter() - t0, b
+    secs = dict(compile=max(first - run * chunk / timed, 0.0), run=run,
+                per_registration=run / timed)
     return np.concatenate(outs), secs
 
 
@@ -682,7 +686,7 @@ def _score(out, i, scene, m, states, init, poses, close_index, close_step):
     tool = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
     fingers = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("finger_l", "finger_r")]
     half = np.asarray(cs.FINGER_HALF)
-    signs = np.array(list(__import__("itertools").product((-1, 1), repeat=3)), float)
+    signs = np.array(list(itertools.product((-1, 1), repeat=3)), float)
 
     def pose_at(step):
         d.qpos[:] = states[step, 1:1 + nq]
