@@ -239,3 +239,26 @@ def test_toy_run_and_benchmark_outputs(tmp_path):
     for name in ("summary.json", "curved_table.md", "success_vs_amplitude.png",
                  "fig6_approach.png"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def test_bad_arguments_raise_naming_them():
+    demo = cs.rope_library(1)[0]
+    with pytest.raises(ValueError, match="task"):
+        ct.run("cloth", "toy")
+    with pytest.raises(ValueError, match="mode"):
+        ct.run("rope", "huge")
+    with pytest.raises(ValueError, match="methods"):
+        ct.run("rope", "toy", methods=("icp",))
+    pad = ct.Padded([cs.observe(demo.scene)])
+    with pytest.raises(ValueError, match="method"):
+        ct.transfer("icp", pad.take([0]), pad.take([0]), demo.poses[None], {})
+    with pytest.raises(ValueError, match="rot_prior"):
+        ct.transfer("tps_rpm", pad.take([0]), pad.take([0]), demo.poses[None],
+                    {"bend_final": np.array([1e-3])}, rot_prior="none")
+    with pytest.raises(ValueError, match="batch size"):
+        ct.transfer("tps_rpm", pad.take([0]), pad.take([0]), np.stack([demo.poses] * 2),
+                    {"bend_final": np.array([1e-3])})
+    with pytest.raises(ValueError, match="poses_bw44"):
+        ct.simulate([demo.scene], demo.poses, demo.close_index)
+    with pytest.raises(ValueError, match="close_index"):
+        ct.simulate([demo.scene], demo.poses[None], 0)

@@ -200,7 +200,7 @@ def settings(mode: str, task: str):
 
 
 # ---- scenes and observations --------------------------------------------------------------------
-def test_scenes(task: str, amplitudes, half_periods, per_cell: int, seed: int = 1):
+def evaluation_scenes(task: str, amplitudes, half_periods, per_cell: int, seed: int = 1):
     """Test scenes: ``per_cell`` per (amplitude, half period), layouts drawn with ``seed``.
 
     Returns:
@@ -328,12 +328,20 @@ def transfer(method: str, demo: tuple, test: tuple, poses, hyper: dict, *, rot_p
       less a compiled chunk's time), ``run`` (the compiled chunks) and
       ``per_registration`` (``run`` over the valid registrations it covers).
     """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if rot_prior not in ROT_PRIORS:
+        raise ValueError(f"rot_prior must be one of {sorted(ROT_PRIORS)}, got {rot_prior!r}")
+    if len(demo) != 5 or len(test) != 5:
+        raise ValueError("demo and test must be (x, mask, sites, normals, site_mask) tuples")
+    b = len(poses)
+    if any(len(a) != b for a in demo + test) or any(len(v) != b for v in hyper.values()):
+        raise ValueError(f"every demo, test and hyper entry needs the batch size of poses ({b})")
     fixed = dict(rot_coef=ROT_PRIORS[rot_prior])
     if sign_invariant and method in ("tpsn_rpm", "tps_rpm_then_tpsn"):
         fixed["sign_invariant"] = True
     fixed = tuple(sorted((k, v if not isinstance(v, tuple) else tuple(v)) for k, v in fixed.items()))
     prog = _warp_program(method, fixed)
-    b = len(poses)
     chunk = min(chunk, b)
     as_input = lambda a: np.asarray(a, bool if np.asarray(a).dtype == bool else np.float32)
     args = [as_input(a) for a in demo + test] + [np.asarray(poses, np.float32)]
@@ -643,7 +651,14 @@ def simulate(scenes, poses_bw44, close_index: int, *, nthread: Optional[int] = N
 
     poses_bw44 = np.asarray(poses_bw44, float)
     b = len(scenes)
+    if b == 0 or poses_bw44.ndim != 4 or poses_bw44.shape[0] != b or poses_bw44.shape[2:] != (4, 4):
+        raise ValueError(f"poses_bw44 must be (B, W, 4, 4) with B = len(scenes) = {b} > 0, got "
+                         f"{poses_bw44.shape}")
     task = scenes[0].task
+    if any(sc.task != task for sc in scenes) or task not in ("rope", "towel"):
+        raise ValueError("scenes must all be rope scenes or all towel scenes")
+    if not 1 <= close_index < poses_bw44.shape[1]:
+        raise ValueError(f"close_index must be in [1, {poses_bw44.shape[1]}), got {close_index}")
     nthread = nthread or os.cpu_count() or 1
     spec = (mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS
             | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
@@ -809,7 +824,7 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
     demos = demonstrations(task, library_size)
     _log(progress, f"[{task}] observing {len(demos)} demonstrations")
     demo_obs = [cs.observe(d.scene) for d in demos]
-    scenes, cells = test_scenes(task, amps, pers, per_cell, seed)
+    scenes, cells = evaluation_scenes(task, amps, pers, per_cell, seed)
     _log(progress, f"[{task}] observing {len(scenes)} test scenes")
     test_obs = [cs.observe(s) for s in scenes]
     ambiguous = int(sum(o.ambiguous for o in demo_obs + test_obs))
