@@ -244,8 +244,11 @@ def markdown(summary):
                   "Headline settings. Angles on the tilted scenes (amplitude >= 1.86 cm) and on "
                   "the paper's table (2.86 / 31.44 cm); grasp error over all scenes; "
                   "execution rates over all scenes (free gripper, C MuJoCo).", "",
-                  "| method | approach vs normal, tilted (deg) | vs vertical, tilted | vs normal, paper's table | vs vertical, paper's table | table tilt at grasp | grasp error median (cm) | commanded penetration, tilted (mm) | PR2 reach | reached | "
-                  + ("held" if task == "rope" else "pinch") + " | feasible | success | success, tilted | register ms (single) | register ms (batched) |",
+                  "| method | approach vs normal, tilted (deg) | vs vertical, tilted | "
+                  "vs normal, paper's table | vs vertical, paper's table | table tilt at grasp | "
+                  "grasp error median (cm) | commanded penetration, tilted (mm) | PR2 reach | "
+                  "reached | " + ("held" if task == "rope" else "pinch") + " | feasible | "
+                  "success | success, tilted | register ms (single) | register ms (batched) |",
                   "|---" * 17 + "|"]
         for m in s["headline"]:
             h = s["headline"][m]
@@ -307,7 +310,7 @@ def markdown(summary):
     return "\n".join(lines)
 
 
-# ---- figures ---------------------------------------------------------------------------------------
+# ---- figures -------------------------------------------------------------------------------------
 COLORS = {"tps_rpm": "tab:red", "tps_rpm_then_tpsn": "tab:orange", "tps_rpma": "tab:purple",
           "tpsn_rpm": "tab:blue"}
 

@@ -18,7 +18,7 @@ from tpsn_jax.sim import curved_table as ct
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 
 
-# ---- table and layouts (float64 references) ---------------------------------------------------------
+# ---- table and layouts (float64 references) ------------------------------------------------------
 @pytest.mark.parametrize("amp, per", [(0.0286, 0.3144), (0.0586, 0.20), (0.0, 0.3144)])
 def test_developed_map_is_an_isometry_along_the_curved_direction(amp, per):
     table = cs.Table(amp, per)
@@ -78,7 +78,7 @@ def test_depth_below_matches_the_distance_to_the_sinusoid():
     np.testing.assert_array_equal(np.sign(ct.depth_below(table, pts)), -np.sign(off))
 
 
-# ---- observation ----------------------------------------------------------------------------------------
+# ---- observation ---------------------------------------------------------------------------------
 def test_flat_observation_follows_the_papers_rules():
     scene = cs.Scene("rope", cs.Table(0.0), cs.rope_layout(np.random.default_rng(1)))
     obs = cs.observe(scene)
@@ -145,7 +145,7 @@ def test_commanded_penetration_of_a_vertical_grasp_on_a_slope():
     assert m["angle_vertical_deg"] < 1e-6
 
 
-# ---- physics ------------------------------------------------------------------------------------------
+# ---- physics -------------------------------------------------------------------------------------
 def test_demonstrations_replayed_on_their_own_scenes_succeed_in_mujoco():
     rope = cs.rope_library(1)[0]
     out = ct.simulate([rope.scene], rope.poses[None], rope.close_index, nthread=1)
@@ -180,7 +180,7 @@ def test_a_vertical_approach_is_blocked_by_a_slope_where_a_perpendicular_one_rea
     assert np.all(out["penetration_m"] < 0.003)  # the table stops the fingers
 
 
-# ---- selection and transfer (JAX) ---------------------------------------------------------------------
+# ---- selection and transfer (JAX) ----------------------------------------------------------------
 def test_bank_selects_the_demonstration_a_test_scene_copies():
     demos = ct.demonstrations("rope", 5)
     obs = [cs.observe(d.scene) for d in demos]
@@ -222,7 +222,7 @@ def test_a_rigidly_tilted_scene(method):
         assert np.degrees(np.arccos(-g[2, 2])) < 3.0
 
 
-# ---- benchmark rendering ---------------------------------------------------------------------------------
+# ---- benchmark rendering -------------------------------------------------------------------------
 def test_toy_run_and_benchmark_outputs(tmp_path):
     import curved_table as bench
 

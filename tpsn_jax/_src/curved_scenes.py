@@ -315,7 +315,7 @@ def grasp_targets(scene: Scene):
             closing.append(np.array([-t[1], t[0]]))
         dev = np.array(dev)
         return scene.table.developed_to_world(dev, height), dev, np.array(closing)
-    w, h, _, corner = TOWEL_STAGES[scene.stage]
+    corner = TOWEL_STAGES[scene.stage][3]
     width, depth = scene.layout[3], scene.layout[4]
     sign = np.asarray(corner, float)
     bisector = -sign / np.sqrt(2.0)  # pointing into the towel

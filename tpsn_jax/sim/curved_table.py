@@ -287,7 +287,7 @@ def select_demos(demo_obs, test_obs, rot_coef=ROT_PRIORS["isotropic"], bend_fina
                 compile_s=compile_s, select_s=np.asarray(secs), demos=len(demo_obs), size=size)
 
 
-# ---- transfer --------------------------------------------------------------------------------------
+# ---- transfer ------------------------------------------------------------------------------------
 def _warp(method, fixed, x, xm, xs, xu, xsm, y, ym, ys, yv, ysm, poses, hp):
     kw = dict(POINT, **fixed, **hp)
     if method == "tps_rpm":
@@ -369,7 +369,7 @@ def transfer(method: str, demo: tuple, test: tuple, poses, hyper: dict, *, rot_p
     return np.concatenate(outs), secs
 
 
-# ---- kinematic metrics -------------------------------------------------------------------------------
+# ---- kinematic metrics ---------------------------------------------------------------------------
 def _finger_corners(pose_44, opening=cs.FINGER_GAP):
     """``(16, 3)`` world corners of the two open finger boxes at a tool pose."""
     fx, fw, fl = cs.FINGER_HALF
@@ -410,7 +410,7 @@ def kinematic_metrics(scene: cs.Scene, grasp_44: np.ndarray) -> dict:
                     table, _finger_corners(grasp_44)).max())))
 
 
-# ---- PR2 reach -------------------------------------------------------------------------------------------
+# ---- PR2 reach -----------------------------------------------------------------------------------
 # IK seeds: top-down postures of the right arm in front of the table (found by a multi-start
 # DLS search from the joint box; the best of them is kept per pose)
 IK_SEEDS = ((-0.5, 0.3, -1.5, -1.6, 1.4, -1.2, 0.0), (-0.2, 0.2, -1.3, -1.9, 1.6, -1.0, 0.0),
@@ -453,7 +453,7 @@ def pr2_reach(grasp_b44) -> dict:
                 reachable=(perr <= IK_POS_TOL) & (rdeg <= IK_ROT_TOL_DEG))
 
 
-# ---- physics -------------------------------------------------------------------------------------------
+# ---- physics -------------------------------------------------------------------------------------
 DT = 0.002
 STEPS_PER_WAYPOINT = int(round(cs.CONTROL_DT / DT))
 N_STRIPS = 72
@@ -525,7 +525,8 @@ def build_mjcf(task: str, table: cs.Table) -> str:
     <body name="gripper" pos="{cs.WORK_X} {cs.CREST_Y} 1.1" gravcomp="1">
       <freejoint name="gripper_free"/>
       <inertial pos="0 0 -0.03" mass="0.4" diaginertia="0.0004 0.0004 0.0004"/>
-      <geom name="palm" class="finger" type="box" size="0.035 0.012 0.01" pos="0 0 {zc - fl - 0.01:.5f}"/>
+      <geom name="palm" class="finger" type="box" size="0.035 0.012 0.01"
+            pos="0 0 {zc - fl - 0.01:.5f}"/>
       <site name="tool" pos="0 0 0" size="0.003"/>
       <body name="finger_l" pos="{off:.5f} 0 {zc:.5f}" gravcomp="1">
         <joint name="finger_l" type="slide" axis="-1 0 0" range="-0.003 0.024" damping="2"/>
@@ -759,7 +760,7 @@ def _rope_axis(m, qpos):
     return np.asarray(pts)
 
 
-# ---- the experiment -------------------------------------------------------------------------------------
+# ---- the experiment ------------------------------------------------------------------------------
 def _log(progress, msg):
     if progress:
         print(msg, flush=True)
@@ -854,8 +855,9 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
         hp = {k: np.array([grid[method][c][k] for c, _ in rows]) for k in grid[method][0]}
         rep = lambda arrs: tuple(np.concatenate([a] * len(which)) for a in arrs)
         _log(progress, f"[{task}] {variant} {method}: {len(rows)} registrations")
-        warped, secs = transfer(method, rep(demo_in), rep(test_in), np.concatenate([poses] * len(which)),
-                                hp, rot_prior=rot, sign_invariant=sign_inv)
+        warped, secs = transfer(method, rep(demo_in), rep(test_in),
+                                np.concatenate([poses] * len(which)), hp, rot_prior=rot,
+                                sign_invariant=sign_inv)
         timing[f"{variant}/{method}"] = secs
         head = headline(method, grid[method])
         run_physics = physics and variant == "protocol"
