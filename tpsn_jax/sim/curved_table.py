@@ -132,7 +132,6 @@ from __future__ import annotations
 
 import functools
 import itertools
-import os
 import time
 from typing import Optional
 
@@ -142,6 +141,7 @@ import numpy as np
 
 import tpsn_jax as tj
 from tpsn_jax._src import curved_scenes as cs
+from tpsn_jax.sim import mujoco_physics
 
 METHODS = ("tps_rpm", "tps_rpm_then_tpsn", "tps_rpma", "tpsn_rpm")
 LABELS = {"tps_rpm": "TPS-RPM", "tps_rpm_then_tpsn": "TPS-RPM then TPSN",
@@ -660,7 +660,7 @@ def simulate(scenes, poses_bw44, close_index: int, *, nthread: Optional[int] = N
         raise ValueError("scenes must all be rope scenes or all towel scenes")
     if not 1 <= close_index < poses_bw44.shape[1]:
         raise ValueError(f"close_index must be in [1, {poses_bw44.shape[1]}), got {close_index}")
-    nthread = nthread or os.cpu_count() or 1
+    nthread = nthread or mujoco_physics.cpu_cores()
     spec = (mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS
             | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
     out = {k: np.zeros(b, bool) for k in ("finite", "reached", "feasible")}

@@ -53,7 +53,7 @@ from typing import Optional
 import jax
 import numpy as np
 
-from tpsn_jax.sim import episodes, insertion
+from tpsn_jax.sim import episodes, insertion, mujoco_physics
 
 PAPER = {"tps-rpm": (0.508, 0.040), "tps-rpm-then-tpsn": (0.658, 0.046),
          "tps-rpma": (0.60, 0.522), "tpsn-rpm": (1.00, 0.743)}
@@ -120,7 +120,7 @@ def _time_registration(method, hp, task, fixed, repeat=10):
 def machine_name() -> str:
     dev = jax.devices()[0]
     kind = dev.device_kind if dev.platform != "cpu" else (platform.processor() or platform.machine())
-    return f"{dev.platform}: {kind}, {os.cpu_count()} CPU cores, jax {jax.__version__}"
+    return f"{dev.platform}: {kind}, {mujoco_physics.cpu_cores()} CPU cores, jax {jax.__version__}"
 
 
 def _write_atomic(path: str, text: str):

@@ -38,6 +38,14 @@ from tpsn_jax.sim import insertion
 from tpsn_jax.sim import model as scene
 
 
+def cpu_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 
 @functools.lru_cache(maxsize=4)
 def _model(needle_half):
@@ -172,7 +180,7 @@ def simulate_batch(q_bw7, hole_offsets_b3, grasp_step: int,
     q_bw7 = np.asarray(q_bw7, float)
     offsets = np.asarray(hole_offsets_b3, float)
     b = q_bw7.shape[0]
-    nthread = nthread or os.cpu_count() or 1
+    nthread = nthread or cpu_cores()
     datas = [mujoco.MjData(m) for _ in range(nthread)]
     spec = (mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_EQ_ACTIVE
             | mujoco.mjtState.mjSTATE_MOCAP_POS)
