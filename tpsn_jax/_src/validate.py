@@ -14,11 +14,25 @@ the linear solves); integer
 and bool coordinates are cast to the default float dtype (float64 under
 ``jax.enable_x64``, else float32); complex inputs are rejected.  When two
 clouds differ in dtype, both are promoted to the wider one.
+
+Range rule (``docs/RELIABILITY.md``, section 1): every concrete value given to
+a public entry point (coordinates, normals, weights, poses, forces, features,
+costs, priors and scalar hyper-parameters) must satisfy ``|v| <= limit`` and
+every non-zero scalar hyper-parameter ``|v| >= floor``, with
+``limit = 10 ** floor(log10(finfo.max) / 4 - 1.5)`` and
+``floor = 10 ** ceil(log10(finfo.tiny) / 2)`` of the working dtype
+(:func:`safe_range`; float32: ``1e8`` and ``1e-18``, float64: ``1e75`` and
+``1e-153``).  Squares of values, their products with and quotients by
+hyper-parameters then stay between the smallest normal number and the largest
+finite one, so valid input cannot overflow to inf/NaN or be flushed to zero
+(XLA's CPU flushes subnormals).
 """
 
 from __future__ import annotations
 
 from typing import Optional
+
+import os
 
 import jax
 import jax.numpy as jnp
@@ -50,18 +64,69 @@ def float_dtype(array, name: str):
     raise TypeError(f"{name} must be a real array, got dtype {dt}")
 
 
+def safe_range(dtype):
+    """``(limit, floor)`` of the range rule (module docstring) for a float dtype."""
+    info = jnp.finfo(dtype)
+    limit = 10.0 ** np.floor(np.log10(float(info.max)) / 4 - 1.5)
+    floor = 10.0 ** np.ceil(np.log10(float(info.tiny)) / 2)
+    return float(limit), float(floor)
+
+
 def _as_array(value, name: str):
-    if isinstance(value, (jax.Array, np.ndarray)):
+    if isinstance(value, jax.Array):
         return value
-    try:
-        return np.asarray(value)
-    except Exception as err:  # pragma: no cover - message only
-        raise TypeError(f"{name} must be an array, got {type(value).__name__}") from err
+    if not isinstance(value, np.ndarray):
+        if value is None or isinstance(value, (str, bytes, dict)) or callable(value):
+            raise TypeError(f"{name} must be an array, got {type(value).__name__}")
+        try:
+            value = np.asarray(value)
+        except Exception as err:  # ragged lists, objects
+            raise TypeError(f"{name} must be an array, got {type(value).__name__}") from err
+    if value.dtype.kind in "OUSV":
+        raise TypeError(f"{name} must be a real array, got dtype {value.dtype}")
+    if value.dtype.byteorder not in ("=", "|") and value.dtype.byteorder != (
+            "<" if np.little_endian else ">"):
+        value = value.astype(value.dtype.newbyteorder("="))  # big-endian files
+    return value
 
 
-def _check_finite(arr, name: str) -> None:
-    if is_concrete(arr) and not bool(np.all(np.isfinite(np.asarray(arr)))):
+def _check_finite(arr, name: str, dtype=None) -> None:
+    """NaN/inf and the range rule's ``|v| <= limit`` of ``dtype`` (default: the array's)."""
+    if not is_concrete(arr):
+        return
+    host = np.asarray(arr)
+    if host.size == 0:
+        return
+    if not bool(np.all(np.isfinite(host))):
         raise ValueError(f"{name} contains NaN or inf")
+    dtype = host.dtype if dtype is None else jnp.dtype(dtype)
+    if jnp.issubdtype(dtype, jnp.floating):
+        limit, _ = safe_range(dtype)
+        big = float(np.max(np.abs(host)))
+        if big > limit:
+            raise ValueError(
+                f"{name} has a value of magnitude {big:.3g}, outside the safe range |v| <= "
+                f"{limit:.0e} of {jnp.dtype(dtype).name} (squares would overflow); rescale the input "
+                f"(e.g. to metres) or use float64 (jax.enable_x64)")
+
+
+def _check_scalar_range(v: float, name: str, dtype) -> None:
+    limit, floor = safe_range(dtype)
+    if abs(v) > limit:
+        raise ValueError(f"{name}={v:.3g} is outside the safe range |v| <= {limit:.0e} of "
+                         f"{jnp.dtype(dtype).name}")
+    if v != 0 and abs(v) < floor:
+        raise ValueError(f"{name}={v:.3g} is below the floor {floor:.0e} of "
+                         f"{jnp.dtype(dtype).name} (smaller values underflow or are flushed "
+                         f"to zero); use a value >= {floor:.0e} or float64")
+
+
+def concrete_finite_output(value, what: str) -> None:
+    """Raises if any concrete array leaf of ``value`` is NaN/inf (a boundary post-check)."""
+    for leaf in jax.tree_util.tree_leaves(value):
+        if is_concrete(leaf) and jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.inexact):
+            if not bool(np.all(np.isfinite(np.asarray(leaf)))):
+                raise ValueError(f"{what} is not finite for these inputs")
 
 
 def cloud(value, name: str, dtype=None, dims=(2, 3), allow_empty: bool = False) -> jax.Array:
@@ -75,9 +140,8 @@ def cloud(value, name: str, dtype=None, dims=(2, 3), allow_empty: bool = False) 
     if n == 0 and not allow_empty:
         raise ValueError(f"{name} is empty: got shape {tuple(arr.shape)}")
     dt = float_dtype(arr, name) if dtype is None else dtype
-    out = jnp.asarray(arr, dt)
-    _check_finite(out, name)
-    return out
+    _check_finite(arr, name, dt)
+    return jnp.asarray(arr, dt)
 
 
 def cloud_pair(x, x_name: str, y, y_name: str, same_length: bool = False):
@@ -123,8 +187,7 @@ def weights(value, n: int, dtype, name: str, allow_all_zero: bool = False) -> ja
     out = jnp.asarray(arr, dtype)
     if is_concrete(out):
         host = np.asarray(out)
-        if not np.all(np.isfinite(host)):
-            raise ValueError(f"{name} contains NaN or inf")
+        _check_finite(host, name)
         if np.any(host < 0):
             raise ValueError(f"{name} must be >= 0, got min {host.min()}")
         if not allow_all_zero and n > 0 and not np.any(host > 0):
@@ -140,12 +203,13 @@ def scalar(value, name: str, dtype, *, positive: bool = True, allow_zero: bool =
     float_dtype(arr, name)
     out = jnp.asarray(arr, dtype)
     if is_concrete(out):
-        v = float(out)
+        v = float(np.asarray(arr, np.float64))  # before the cast: 1e-40 must not read as 0
         if not np.isfinite(v):
             raise ValueError(f"{name} must be finite, got {v}")
         if positive and (v < 0 or (v == 0 and not allow_zero)):
             bound = ">= 0" if allow_zero else "> 0"
             raise ValueError(f"{name} must be {bound}, got {v}")
+        _check_scalar_range(v, name, dtype)
     return out
 
 
@@ -157,16 +221,18 @@ def positive_scalar(value, name: str, dtype) -> jax.Array:
 def rot_coef(value, d: int, dtype, name: str = "rot_coef") -> jax.Array:
     """Checks rotation coefficients: a scalar or ``(d,)``, all ``>= 0``."""
     arr = _as_array(value, name)
+    float_dtype(arr, name)  # complex is rejected before any cast
     if arr.ndim == 0:
         arr = jnp.full((d,), jnp.asarray(arr, dtype))
     if tuple(arr.shape) != (d,):
         raise ValueError(f"{name} must be a scalar or have shape ({d},), got {tuple(arr.shape)}")
-    float_dtype(arr, name)
     out = jnp.asarray(arr, dtype)
-    if is_concrete(out):
-        host = np.asarray(out)
+    if is_concrete(arr):
+        host = np.asarray(arr, np.float64)
         if not np.all(np.isfinite(host)) or np.any(host < 0):
             raise ValueError(f"{name} must be finite and >= 0, got {host.tolist()}")
+        for v in host:
+            _check_scalar_range(float(v), name, dtype)
     return out
 
 
@@ -203,6 +269,7 @@ def log_prior(value, n: int, m: int, dtype, name: str = "log_prior") -> Optional
         host = np.asarray(out)
         if np.any(np.isnan(host)) or np.any(host == np.inf):
             raise ValueError(f"{name} must not contain NaN or +inf")
+        _check_finite(host[np.isfinite(host)], name)
     return out
 
 
@@ -212,8 +279,8 @@ def directions(value, shape, dtype, name: str, nonzero: bool = True) -> jax.Arra
     if tuple(arr.shape) != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
     float_dtype(arr, name)
+    _check_finite(arr, name, dtype)
     out = jnp.asarray(arr, dtype)
-    _check_finite(out, name)
     if nonzero and is_concrete(out) and shape[0] > 0:
         norms = np.linalg.norm(np.asarray(out), axis=-1)
         if np.any(norms == 0):
@@ -229,10 +296,11 @@ def array(value, name: str, *, ndim=None, shape=None, dtype=None, finite=True,
         raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(arr.shape)}")
     if shape is not None and tuple(arr.shape) != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
-    dt = float_dtype(arr, name) if dtype is None else dtype
-    out = jnp.asarray(arr, dt)
+    dt = float_dtype(arr, name)
+    dt = dt if dtype is None else dtype
     if finite:
-        _check_finite(out, name)
+        _check_finite(arr, name, dt)
+    out = jnp.asarray(arr, dt)
     if nonnegative and is_concrete(out) and bool(np.any(np.asarray(out) < 0)):
         raise ValueError(f"{name} must be >= 0, got min {float(np.min(np.asarray(out)))}")
     return out
@@ -272,3 +340,104 @@ def enough_points(mask_n, d: int, rot_d, name: str, extra: int = 0) -> None:
         raise ValueError(
             f"{name} has {count} usable points: an affine fit in {d}-D needs at least {d + 1} "
             f"(or a positive rot_coef on every axis)")
+
+
+def choice(value, options, name: str):
+    """Checks that ``value`` is one of ``options`` (names of methods, solvers, modes)."""
+    try:
+        ok = value in tuple(options)
+    except TypeError:  # unhashable
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be one of {tuple(options)}, got {value!r}")
+    return value
+
+
+def pair(value, name: str):
+    """Checks a ``(start, end)`` pair of scalars (schedules given as tuples)."""
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise TypeError(f"{name} must be a pair (start, end), got {value!r}")
+    return tuple(value)
+
+
+def lengths(value, count_k: int, maximum: int, name: str) -> jax.Array:
+    """Checks ``(K,)`` integer lengths in ``[1, maximum]`` (None: all ``maximum``)."""
+    if value is None:
+        return jnp.full((count_k,), maximum, jnp.int32)
+    arr = _as_array(value, name)
+    if tuple(arr.shape) != (count_k,):
+        raise ValueError(f"{name} must have shape ({count_k},), got {tuple(arr.shape)}")
+    if not jnp.issubdtype(arr.dtype, jnp.integer) or arr.dtype == jnp.bool_:
+        raise TypeError(f"{name} must be integers, got dtype {arr.dtype}")
+    if is_concrete(arr):
+        host = np.asarray(arr)
+        if count_k and (host.min() < 1 or host.max() > maximum):
+            raise ValueError(f"{name} must be in [1, {maximum}], got {host.tolist()}")
+    return jnp.asarray(arr, jnp.int32)
+
+
+def bool_masks(value, shape, name: str) -> jax.Array:
+    """Checks a boolean mask array of ``shape`` (None: all True); no row may be all False."""
+    if value is None:
+        return jnp.ones(tuple(shape), bool)
+    arr = _as_array(value, name)
+    if tuple(arr.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
+    if arr.dtype != jnp.bool_:
+        raise TypeError(f"{name} must be boolean, got dtype {arr.dtype}")
+    if is_concrete(arr) and arr.size:
+        host = np.asarray(arr).reshape(-1, shape[-1])
+        empty = np.flatnonzero(~host.any(axis=-1))
+        if empty.size:
+            raise ValueError(f"{name} is all False in rows {empty[:5].tolist()}: every cloud "
+                             f"needs at least one point")
+    return jnp.asarray(arr)
+
+
+def warp(value, d: int, dtype, name: str = "warp") -> None:
+    """Checks that ``value`` is a warp of ``(m, d)`` points (shape-only, nothing is run).
+
+    The warp is traced abstractly on a ``(1, d)`` input (``jax.eval_shape``); a
+    warp of another dimension or a non-callable raises here, naming ``name``.
+    """
+    if value is None or not callable(value):
+        raise TypeError(f"{name} must be a warp (a spline or a callable on (m, d) points), got "
+                        f"{type(value).__name__}")
+    probe = jax.ShapeDtypeStruct((1, d), dtype)
+    try:
+        out = jax.eval_shape(value, probe)
+    except Exception as err:  # noqa: BLE001 - any failure means a mismatched warp
+        raise ValueError(f"{name} cannot be applied to {d}-D points: {str(err).splitlines()[0]}"
+                         ) from err
+    if getattr(out, "shape", None) != (1, d):
+        raise ValueError(f"{name} maps (m, {d}) points to {getattr(out, 'shape', out)}, "
+                         f"not (m, {d}): the warp and the points differ in dimension")
+
+
+def memory_limit() -> int:
+    """Bytes one dense request may use: ``TPSN_JAX_MEMORY_LIMIT`` if set, else the device's
+    memory (accelerators: XLA's ``bytes_limit``; CPU: the host's physical memory)."""
+    env = os.environ.get("TPSN_JAX_MEMORY_LIMIT")
+    if env:
+        try:
+            return int(float(env))
+        except ValueError:
+            raise ValueError(f"TPSN_JAX_MEMORY_LIMIT must be a number of bytes, got {env!r}")
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+        if stats.get("bytes_limit"):
+            return int(stats["bytes_limit"])
+    except Exception:  # noqa: BLE001 - CPU devices have no stats
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        return 1 << 62
+
+
+def dense_memory(nbytes: float, what: str, hint: str) -> None:
+    """Raises ``MemoryError`` before allocating when a dense request exceeds :func:`memory_limit`."""
+    limit = memory_limit()
+    if nbytes > limit:
+        raise MemoryError(f"{what} needs about {nbytes / 2**30:.3g} GiB of dense arrays, more "
+                          f"than the {limit / 2**30:.3g} GiB available; {hint}")
