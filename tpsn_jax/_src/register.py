@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import os
 from typing import Any, Optional
 
 import jax
@@ -150,6 +151,11 @@ class Registration:
         """The ``index``-th registration of a batch."""
         if self.batch_size is None:
             raise TypeError("only a batched Registration (register_batch) can be indexed")
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"index must be an int, got {type(index).__name__}")
+        if not -self.batch_size <= int(index) < self.batch_size:
+            raise IndexError(f"index {int(index)} is out of range for a batch of "
+                             f"{self.batch_size}")
         item = jax.tree.map(lambda a: a[index], self)
         return dataclasses.replace(item, batch_size=None)
 
@@ -176,33 +182,141 @@ class Registration:
 
     # ---- saving ---------------------------------------------------------------------------
     def save(self, path) -> None:
-        """Writes every array and the warp's structure to an ``.npz`` (no pickle)."""
+        """Writes every array and the warp's structure to an ``.npz`` (no pickle).
+
+        ``path`` gets the suffix ``.npz`` if it has none; it must not be a folder.  The
+        file is written atomically (a temporary file in the same folder, then renamed),
+        so a failed save leaves no partial file.
+        """
         out = {"format": np.array(_FORMAT), "method": np.array(self.method),
                "batch_size": np.array(-1 if self.batch_size is None else self.batch_size),
                "normalized": np.array(bool(self.normalized))}
         for name in ("warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
                      "source_mask"):
             _encode(getattr(self, name), name, out)
-        np.savez(path, **out)
+        path = os.fspath(path)
+        if os.path.isdir(path):
+            raise IsADirectoryError(f"path {path!r} is a folder; give a file name such as "
+                                    f"{os.path.join(path, 'warp.npz')!r}")
+        if not path.endswith(".npz"):
+            path += ".npz"
+        atomic_write(path, lambda fh: np.savez(fh, **out))
 
     @classmethod
     def load(cls, path) -> "Registration":
-        """Reads a :meth:`save` file (every spline type, compositions and traces)."""
+        """Reads a :meth:`save` file (every spline type, compositions and traces).
+
+        Raises:
+          FileNotFoundError: no such file.
+          ValueError: the file is not a complete, consistent saved Registration (empty,
+            truncated, a missing key, an unknown type tag, arrays of the wrong shape or
+            batch size, NaN/inf coefficients); the message names the file.
+        """
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"no such file: {path}")
+        if os.path.isdir(path):
+            raise ValueError(f"{path} is a folder, not a saved tpsn_jax Registration (.npz)")
         try:
             with np.load(path, allow_pickle=False) as data:
                 flat = {k: data[k] for k in data.keys()}
-        except FileNotFoundError:
-            raise
-        except (ValueError, OSError, AttributeError) as err:
-            raise ValueError(f"{path} is not a saved tpsn_jax Registration (.npz)") from err
+        except Exception as err:  # noqa: BLE001 - EOFError, BadZipFile, ValueError, OSError...
+            raise ValueError(f"{path} is not a saved tpsn_jax Registration (.npz): "
+                             f"{type(err).__name__}: {err}") from err
         if not isinstance(flat, dict) or flat.get("format") is None or str(flat["format"]) != _FORMAT:
             raise ValueError(f"{path} is not a saved tpsn_jax Registration")
-        batch = int(flat["batch_size"])
-        fields = {name: _decode(flat, name) for name in (
-            "warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
-            "source_mask")}
-        return cls(**fields, method=str(flat["method"]), batch_size=None if batch < 0 else batch,
-                   normalized=bool(flat.get("normalized", False)))
+        try:
+            batch = int(flat["batch_size"])
+            method = str(flat["method"])
+            fields = {name: _decode(flat, name) for name in (
+                "warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
+                "source_mask")}
+            normalized = bool(flat.get("normalized", False))
+        except KeyError as err:
+            raise ValueError(f"{path}: missing entry {err} (a truncated or edited file)") from None
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"{path}: {err}") from None
+        reg = cls(**fields, method=method, batch_size=None if batch < 0 else batch,
+                  normalized=normalized)
+        _check_loaded(reg, path)
+        return reg
+
+
+def atomic_write(path, write) -> None:
+    """Calls ``write(file)`` on a temporary file next to ``path``, then renames it to ``path``.
+
+    A failure (or an interrupt) leaves ``path`` as it was and removes the temporary file.
+    """
+    import tempfile
+
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"cannot write {path}: the folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
+                               dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _check_loaded(reg, path) -> None:
+    """Shapes, batch size, method and finiteness of a loaded Registration."""
+    if reg.method not in METHODS:
+        raise ValueError(f"{path}: unknown method {reg.method!r}")
+    core = _core_warp(reg.warp)
+    if not hasattr(core, "ctrl_nd"):
+        raise ValueError(f"{path}: the warp is a {type(core).__name__}, not a spline")
+    lead = () if reg.batch_size is None else (reg.batch_size,)
+    nb = len(lead)
+    leaves = jax.tree_util.tree_leaves(reg)
+    for leaf in leaves:
+        arr = np.asarray(leaf)
+        if arr.ndim < nb or arr.shape[:nb] != lead:
+            raise ValueError(f"{path}: an array of shape {arr.shape} does not have the batch "
+                             f"size {reg.batch_size}")
+        if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+            raise ValueError(f"{path}: the saved arrays contain NaN or inf")
+    ctrl = np.asarray(core.ctrl_nd)
+    if ctrl.ndim != nb + 2 or ctrl.shape[-1] not in (2, 3):
+        raise ValueError(f"{path}: spline centres have shape {ctrl.shape}, expected "
+                         f"{lead + ('n', 'd')}")
+    d = ctrl.shape[-1]
+    for warp_name in ("warp", "inverse"):
+        w = getattr(reg, warp_name)
+        if w is None:
+            continue
+        try:
+            validate.warp(jax.tree.map(lambda a: a[(0,) * nb], w) if nb else w, d,
+                          jnp.asarray(ctrl).dtype, f"{path}: {warp_name}")
+        except (TypeError, ValueError) as err:
+            raise ValueError(str(err)) from None
+        for field, arr in _spline_fields(w):
+            if arr.ndim == nb + 2 and arr.shape[-1] != d:
+                raise ValueError(f"{path}: {warp_name}.{field} has shape {arr.shape}, the warp "
+                                 f"is {d}-D")
+        c = _core_warp(w)
+        if hasattr(c, "w_nd") and np.shape(c.w_nd) != np.shape(c.ctrl_nd):
+            raise ValueError(f"{path}: {warp_name}.w_nd has shape {np.shape(c.w_nd)}, expected "
+                             f"{np.shape(c.ctrl_nd)} like its centres")
+    corr = np.asarray(reg.correspondence)
+    mask = np.asarray(reg.source_mask)
+    if corr.ndim != nb + 2 or mask.shape != corr.shape[:nb + 1]:
+        raise ValueError(f"{path}: correspondence {corr.shape} and source_mask {mask.shape} "
+                         f"do not match")
+
+
+def _spline_fields(warp):
+    core = _core_warp(warp)
+    if dataclasses.is_dataclass(core):
+        return [(f.name, np.asarray(getattr(core, f.name))) for f in dataclasses.fields(core)
+                if hasattr(getattr(core, f.name), "shape")]
+    return []
 
 
 _FORMAT = "tpsn_jax.Registration/1"
@@ -233,6 +347,8 @@ def _encode(obj, key, out):
 
 def _decode(flat, key):
     kind = str(flat[key + ".type"])
+    if kind not in ("None", "array", "Composition") and kind not in _TYPES:
+        raise ValueError(f"unknown type tag {kind!r} for {key!r}")
     if kind == "None":
         return None
     if kind == "array":

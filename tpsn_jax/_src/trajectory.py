@@ -85,12 +85,14 @@ def compose(*warps) -> Composition:
     return Composition(tuple(warps))
 
 
-def _points(points, name="points"):
+def _points(points, name="points", *, warp):
+    """Checks ``(..., d)`` points and that ``warp`` is a ``d``-D warp."""
     from tpsn_jax._src import validate
 
     points = validate.array(points, name)
     if points.ndim < 1 or points.shape[-1] not in (2, 3):
         raise ValueError(f"{name} must be (..., d) with d in (2, 3), got {tuple(points.shape)}")
+    validate.warp(warp, points.shape[-1], points.dtype)
     return points
 
 
@@ -99,7 +101,7 @@ def warp_jacobian(warp, points) -> jax.Array:
 
     Uses ``warp.jacobian`` when it exists, else ``jax.jacfwd`` of the call.
     """
-    points = _points(points)
+    points = _points(points, warp=warp)
     if hasattr(warp, "jacobian"):
         return warp.jacobian(points)
     flat = points.reshape(-1, points.shape[-1])
@@ -109,7 +111,7 @@ def warp_jacobian(warp, points) -> jax.Array:
 
 def warp_points(warp, points) -> jax.Array:
     """``f(p)`` for ``(..., d)`` points (leading axes flattened for the warp)."""
-    points = _points(points)
+    points = _points(points, warp=warp)
     flat = points.reshape(-1, points.shape[-1])
     return warp(flat).reshape(points.shape)
 
@@ -128,7 +130,7 @@ def warp_vectors(warp, points, vectors) -> jax.Array:
     """
     from tpsn_jax._src import validate
 
-    points = _points(points)
+    points = _points(points, warp=warp)
     vectors = validate.array(vectors, "vectors", dtype=points.dtype)
     if points.shape != vectors.shape:
         raise ValueError(f"points and vectors must have the same shape, got {points.shape} "
@@ -188,7 +190,13 @@ def nearest_rotation(m_dd):
 
     Its derivative is undefined where singular values repeat (e.g. at any
     rotation); use ``"cross"`` when differentiating through pose warps.
+    ``m_dd``: ``(..., d, d)`` finite matrices (checked when concrete).
     """
+    from tpsn_jax._src import validate
+
+    m_dd = validate.array(m_dd, "m_dd")
+    if m_dd.ndim < 2 or m_dd.shape[-1] != m_dd.shape[-2]:
+        raise ValueError(f"m_dd must be (..., d, d) square matrices, got {tuple(m_dd.shape)}")
     u, _, vt = jnp.linalg.svd(m_dd)
     det = jnp.linalg.det(mm(u, vt))
     d = m_dd.shape[-1]
@@ -227,6 +235,7 @@ def warp_poses(warp, poses, *, orthogonalize: Optional[str] = "cross") -> jax.Ar
     if poses.ndim < 2 or poses.shape[-1] != poses.shape[-2] or poses.shape[-1] not in (3, 4):
         raise ValueError(f"poses must be (..., 4, 4) or (..., 3, 3), got {poses.shape}")
     d = poses.shape[-1] - 1
+    validate.warp(warp, d, poses.dtype)
     rot = poses[..., :d, :d]
     pos = poses[..., :d, d]
     new_pos = warp_points(warp, pos)

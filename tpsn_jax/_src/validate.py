@@ -403,6 +403,16 @@ def warp(value, d: int, dtype, name: str = "warp") -> None:
     if value is None or not callable(value):
         raise TypeError(f"{name} must be a warp (a spline or a callable on (m, d) points), got "
                         f"{type(value).__name__}")
+    parts = getattr(value, "warps", None)
+    if parts is not None and isinstance(parts, (tuple, list)):  # a Composition
+        for i, part in enumerate(parts):
+            warp(part, d, dtype, f"{name}.warps[{i}]")
+        return
+    known = getattr(value, "ctrl_nd", getattr(value, "linear_dd", None))
+    if known is not None and hasattr(known, "shape"):  # splines and affine maps
+        if known.shape[-1] != d:
+            raise ValueError(f"{name} is a {known.shape[-1]}-D warp, the points are {d}-D")
+        return
     probe = jax.ShapeDtypeStruct((1, d), dtype)
     try:
         out = jax.eval_shape(value, probe)
