@@ -76,7 +76,32 @@ class PaddedClouds(NamedTuple):
     sizes: np.ndarray
 
 
+def atomic_write(path, write) -> None:
+    """Calls ``write(file)`` on a temporary file next to ``path``, then renames it to ``path``.
+
+    A failure (or an interrupt) leaves ``path`` as it was and removes the temporary file.
+    """
+    import tempfile
+
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"cannot write {path}: the folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
+                               dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
 def _points_array(value, name, dims=(2, 3)) -> np.ndarray:
+    if np.iscomplexobj(value):
+        raise TypeError(f"{name} must be real, got complex values")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as err:
@@ -86,7 +111,8 @@ def _points_array(value, name, dims=(2, 3)) -> np.ndarray:
     if arr.shape[0] == 0:
         raise ValueError(f"{name} is empty: got shape {tuple(arr.shape)}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf")
+        bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
+        raise ValueError(f"{name} contains NaN or inf (rows {bad[:5].tolist()})")
     return arr
 
 
@@ -124,6 +150,7 @@ def load_mesh(path):
         raise ValueError(f"could not read a mesh from {path}: {err}") from err
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise ValueError(f"{path} holds no triangles (a point cloud? use load_cloud)")
+    _check_mesh(loaded, path)
     return loaded
 
 
@@ -146,6 +173,11 @@ def sample_surface(mesh, n_points: int, *, seed: int = 0, even: bool = False) ->
         mesh = load_mesh(mesh)
     if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 1:
         raise ValueError(f"n_points must be a positive int, got {n_points!r}")
+    from tpsn_jax._src import validate
+
+    validate.dense_memory(96.0 * int(n_points), f"sampling n_points={int(n_points)}",
+                          "ask for fewer samples")
+    _check_mesh(mesh, "mesh")
     if even:
         pts, faces = trimesh.sample.sample_surface_even(mesh, int(n_points), seed=seed)
     else:
@@ -153,8 +185,27 @@ def sample_surface(mesh, n_points: int, *, seed: int = 0, even: bool = False) ->
     return Cloud(np.asarray(pts, float), _unit(np.asarray(mesh.face_normals[faces], float)))
 
 
+def _check_mesh(mesh, name) -> None:
+    """Finite vertices and face indices inside the vertex table."""
+    verts = np.asarray(mesh.vertices, float)
+    if verts.size and not np.all(np.isfinite(verts)):
+        bad = np.flatnonzero(~np.all(np.isfinite(verts), axis=1))
+        raise ValueError(f"{name} has NaN or inf vertices (rows {bad[:5].tolist()})")
+    faces = np.asarray(mesh.faces)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
+        raise ValueError(f"{name} has face indices outside its {len(verts)} vertices "
+                         f"(range {int(faces.min())}..{int(faces.max())})")
+
+
 def load_cloud(path, *, n_points: Optional[int] = None, seed: int = 0) -> Cloud:
     """Reads a point cloud (with normals when the file has them).
+
+    Column rules (``.npy`` and text): 2 columns are 2-D points, 3 are 3-D
+    points, 6 are 3-D points with normals in the last 3 (non-zero, renormalised),
+    4 are 2-D points with normals only when the last two columns are unit vectors
+    (``| |n| - 1 | < 1e-2`` on every row; otherwise ``x y z intensity`` is
+    assumed and refused); any other count is refused.  A CSV field left empty
+    and rows of different lengths are refused with the row number.
 
     Meshes (``.ply`` / ``.obj`` / ``.stl`` / ``.off``): with ``n_points``,
     that many surface samples with face normals (:func:`sample_surface`);
@@ -174,12 +225,52 @@ def load_cloud(path, *, n_points: Optional[int] = None, seed: int = 0) -> Cloud:
       A :class:`Cloud` (float64 arrays).
 
     Raises:
-      FileNotFoundError: missing file.
-      ValueError: unknown suffix or contents that are not a cloud.
+      FileNotFoundError: missing file (``IsADirectoryError`` for a folder).
+      ValueError: unknown suffix, or contents that are not a finite real cloud
+        (empty, truncated or corrupt files, complex or object arrays, headers
+        claiming more data than the file holds, bad face indices, NaN
+        vertices); the message names the file.
+      MemoryError: ``n_points`` samples would not fit in memory.
     """
+    import struct
+    import zipfile
+
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path} is a folder, not a point-cloud file")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no such file: {path}")
+    if n_points is not None:
+        if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 1:
+            raise ValueError(f"n_points must be a positive int, got {n_points!r}")
+        from tpsn_jax._src import validate
+
+        validate.dense_memory(96.0 * int(n_points), f"sampling n_points={int(n_points)}",
+                              "ask for fewer samples")
+    try:
+        return _load_cloud(path, n_points, seed)
+    except (ValueError, TypeError) as err:
+        if path in str(err):
+            raise ValueError(str(err)) from err
+        raise ValueError(f"{path}: {err}") from err
+    except (EOFError, zipfile.BadZipFile, IndexError, KeyError, UnicodeError, struct.error,
+            MemoryError, OverflowError) as err:
+        raise ValueError(f"could not read {path}: {type(err).__name__}: {err}") from err
+    except OSError as err:
+        if isinstance(err, (FileNotFoundError, IsADirectoryError, PermissionError)):
+            raise
+        raise ValueError(f"could not read {path}: {err}") from err
+
+
+def _real_table(arr, path) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "biuf":
+        kind = "complex" if arr.dtype.kind == "c" else str(arr.dtype)
+        raise ValueError(f"{path} holds {kind} values, not real coordinates")
+    return arr
+
+
+def _load_cloud(path, n_points, seed) -> Cloud:
     suffix = os.path.splitext(path)[1].lower()
     if suffix in MESH_SUFFIXES:
         import trimesh
@@ -195,53 +286,85 @@ def load_cloud(path, *, n_points: Optional[int] = None, seed: int = 0) -> Cloud:
             return Cloud(_points_array(pts, path), None)
         if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
             raise ValueError(f"{path} holds no points")
+        _check_mesh(loaded, path)
         if n_points is not None:
             return sample_surface(loaded, n_points, seed=seed)
         pts = np.asarray(loaded.vertices, float)
         nrm = _unit(np.asarray(loaded.vertex_normals, float)) if len(loaded.faces) else None
         return Cloud(_points_array(pts, path), nrm)
     if suffix == ".npy":
-        arr = np.load(path, allow_pickle=False)
-        return _split_columns(arr, path)
+        if os.path.getsize(path) == 0:
+            raise ValueError(f"{path} is empty")
+        # memory-mapped first: a header claiming more data than the file holds fails here
+        arr = np.load(path, allow_pickle=False, mmap_mode="r")
+        return _split_columns(np.array(_real_table(arr, path)), path)
     if suffix == ".npz":
         with np.load(path, allow_pickle=False) as data:
             keys = list(data.keys())
             if not keys:
                 raise ValueError(f"{path} holds no arrays")
             key = next((k for k in ("points", "source", "cloud") if k in keys), keys[0])
-            pts = _points_array(data[key], f"{path}['{key}']")
+            pts = _points_array(_real_table(data[key], f"{path}['{key}']"), f"{path}['{key}']")
             nrm = None
             if "normals" in keys:
-                nrm = _points_array(data["normals"], f"{path}['normals']")
+                nrm = _points_array(_real_table(data["normals"], f"{path}['normals']"),
+                                    f"{path}['normals']")
                 if nrm.shape != pts.shape:
                     raise ValueError(f"{path}: normals {nrm.shape} do not match points {pts.shape}")
                 nrm = _unit(nrm)
             return Cloud(pts, nrm)
     if suffix in TEXT_SUFFIXES:
-        try:
-            with open(path) as fh:
-                text = fh.read().replace(",", " ")
-            rows = [line.split() for line in text.splitlines()
-                    if line.strip() and not line.lstrip().startswith("#")]
-            arr = np.array(rows, dtype=float)
-        except ValueError as err:
-            raise ValueError(f"{path} is not a table of numbers: {err}") from err
-        return _split_columns(arr, path)
+        rows = []
+        with open(path) as fh:
+            for number, line in enumerate(fh, 1):
+                if not line.strip() or line.lstrip().startswith("#"):
+                    continue
+                fields = ([f.strip() for f in line.split(",")] if "," in line
+                          else line.split())
+                if "" in fields:
+                    raise ValueError(f"{path} line {number}: an empty field")
+                if rows and len(fields) != len(rows[0]):
+                    raise ValueError(f"{path} line {number}: {len(fields)} columns, the first "
+                                     f"row has {len(rows[0])}")
+                try:
+                    rows.append([float(f) for f in fields])
+                except ValueError as err:
+                    raise ValueError(f"{path} line {number} is not a row of numbers: {err}"
+                                     ) from None
+        if not rows:
+            raise ValueError(f"{path} holds no rows of numbers")
+        return _split_columns(np.array(rows, dtype=float), path)
     raise ValueError(f"unknown point-cloud format {suffix!r} for {path}; expected one of "
                      f"{MESH_SUFFIXES[:4] + ARRAY_SUFFIXES + TEXT_SUFFIXES}")
 
 
 def _split_columns(arr, path) -> Cloud:
+    """The column rules of :func:`load_cloud`."""
     arr = np.asarray(arr, float)
-    if arr.ndim == 2 and arr.shape[1] in (4, 6):
-        d = arr.shape[1] // 2
-        return Cloud(_points_array(arr[:, :d], path), _unit(_points_array(arr[:, d:], path)))
-    return Cloud(_points_array(arr, path), None)
+    if arr.ndim != 2 or arr.shape[1] not in (2, 3, 4, 6):
+        raise ValueError(f"{path}: expected rows of 2 or 3 coordinates (4 or 6 with normals), "
+                         f"got an array of shape {tuple(arr.shape)}")
+    if arr.shape[1] in (2, 3):
+        return Cloud(_points_array(arr, path), None)
+    d = arr.shape[1] // 2
+    pts = _points_array(arr[:, :d], path)
+    nrm = _points_array(arr[:, d:], f"{path} (normal columns)")
+    norm = np.linalg.norm(nrm, axis=1)
+    if d == 2 and not np.all(np.abs(norm - 1.0) < 1e-2):
+        raise ValueError(f"{path}: 4 columns are read as 2-D points with unit normals, but "
+                         f"columns 3-4 are not unit vectors (x y z + a scalar such as "
+                         f"intensity?): keep only the coordinate columns")
+    if np.any(norm == 0):
+        raise ValueError(f"{path}: zero-length normals in rows "
+                         f"{np.flatnonzero(norm == 0)[:5].tolist()}")
+    return Cloud(pts, _unit(nrm))
 
 
 def save_cloud(path, points, normals=None) -> None:
     """Writes a cloud: ``.npy`` (points, or points and normals side by side), ``.npz``
-    (``points``, ``normals``), text (``.xyz`` / ``.txt``; 3 or 6 columns) or ``.ply``."""
+    (``points``, ``normals``), text (``.xyz`` / ``.txt``; 3 or 6 columns) or ``.ply``.
+
+    Written atomically (:func:`atomic_write`): a failure leaves no partial file."""
     path = os.fspath(path)
     pts = _points_array(points, "points")
     nrm = None if normals is None else _points_array(normals, "normals")
@@ -249,20 +372,23 @@ def save_cloud(path, points, normals=None) -> None:
         raise ValueError(f"normals must have the shape of points {pts.shape}, got {nrm.shape}")
     suffix = os.path.splitext(path)[1].lower()
     table = pts if nrm is None else np.concatenate([pts, nrm], axis=1)
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path} is a folder; give a file name")
     if suffix == ".npy":
-        np.save(path, table)
+        write = lambda fh: np.save(fh, table)  # noqa: E731
     elif suffix == ".npz":
-        np.savez(path, points=pts, **({} if nrm is None else {"normals": nrm}))
+        write = lambda fh: np.savez(fh, points=pts, **({} if nrm is None else {"normals": nrm}))  # noqa: E731
     elif suffix in TEXT_SUFFIXES:
-        np.savetxt(path, table, fmt="%.9g")
+        write = lambda fh: np.savetxt(fh, table, fmt="%.9g")  # noqa: E731
     elif suffix == ".ply":
         import trimesh
 
         if pts.shape[1] != 3:
             raise ValueError("a .ply cloud needs 3-D points")
-        trimesh.PointCloud(pts).export(path)
+        write = lambda fh: fh.write(trimesh.PointCloud(pts).export(file_type="ply"))  # noqa: E731
     else:
         raise ValueError(f"unknown output format {suffix!r}; use .npy, .npz, .xyz/.txt or .ply")
+    atomic_write(path, write)
 
 
 def voxel_downsample(points, voxel_size: float, *, normals=None):
@@ -281,6 +407,10 @@ def voxel_downsample(points, voxel_size: float, *, normals=None):
     """
     pts = _points_array(points, "points")
     size = _positive(voxel_size, "voxel_size")
+    extent = float(np.max(pts.max(axis=0) - pts.min(axis=0)))
+    if extent / size > 2.0 ** 52:  # integer voxel keys would overflow / lose points
+        raise ValueError(f"voxel_size={size:.3g} is too small for the cloud's extent "
+                         f"{extent:.3g}: use voxel_size >= extent / 2**52 = {extent / 2**52:.3g}")
     keys = np.floor((pts - pts.min(axis=0)) / size).astype(np.int64)
     _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)

@@ -200,7 +200,7 @@ class Registration:
                                     f"{os.path.join(path, 'warp.npz')!r}")
         if not path.endswith(".npz"):
             path += ".npz"
-        atomic_write(path, lambda fh: np.savez(fh, **out))
+        clouds.atomic_write(path, lambda fh: np.savez(fh, **out))
 
     @classmethod
     def load(cls, path) -> "Registration":
@@ -240,29 +240,6 @@ class Registration:
                   normalized=normalized)
         _check_loaded(reg, path)
         return reg
-
-
-def atomic_write(path, write) -> None:
-    """Calls ``write(file)`` on a temporary file next to ``path``, then renames it to ``path``.
-
-    A failure (or an interrupt) leaves ``path`` as it was and removes the temporary file.
-    """
-    import tempfile
-
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise FileNotFoundError(f"cannot write {path}: the folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
-                               dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def _check_loaded(reg, path) -> None:
