@@ -45,10 +45,22 @@ def _demo(args) -> int:
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     path = args.data or default_demo_path()
+    out = _check_out(args.out, "--out", (".png", ".pdf", ".svg", ".jpg")) if args.out else None
     with importlib.resources.as_file(path) if not isinstance(path, str) else _nullctx(path) as p:
-        data = np.load(p)
-        source, target = np.asarray(data["source"]), np.asarray(data["target"])
-        truth = np.asarray(data["truth"]) if "truth" in data else None
+        if not os.path.isfile(p):
+            raise FileNotFoundError(f"no such file: {p}")
+        try:
+            with np.load(p, allow_pickle=False) as data:
+                missing = [k for k in ("source", "target") if k not in data]
+                if missing:
+                    raise UserError(f"--data {p} has no {' / '.join(missing)} array")
+                source, target = np.asarray(data["source"]), np.asarray(data["target"])
+                truth = np.asarray(data["truth"]) if "truth" in data else None
+        except UserError:
+            raise
+        except Exception as err:  # noqa: BLE001 - EOFError, BadZipFile, ValueError, ...
+            raise UserError(f"--data {p} is not a readable .npz ({type(err).__name__}: {err})"
+                            ) from err
     dt = np.float64 if args.x64 else np.float32
     x, y = source.astype(dt), target.astype(dt)
     kw = dict(n_iter=args.n_iter)
@@ -73,12 +85,13 @@ def _demo(args) -> int:
         after = np.sqrt(np.mean(np.sum((warped - truth) ** 2, axis=1)))
         print(f"  RMSE to the true warp: before {before * 1e3:.1f} mm, after {after * 1e3:.1f} mm")
     del compiled
-    if args.out:
+    if out:
         from tpsn_jax._src.plot import plot_registration
 
-        plot_registration(source, target, res.f, path=args.out,
-                          title=f"tps_rpm_bij: {len(x)} -> {len(y)} points")
-        print(f"  figure: {args.out}")
+        with _staged(out) as tmp:
+            plot_registration(source, target, res.f, path=tmp,
+                              title=f"tps_rpm_bij: {len(x)} -> {len(y)} points")
+        print(f"  figure: {out}")
     return 0
 
 
@@ -223,8 +236,86 @@ class UserError(Exception):
     """Bad input from the command line: reported as one line, exit status 2."""
 
 
-USER_ERRORS = (UserError, ValueError, TypeError, FileNotFoundError, IsADirectoryError,
-               PermissionError, KeyError)
+USER_ERRORS = (UserError, ValueError, TypeError, OSError, KeyError, EOFError, MemoryError)
+# OSError: FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, a full
+# disk.  Anything else is reported as an internal error (exit 1), also without a traceback.
+
+
+def _check_out(path, flag: str, suffixes=None) -> str:
+    """Checks an output file path before any work: not empty, not a folder, its folder
+    exists (and is a folder), and a known suffix.  Returns the path."""
+    if not path or not str(path).strip():
+        raise UserError(f"{flag} is empty: give a file name")
+    path = os.fspath(path)
+    if os.path.isdir(path) or path.endswith(os.sep):
+        raise UserError(f"{flag} {path} is a folder: give a file name inside it")
+    folder = os.path.dirname(os.path.abspath(path))
+    probe = folder
+    while probe and not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if probe and not os.path.isdir(probe):
+        raise UserError(f"{flag} {path}: {probe} is a file, not a folder")
+    if not os.path.isdir(folder):
+        raise UserError(f"{flag} {path}: the folder {folder} does not exist")
+    if suffixes is not None and os.path.splitext(path)[1].lower() not in suffixes:
+        raise UserError(f"{flag} {path} must end with one of {', '.join(suffixes)}")
+    return path
+
+
+def _check_out_folder(path, flag: str) -> str:
+    """Checks an output folder: not empty, not a regular file, no file above it."""
+    if not path or not str(path).strip():
+        raise UserError(f"{flag} is empty: give a folder")
+    probe = os.path.abspath(path)
+    while probe and not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if probe and not os.path.isdir(probe):
+        raise UserError(f"{flag} {path}: {probe} is a file, not a folder")
+    return path
+
+
+class _staged:
+    """``with _staged(path) as tmp:`` write ``tmp`` (same folder and suffix), renamed to
+    ``path`` only when the block succeeds; on failure the temporary file is removed."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+
+    def __enter__(self):
+        import tempfile
+
+        folder = os.path.dirname(os.path.abspath(self.path))
+        base, suffix = os.path.splitext(os.path.basename(self.path))
+        fd, self.tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=suffix, dir=folder)
+        os.close(fd)
+        return self.tmp
+
+    def __exit__(self, kind, value, tb):
+        if kind is None:
+            os.replace(self.tmp, self.path)
+        elif os.path.exists(self.tmp):
+            os.remove(self.tmp)
+        return False
+
+
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _positive_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not np.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
 
 
 def sample_path(name: str) -> str:
@@ -252,6 +343,13 @@ def _register(args) -> int:
 
     method = args.method
     needs_normals = method in ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
+    _check_out(args.out, "--out")  # a folder named without .npz is refused, not extended
+    out_path = _check_out(args.out if args.out.lower().endswith(".npz")
+                          else args.out + ".npz", "--out", (".npz",))
+    plot_path = (_check_out(args.plot, "--plot", (".png", ".pdf", ".svg", ".jpg"))
+                 if args.plot is not None else None)
+    if plot_path is not None and os.path.abspath(plot_path) == os.path.abspath(out_path):
+        raise UserError("--plot and --out name the same file")
     bar = _progress(4, "register")
     src = clouds.load_cloud(args.source, n_points=args.n_points, seed=0)
     tgt = clouds.load_cloud(args.target, n_points=args.n_points, seed=1)
@@ -287,8 +385,21 @@ def _register(args) -> int:
     reg = tj.register(x, y, method=method, normalize=args.normalize, **kw)
     warped = np.asarray(reg.transform(x))
     elapsed = time.perf_counter() - t0
+    if not np.all(np.isfinite(warped)):  # never write a warp that produces NaN
+        raise UserError("the registration produced non-finite points; check the inputs' units "
+                        "(try --normalize)")
     bar.update()
-    reg.save(args.out)
+    with _staged(out_path) as tmp_npz:  # both outputs appear together, or neither
+        reg.save(tmp_npz)
+        if plot_path is not None:
+            import tpsn_jax.plot as tp
+
+            with _staged(plot_path) as tmp_png:
+                if x.shape[1] == 2:
+                    tp.plot_warp_2d(x, y, reg.warp, correspondence=reg.correspondence,
+                                    path=tmp_png)
+                else:
+                    tp.plot_registration(x, y, reg.warp, path=tmp_png, title=f"{method}")
     bar.update()
     bar.close()
     d2 = np.sum((warped[:, None, :] - y[None, :, :]) ** 2, axis=-1)
@@ -296,15 +407,9 @@ def _register(args) -> int:
     print(f"{method}: {len(x)} source -> {len(y)} target points in {elapsed:.2f} s "
           f"(compile included)")
     print(f"  mean nearest-neighbour distance after warping: {chamfer:.4g} (file units)")
-    print(f"  warp: {args.out}")
-    if args.plot:
-        import tpsn_jax.plot as tp
-
-        if x.shape[1] == 2:
-            tp.plot_warp_2d(x, y, reg.warp, correspondence=reg.correspondence, path=args.plot)
-        else:
-            tp.plot_registration(x, y, reg.warp, path=args.plot, title=f"{method}")
-        print(f"  figure: {args.plot}")
+    print(f"  warp: {out_path}")
+    if plot_path is not None:
+        print(f"  figure: {plot_path}")
     return 0
 
 
@@ -323,18 +428,41 @@ def _warp(args) -> int:
 
     if not _os.path.isfile(args.warp):
         raise FileNotFoundError(f"no such file: {args.warp}")
+    out_path = _check_out(args.out, "--out", (".npy", ".npz", ".xyz", ".txt", ".pts", ".csv",
+                                              ".ply"))
     try:
         reg = tj.Registration.load(args.warp)
     except (OSError, KeyError) as err:
         raise UserError(f"{args.warp} is not a saved registration ({err})") from err
+    if reg.batch_size is not None:
+        raise UserError(f"{args.warp} holds a batch of {reg.batch_size} registrations; "
+                        "save one of them (reg[i].save) to apply it")
     suffix = _os.path.splitext(args.points)[1].lower()
-    if suffix == ".npy" and np.load(args.points).ndim == 3:  # (t, d+1, d+1) poses
-        poses = np.load(args.points)
-        out = np.asarray(reg.transform_poses(poses.astype(np.float32)))
-        if not args.out.lower().endswith(".npy"):
+    poses = None
+    if suffix == ".npy":
+        if not _os.path.isfile(args.points):
+            raise FileNotFoundError(f"no such file: {args.points}")
+        try:
+            head = np.load(args.points, allow_pickle=False, mmap_mode="r")
+        except Exception as err:  # noqa: BLE001 - EOFError, ValueError, ...
+            raise UserError(f"{args.points} is not a readable .npy ({type(err).__name__}: "
+                            f"{err})") from err
+        if head.ndim == 3:  # (t, d+1, d+1) poses
+            if head.dtype.kind not in "biuf":
+                raise UserError(f"{args.points} holds {head.dtype} values, not real poses")
+            poses = np.array(head)
+    if poses is not None:
+        if not out_path.lower().endswith(".npy"):
             raise UserError("poses (a (t, 4, 4) .npy) are written to a .npy --out")
-        np.save(args.out, out)
-        print(f"warped {len(poses)} poses -> {args.out}")
+        if poses.shape[-1] != reg.dim + 1:
+            raise UserError(f"{args.points} holds {poses.shape[-2]}x{poses.shape[-1]} poses, "
+                            f"the warp is {reg.dim}-D ({reg.dim + 1}x{reg.dim + 1} poses)")
+        out = np.asarray(reg.transform_poses(poses.astype(np.float32)))
+        if not np.all(np.isfinite(out)):
+            raise UserError("the warped poses are not finite; nothing written")
+        with _staged(out_path) as tmp:
+            np.save(tmp, out)
+        print(f"warped {len(poses)} poses -> {out_path}")
         return 0
     cloud = clouds.load_cloud(args.points)
     pts = cloud.points.astype(np.float32)
@@ -344,8 +472,10 @@ def _warp(args) -> int:
     nrm = None
     if cloud.normals is not None:
         nrm = np.asarray(reg.transform_normals(pts, cloud.normals.astype(np.float32)), float)
-    clouds.save_cloud(args.out, warped, nrm)
-    print(f"warped {len(pts)} points{' and normals' if nrm is not None else ''} -> {args.out}")
+    if not np.all(np.isfinite(warped)) or (nrm is not None and not np.all(np.isfinite(nrm))):
+        raise UserError("the warped points are not finite; nothing written")
+    clouds.save_cloud(out_path, warped, nrm)  # atomic
+    print(f"warped {len(pts)} points{' and normals' if nrm is not None else ''} -> {out_path}")
     return 0
 
 
@@ -354,6 +484,7 @@ def _toy2d(args) -> int:
     import tpsn_jax.plot as tp
     from tpsn_jax._src import toys
 
+    out_path = _check_out(args.out, "--out", (".png", ".pdf", ".svg", ".jpg"))
     scenes = toys.fig2_scenes()
     names = list(scenes) if args.scene == "all" else [args.scene]
     import matplotlib
@@ -391,8 +522,9 @@ def _toy2d(args) -> int:
                             target_sites=tgt.sites, target_normals=tgt.normals,
                             ax=axes[row, col], title=f"{name}: {label}")
     fig.tight_layout()
-    fig.savefig(args.out, dpi=100)
-    print(f"figure: {args.out}")
+    with _staged(out_path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    print(f"figure: {out_path}")
     return 0
 
 
@@ -409,12 +541,12 @@ def add_ux_commands(sub) -> None:
     reg.add_argument("--method", choices=METHODS, default="tps-rpm-bij", help="registration method")
     reg.add_argument("--normals", choices=("auto", "file"), default="auto",
                      help="normals for the normal methods: PCA estimates or the file's own")
-    reg.add_argument("--n-points", type=int, default=None,
+    reg.add_argument("--n-points", type=_positive_int, default=None,
                      help="sample this many surface points from meshes (default: vertices)")
-    reg.add_argument("--voxel", type=float, default=None, help="voxel-downsample first (file units)")
+    reg.add_argument("--voxel", type=_positive_float, default=None, help="voxel-downsample first (file units)")
     reg.add_argument("--normalize", action="store_true",
                      help="register in the unit box (clouds far from metre scale)")
-    reg.add_argument("--n-iter", type=int, default=None, help="annealing iterations")
+    reg.add_argument("--n-iter", type=_positive_int, default=None, help="annealing iterations")
     reg.add_argument("--out", default="warp.npz", help="warp file to write (.npz)")
     reg.add_argument("--plot", default=None, help="PNG figure to write (optional)")
     warp = sub.add_parser("warp", help="apply a saved warp to points, a cloud or poses",
@@ -430,7 +562,7 @@ def add_ux_commands(sub) -> None:
                          "benchmarks/fig2_toys.py); prints corner and normal errors and writes "
                          "a figure.")
     toy.add_argument("--scene", choices=("vase", "square_circle", "all"), default="all")
-    toy.add_argument("--n-iter", type=int, default=20, help="annealing iterations")
+    toy.add_argument("--n-iter", type=_positive_int, default=20, help="annealing iterations")
     toy.add_argument("--out", default="toy2d.png", help="PNG figure to write")
 
 
@@ -440,18 +572,36 @@ UX_COMMANDS = {"register": _register, "warp": _warp, "toy2d": _toy2d}
 def _run_reporting_user_errors(fn, args) -> int:
     """Runs a command; bad input becomes ``tpsn-jax: error: ...`` on stderr and exit status 2.
 
-    Set ``TPSN_JAX_DEBUG=1`` to get the traceback instead.
+    Set ``TPSN_JAX_DEBUG=1`` to get the traceback instead.  Anything else (a bug) is
+    reported as ``tpsn-jax CMD: internal error (Type): ...`` with exit status 1, also
+    without a traceback unless ``TPSN_JAX_DEBUG=1``.
     """
+    debug = os.environ.get("TPSN_JAX_DEBUG") not in (None, "", "0")
     try:
+        if args.command in ("insertion", "erase", "force2"):  # folder outputs
+            _check_out_folder(args.out, "--out")
         return fn(args)
-    except USER_ERRORS as err:
-        if os.environ.get("TPSN_JAX_DEBUG"):
+    except KeyboardInterrupt:
+        if debug:
             raise
-        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"tpsn-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # noqa: BLE001 - the one place every error is reported
+        if debug:
+            raise
+        import zipfile
+
+        text = str(err).strip()
+        msg = text.splitlines()[0] if text else type(err).__name__
         if isinstance(err, KeyError):
             msg = f"missing key {msg}"
-        print(f"tpsn-jax {args.command}: error: {msg}", file=sys.stderr)
-        return 2
+        elif isinstance(err, (EOFError, MemoryError, zipfile.BadZipFile)) and text:
+            msg = f"{type(err).__name__}: {msg}" if type(err).__name__ not in msg else msg
+        user = isinstance(err, USER_ERRORS + (zipfile.BadZipFile,))
+        kind = "error" if user else f"internal error ({type(err).__name__})"
+        hint = "" if user else " (set TPSN_JAX_DEBUG=1 for the traceback)"
+        print(f"tpsn-jax {args.command}: {kind}: {msg}{hint}", file=sys.stderr)
+        return 2 if user else 1
 # ---- end register / warp / toy2d ----------------------------------------------------------------
 
 
@@ -461,8 +611,8 @@ def main(argv=None) -> int:
     demo = sub.add_parser("demo", help="register the shipped demo scene and plot it")
     demo.add_argument("--data", help=".npz with 'source' and 'target' (default: shipped scene)")
     demo.add_argument("--out", default="tpsn_demo.png", help="PNG to write ('' to skip)")
-    demo.add_argument("--n-iter", type=int, default=20, help="annealing iterations")
-    demo.add_argument("--repeat", type=int, default=5, help="timed repetitions")
+    demo.add_argument("--n-iter", type=_positive_int, default=20, help="annealing iterations")
+    demo.add_argument("--repeat", type=_positive_int, default=5, help="timed repetitions (>= 1)")
     demo.add_argument("--x64", action="store_true", help="compute in float64")
     ins = sub.add_parser("insertion", help="the PR2 needle-insertion grid search (Table I, Fig. 5)")
     ins.add_argument("--quick", action="store_true",
