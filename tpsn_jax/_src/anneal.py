@@ -296,6 +296,12 @@ def validate_rpm_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fin
     dt = x_nd.dtype
     x_mask_n = validate.mask(x_mask, n, "x_mask")
     y_mask_m = validate.mask(y_mask, m, "y_mask")
+    # dense (n, m) correspondence blocks and the two bordered kernel systems
+    validate.dense_memory(
+        dt.itemsize * (8.0 * n * m + 4.0 * (n + d + 1) ** 2 + 4.0 * (m + d + 1) ** 2),
+        f"registering {n} onto {m} points",
+        "use tps_rpm_bij_subsampled (farthest-point control points) or voxel_downsample the "
+        "clouds first")
     counts = dict(n_iter=validate.count(n_iter, "n_iter"),
                   em_iter=validate.count(em_iter, "em_iter"),
                   sinkhorn_iters=validate.count(sinkhorn_iters, "sinkhorn_iters"))

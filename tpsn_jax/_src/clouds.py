@@ -329,7 +329,7 @@ def _load_cloud(path, n_points, seed) -> Cloud:
                 try:
                     rows.append([float(f) for f in fields])
                 except ValueError as err:
-                    raise ValueError(f"{path} line {number} is not a row of numbers: {err}"
+                    raise ValueError(f"{path} line {number} is not a table of numbers: {err}"
                                      ) from None
         if not rows:
             raise ValueError(f"{path} holds no rows of numbers")

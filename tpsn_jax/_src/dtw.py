@@ -24,6 +24,7 @@ from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tpsn_jax._src import validate
 from tpsn_jax._src.linalg import softmin
@@ -66,19 +67,49 @@ def trajectory_cost_matrix(a: dict, b: dict, weights: Optional[dict] = None) -> 
     Returns:
       ``(T1, T2)`` cost matrix.
     """
+    if not isinstance(a, dict) or not isinstance(b, dict):
+        raise TypeError(f"a and b must be dicts of feature arrays, got {type(a).__name__} and "
+                        f"{type(b).__name__}")
+    if weights is not None and not isinstance(weights, dict):
+        raise TypeError(f"weights must be a dict of per-feature weights, got "
+                        f"{type(weights).__name__}")
     defaults = dict(position=1.0, rotation=0.1, velocity=1.0, force=1.0, torque=1.0)
     weights = dict(defaults, **(weights or {}))
     total = None
-    for key in sorted(set(a) & set(b)):
-        xa = jnp.asarray(a[key])
-        xb = jnp.asarray(b[key])
+    keys = sorted(set(a) & set(b))
+    checked = {}
+    for key in keys:
+        xa = validate.array(a[key], f"a[{key!r}]")
+        xb = validate.array(b[key], f"b[{key!r}]", dtype=xa.dtype)
+        if xa.ndim < 1 or xb.ndim < 1 or 0 in (xa.shape[0], xb.shape[0]):
+            raise ValueError(f"a[{key!r}] and b[{key!r}] need a non-empty leading time axis, got "
+                             f"{tuple(xa.shape)} and {tuple(xb.shape)}")
+        if xa.shape[1:] != xb.shape[1:]:
+            raise ValueError(f"a[{key!r}] and b[{key!r}] must have the same feature shape, got "
+                             f"{tuple(xa.shape)} and {tuple(xb.shape)}")
+        w = validate.scalar(weights.get(key, 1.0), f"weights[{key!r}]", xa.dtype, allow_zero=True)
+        checked[key] = (xa, xb, w)
+    if checked:
+        t1s = {v[0].shape[0] for v in checked.values()}
+        t2s = {v[1].shape[0] for v in checked.values()}
+        if len(t1s) > 1 or len(t2s) > 1:
+            raise ValueError(f"the features of a (and of b) must share one time length, got "
+                             f"{sorted(t1s)} and {sorted(t2s)}")
+        xa0, xb0, _ = checked[keys[0]]
+        width = sum(int(np.prod(v[0].shape[1:])) for v in checked.values())
+        validate.dense_memory(
+            3.0 * xa0.shape[0] * xb0.shape[0] * max(width, 1) * xa0.dtype.itemsize,
+            f"trajectory_cost_matrix of {xa0.shape[0]} x {xb0.shape[0]} steps",
+            "subsample the trajectories in time")
+    for key in keys:
+        xa, xb, w = checked[key]
         fa = xa.reshape(xa.shape[0], -1)
         fb = xb.reshape(xb.shape[0], -1)
         diff = fa[:, None, :] - fb[None, :, :]
         d2 = jnp.sum(diff * diff, axis=-1)
         pos = d2 > 0
         dist = jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, jnp.ones_like(d2))), jnp.zeros_like(d2))
-        term = weights.get(key, 1.0) * dist
+        term = w * dist
         total = term if total is None else total + term
     if total is None:
         raise ValueError(f"a and b share no feature: {sorted(a)} vs {sorted(b)}")
@@ -142,7 +173,30 @@ def _check_cost(cost_ab):
     cost = validate.array(cost_ab, "cost_ab", ndim=2, nonnegative=True)
     if 0 in cost.shape:
         raise ValueError(f"cost_ab must be a non-empty (T1, T2) array, got {tuple(cost.shape)}")
+    t1, t2 = cost.shape
+    # skewed costs, accumulated costs (T1 + T2 - 1, T1) and the int8 choices
+    validate.dense_memory((t1 + t2) * t1 * (2.0 * cost.dtype.itemsize + 1),
+                          f"DTW of {t1} x {t2} steps",
+                          "subsample the sequences in time")
     return cost
+
+
+def _check_band_feasible(t1, t2, len_a, len_b, band) -> None:
+    """Raises if the band leaves no monotone path from (0, 0) to the end cell."""
+    if band is None or not (validate.is_concrete(len_a) and validate.is_concrete(len_b)):
+        return
+    la, lb = int(len_a), int(len_b)
+    ok = np.asarray(_band_mask(t1, t2, len_a, len_b, band))[:la, :lb]
+    rows = ok.any(axis=1)
+    lo = np.where(rows, ok.argmax(axis=1), lb)
+    hi = np.where(rows, lb - 1 - ok[:, ::-1].argmax(axis=1), -1)
+    # cells of a row form an interval; the next row must start at most one column later
+    gaps = np.flatnonzero(~rows) if not rows.all() else np.flatnonzero(lo[1:] > hi[:-1] + 1)
+    if gaps.size or not ok[0, 0] or not ok[-1, -1]:
+        need = 1.0 / max(min(la, lb) - 1, 1)
+        raise ValueError(f"band={band} leaves no warping path between sequences of {la} and "
+                         f"{lb} steps (near step {int(gaps[0]) if gaps.size else 0}); use a "
+                         f"wider band (about >= {need:.3g} for these lengths) or None")
 
 
 def dtw(cost_ab, *, len_a=None, len_b=None, band=None) -> DTWResult:
@@ -163,6 +217,7 @@ def dtw(cost_ab, *, len_a=None, len_b=None, band=None) -> DTWResult:
     len_a = validate.length(len_a, t1, "len_a")
     len_b = validate.length(len_b, t2, "len_b")
     band = validate.band(band)
+    _check_band_feasible(t1, t2, len_a, len_b, band)
     allowed = _band_mask(t1, t2, len_a, len_b, band)
     acc_ki, choice_ki = _accumulate(cost_ab, allowed, _hard_combine)
     end_i, end_j = len_a - 1, len_b - 1
@@ -204,6 +259,7 @@ def soft_dtw(cost_ab, gamma, *, len_a=None, len_b=None, band=None) -> jax.Array:
     len_a = validate.length(len_a, t1, "len_a")
     len_b = validate.length(len_b, t2, "len_b")
     band = validate.band(band)
+    _check_band_feasible(t1, t2, len_a, len_b, band)
     gamma = validate.positive_scalar(gamma, "gamma", cost_ab.dtype)
     allowed = _band_mask(t1, t2, len_a, len_b, band)
 

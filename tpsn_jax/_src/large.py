@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+import jax
 import jax.numpy as jnp
 
 from tpsn_jax._src import anneal, assign, kernels, tps, validate
@@ -46,9 +47,14 @@ def farthest_point_indices(points, count: int, start: int = 0) -> np.ndarray:
     Returns:
       ``(min(count, n),)`` int array of distinct indices, in the order chosen.
     """
-    pts = np.asarray(points, np.float64)
+    pts = np.asarray(validate._as_array(points, "points"))
+    if pts.dtype.kind not in "biuf":
+        raise TypeError(f"points must be a real array, got dtype {pts.dtype}")
+    pts = pts.astype(np.float64)
     if pts.ndim != 2 or pts.shape[0] == 0:
         raise ValueError(f"points must be a non-empty (n, d) array, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("points contains NaN or inf")
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ValueError(f"count must be a positive int, got {count!r}")
     n = pts.shape[0]
@@ -58,9 +64,11 @@ def farthest_point_indices(points, count: int, start: int = 0) -> np.ndarray:
     chosen = np.empty(count, np.int64)
     chosen[0] = int(start)
     dist = np.sum((pts - pts[chosen[0]]) ** 2, axis=1)
+    dist[chosen[0]] = -1.0  # chosen points are never picked again (duplicates stay distinct)
     for i in range(1, count):
         chosen[i] = int(np.argmax(dist))
         dist = np.minimum(dist, np.sum((pts - pts[chosen[i]]) ** 2, axis=1))
+        dist[chosen[: i + 1]] = -1.0
     return chosen
 
 
@@ -115,9 +123,13 @@ def refit_on_full_clouds(f: tps.ThinPlateSpline, x_nd, y_md, *, temp, bend, outl
     lhs_bb = mm(basis_nb.T, basis_nb * wt_n[:, None])
     lhs_bb = lhs_bb.at[: s - d - 1, : s - d - 1].add(bend * bend_rr)
     scale = jnp.max(jnp.abs(jnp.diagonal(lhs_bb)))
+    scale = jnp.where(scale > 0, scale, jnp.ones_like(scale))  # all-zero system: see below
     lhs_bb = lhs_bb + 100.0 * jnp.finfo(dt).eps * scale * jnp.eye(s, dtype=dt)
     theta_bd = jnp.linalg.solve(lhs_bb, mm(basis_nb.T, targ_nd * wt_n[:, None]))
-    return tps.ThinPlateSpline(ctrl_sd, mm(z_sr, theta_bd[: s - d - 1]), theta_bd[s - d - 1:])
+    new = tps.ThinPlateSpline(ctrl_sd, mm(z_sr, theta_bd[: s - d - 1]), theta_bd[s - d - 1:])
+    # no source point has a match (every one an outlier): keep f rather than a 0 map
+    matched = jnp.sum(wt_n) > 0
+    return jax.tree.map(lambda a, b: jnp.where(matched, a, b), new, f)
 
 
 def tps_rpm_bij_subsampled(x, y, *, max_points: int = 1000, refine: int = 3,
@@ -153,6 +165,10 @@ def tps_rpm_bij_subsampled(x, y, *, max_points: int = 1000, refine: int = 3,
         raise ValueError(f"max_points must be an int >= {d + 1}, got {max_points!r}")
     if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
         raise ValueError(f"refine must be an int >= 0, got {refine!r}")
+    if refine:
+        validate.dense_memory(8.0 * x_nd.shape[0] * y_md.shape[0] * x_nd.dtype.itemsize,
+                              f"refine on the full {x_nd.shape[0]} x {y_md.shape[0]} clouds",
+                              "use refine=0 (the subsets' fit) or voxel_downsample the clouds")
     x_np, y_np = np.asarray(x_nd), np.asarray(y_md)
     x_idx = farthest_point_indices(x_np, int(max_points))
     y_idx = farthest_point_indices(y_np, int(max_points))
