@@ -114,6 +114,29 @@ def psd_clip(k_rp):
     return einsum("...ij,...j,...kj->...ik", vecs, vals, vecs)
 
 
+def _prior_block(cov_pp, weight):
+    """``Cov * w`` plus a rounding-level ridge, so the prior stays positive definite.
+
+    The ridge is ``eps * tr(Cov) / p`` (``1`` when every sample is equal: a robot at
+    rest), times the weight.  Where the demonstrations do not move along a
+    direction, the MAP gain along it is then the prior gain (``Psi_uq = -K_0 Psi_qq``).
+    """
+    p = cov_pp.shape[-1]
+    dt = cov_pp.dtype
+    level = jnp.trace(cov_pp) / p
+    ridge = jnp.where(level > 0, float(jnp.finfo(dt).eps) * level, jnp.ones_like(level))
+    return (cov_pp + ridge * jnp.eye(p, dtype=dt)) * weight
+
+
+def _ridge(s_tpp):
+    """``S + (eps tr(S) / p + sqrt(tiny)) I``: a singular block (no data, no prior) gives 0 gains."""
+    p = s_tpp.shape[-1]
+    dt = s_tpp.dtype
+    level = jnp.trace(s_tpp, axis1=-2, axis2=-1)[..., None, None] / p
+    ridge = float(jnp.finfo(dt).eps) * level + float(jnp.finfo(dt).tiny) ** 0.5
+    return s_tpp + ridge * jnp.eye(p, dtype=dt)
+
+
 def learn_impedance(q_ktp, u_ktr, *, dt, qd_ktp=None, sigma=1.0, kp0, kv0, w_p=0.1, w_v=10.0,
                     w_u=1.0, clip="psd") -> ImpedanceResult:
     r"""Time-varying gains from ``D`` time-aligned demonstrations (see module docstring).
@@ -141,6 +164,9 @@ def learn_impedance(q_ktp, u_ktr, *, dt, qd_ktp=None, sigma=1.0, kp0, kv0, w_p=0
                          f"{q.shape} and {u.shape}")
     if clip not in ("psd", "none"):
         raise ValueError(f"clip must be 'psd' or 'none', got {clip!r}")
+    if 0 in q.shape or 0 in u.shape:
+        raise ValueError(f"q_ktp (D, T, p) and u_ktr (D, T, r) must be non-empty (D, T, p, r "
+                         f">= 1), got {q.shape} and {u.shape}")
     n_demo, _, p = q.shape
     r = u.shape[-1]
     if clip == "psd" and r != p:
@@ -151,18 +177,20 @@ def learn_impedance(q_ktp, u_ktr, *, dt, qd_ktp=None, sigma=1.0, kp0, kv0, w_p=0
     sigma = validate.scalar(sigma, "sigma", q.dtype, allow_zero=True)
     for value, name in ((w_p, "w_p"), (w_v, "w_v"), (w_u, "w_u")):
         validate.scalar(value, name, q.dtype, allow_zero=True)
-    qd = (finite_difference_velocity(q, dt) if qd_ktp is None
-          else validate.array(qd_ktp, "qd_ktp", shape=q.shape, dtype=q.dtype))
-    kp0 = jnp.asarray(kp0, q.dtype)
-    kv0 = jnp.asarray(kv0, q.dtype)
-    if kp0.shape != (r, p) or kv0.shape != (r, p):
-        raise ValueError(f"kp0 and kv0 must be ({r}, {p}), got {kp0.shape} and {kv0.shape}")
+    if qd_ktp is None:
+        qd = finite_difference_velocity(q, dt)
+        # the range rule applied to the derived velocities (tiny dt, large steps)
+        validate._check_finite(qd, "the velocities (q_ktp differences / dt)", q.dtype)
+    else:
+        qd = validate.array(qd_ktp, "qd_ktp", shape=q.shape, dtype=q.dtype)
+    kp0 = validate.array(kp0, "kp0", shape=(r, p), dtype=q.dtype)
+    kv0 = validate.array(kv0, "kv0", shape=(r, p), dtype=q.dtype)
     z = jnp.concatenate([q, qd, u], axis=-1)
     big_p = z.shape[-1]
     mean_tP, cov_hat = windowed_covariance(z, dt, sigma)
 
-    psi_qq = _global_cov(q) * w_p
-    psi_vv = _global_cov(qd) * w_v
+    psi_qq = _prior_block(_global_cov(q), w_p)
+    psi_vv = _prior_block(_global_cov(qd), w_v)
     psi_uq = -mm(kp0, psi_qq)
     psi_uv = -mm(kv0, psi_vv)
     psi_uu = mm(mm(kp0, psi_qq), kp0.T) + mm(mm(kv0, psi_vv), kv0.T) + _global_cov(u) * w_u
@@ -177,8 +205,8 @@ def learn_impedance(q_ktp, u_ktr, *, dt, qd_ktp=None, sigma=1.0, kp0, kv0, w_p=0
     s_uq = cov[:, 2 * p:, :p]
     s_uv = cov[:, 2 * p:, p:2 * p]
     # K = -S_uq S_qq^{-1}  <=>  K^T = -S_qq^{-1} S_qu (S_qq symmetric)
-    kp = -jnp.swapaxes(jnp.linalg.solve(s_qq, jnp.swapaxes(s_uq, -1, -2)), -1, -2)
-    kv = -jnp.swapaxes(jnp.linalg.solve(s_vv, jnp.swapaxes(s_uv, -1, -2)), -1, -2)
+    kp = -jnp.swapaxes(jnp.linalg.solve(_ridge(s_qq), jnp.swapaxes(s_uq, -1, -2)), -1, -2)
+    kv = -jnp.swapaxes(jnp.linalg.solve(_ridge(s_vv), jnp.swapaxes(s_uv, -1, -2)), -1, -2)
     if clip == "psd":
         kp, kv = psd_clip(kp), psd_clip(kv)
     return ImpedanceResult(mean_tP[:, :p], mean_tP[:, p:2 * p], mean_tP[:, 2 * p:], kp, kv, cov)

@@ -337,31 +337,32 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
     Returns:
       :class:`MultiDemoResult`.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    validate.choice(mode, MODES, "mode")
+    validate.choice(registration, tuple(REGISTRATION_TERMS), "registration")
+    if optimizer is not None and not (callable(getattr(optimizer, "init", None))
+                                      and callable(getattr(optimizer, "update", None))):
+        raise TypeError(f"optimizer must be an optax.GradientTransformation (with init and "
+                        f"update), got {type(optimizer).__name__}")
+    init_bend = validate.pair(init_bend, "init_bend")
+    init_temp = validate.pair(init_temp, "init_temp")
     clouds = validate._as_array(demo_clouds, "demo_clouds")
-    if clouds.ndim != 3 or clouds.shape[-1] not in (2, 3) or clouds.shape[0] < 1:
+    if clouds.ndim != 3 or clouds.shape[-1] not in (2, 3) or clouds.shape[0] < 1 \
+            or clouds.shape[1] < 1:
         raise ValueError(f"demo_clouds must be (K, n, d) with d in (2, 3), got {tuple(clouds.shape)}")
     n_demo, n, d = clouds.shape
     x0, y_md, _, test_mask_m, rpm, counts = anneal.validate_rpm_args(
         clouds[0], test_cloud, None, test_mask, init_n_iter, 1, init_bend[0], init_bend[1],
         init_temp[0], init_temp[1], init_rot_coef, 0.1, 1e-2, 10)
     dt = x0.dtype
+    validate._check_finite(clouds, "demo_clouds", dt)
     clouds = jnp.asarray(clouds, dt)
-    validate._check_finite(clouds, "demo_clouds")
-    traj = jnp.asarray(validate._as_array(demo_trajectories, "demo_trajectories"), dt)
-    if traj.ndim != 3 or traj.shape[0] != n_demo or traj.shape[2] != d:
-        raise ValueError(f"demo_trajectories must be ({n_demo}, T, {d}), got {tuple(traj.shape)}")
-    validate._check_finite(traj, "demo_trajectories")
+    traj = validate.array(demo_trajectories, "demo_trajectories", ndim=3, dtype=dt)
+    if traj.shape[0] != n_demo or traj.shape[2] != d or traj.shape[1] < 1:
+        raise ValueError(f"demo_trajectories must be ({n_demo}, T, {d}) with T >= 1, got "
+                         f"{tuple(traj.shape)}")
     t_len = traj.shape[1]
-    masks = (jnp.ones((n_demo, n), bool) if demo_cloud_masks is None
-             else jnp.asarray(demo_cloud_masks, bool))
-    if masks.shape != (n_demo, n):
-        raise ValueError(f"demo_cloud_masks must be ({n_demo}, {n}), got {masks.shape}")
-    lengths = (jnp.full((n_demo,), t_len, jnp.int32) if demo_lengths is None
-               else jnp.asarray(demo_lengths, jnp.int32))
-    if lengths.shape != (n_demo,):
-        raise ValueError(f"demo_lengths must be ({n_demo},), got {lengths.shape}")
+    masks = validate.bool_masks(demo_cloud_masks, (n_demo, n), "demo_cloud_masks")
+    lengths = validate.lengths(demo_lengths, n_demo, t_len, "demo_lengths")
     n_steps = validate.count(n_steps, "n_steps")
     params = MultiDemoParams(
         validate.scalar(reg_coef, "reg_coef", dt, allow_zero=True),

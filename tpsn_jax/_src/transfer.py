@@ -152,38 +152,43 @@ def transfer_demos(demo_clouds, demo_poses, demo_forces, test_cloud, *, dt, kp0,
     Returns:
       :class:`TransferResult`.
     """
-    clouds = jnp.asarray(demo_clouds)
-    if clouds.ndim != 3 or clouds.shape[-1] != 3:
-        raise ValueError(f"demo_clouds must be (K, n, 3), got {clouds.shape}")
+    if not isinstance(config, TransferConfig):
+        raise TypeError(f"config must be a TransferConfig, got {type(config).__name__}")
+    validate.band(config.band, "config.band")
+    if not isinstance(config.dtw_weights, tuple) or not all(
+            isinstance(kw, tuple) and len(kw) == 2 and isinstance(kw[0], str)
+            for kw in config.dtw_weights):
+        raise TypeError("config.dtw_weights must be a tuple of (feature name, weight) pairs, "
+                        f"got {config.dtw_weights!r}")
+    clouds = validate._as_array(demo_clouds, "demo_clouds")
+    if clouds.ndim != 3 or clouds.shape[-1] != 3 or 0 in clouds.shape:
+        raise ValueError(f"demo_clouds must be (K, n, 3) with K, n >= 1, got {tuple(clouds.shape)}")
     n_demo, n = clouds.shape[:2]
     x0, y_md, _, test_mask_m, params, _ = anneal.validate_rpm_args(
         clouds[0], test_cloud, None, test_mask, config.n_iter, config.em_iter, bend_init,
         bend_final, temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
         config.sinkhorn_iters)
     dt_type = x0.dtype
-    clouds = clouds.astype(dt_type)
-    validate._check_finite(clouds, "demo_clouds")
-    poses = jnp.asarray(demo_poses, dt_type)
-    if poses.ndim != 4 or poses.shape[0] != n_demo or poses.shape[-2:] != (4, 4):
-        raise ValueError(f"demo_poses must be ({n_demo}, T, 4, 4), got {poses.shape}")
+    validate._check_finite(clouds, "demo_clouds", dt_type)
+    clouds = jnp.asarray(clouds, dt_type)
+    poses = validate.array(demo_poses, "demo_poses", ndim=4, dtype=dt_type)
+    if poses.shape[0] != n_demo or poses.shape[-2:] != (4, 4):
+        raise ValueError(f"demo_poses must be ({n_demo}, T, 4, 4), got {tuple(poses.shape)}")
     t_len = poses.shape[1]
-    forces = jnp.asarray(demo_forces, dt_type)
-    if forces.shape != (n_demo, t_len, 3):
-        raise ValueError(f"demo_forces must be ({n_demo}, {t_len}, 3), got {forces.shape}")
+    if t_len < 2:
+        raise ValueError(f"demo_poses needs T >= 2 steps (velocities are differenced), got "
+                         f"{tuple(poses.shape)}")
+    forces = validate.array(demo_forces, "demo_forces", shape=(n_demo, t_len, 3), dtype=dt_type)
     torques = (jnp.zeros_like(forces) if demo_torques is None
-               else jnp.asarray(demo_torques, dt_type))
-    if torques.shape != forces.shape:
-        raise ValueError(f"demo_torques must be {forces.shape}, got {torques.shape}")
-    masks = (jnp.ones((n_demo, n), bool) if demo_cloud_masks is None
-             else jnp.asarray(demo_cloud_masks, bool))
-    if masks.shape != (n_demo, n):
-        raise ValueError(f"demo_cloud_masks must be ({n_demo}, {n}), got {masks.shape}")
-    lengths = (jnp.full((n_demo,), t_len, jnp.int32) if demo_lengths is None
-               else jnp.asarray(demo_lengths, jnp.int32))
-    if lengths.shape != (n_demo,):
-        raise ValueError(f"demo_lengths must be ({n_demo},), got {lengths.shape}")
+               else validate.array(demo_torques, "demo_torques", shape=forces.shape,
+                                   dtype=dt_type))
+    masks = validate.bool_masks(demo_cloud_masks, (n_demo, n), "demo_cloud_masks")
+    lengths = validate.lengths(demo_lengths, n_demo, t_len, "demo_lengths")
     dt = validate.positive_scalar(dt, "dt", dt_type)
     sigma = validate.scalar(sigma, "sigma", dt_type, allow_zero=True)
+    kp0 = validate.array(kp0, "kp0", shape=(3, 3), dtype=dt_type)
+    kv0 = validate.array(kv0, "kv0", shape=(3, 3), dtype=dt_type)
+    for key, weight in config.dtw_weights:
+        validate.scalar(weight, f"config.dtw_weights[{key!r}]", dt_type, allow_zero=True)
     return _transfer_jit(clouds, masks, poses, forces, torques, lengths, y_md, test_mask_m, params,
-                         dt, jnp.asarray(kp0, dt_type), jnp.asarray(kv0, dt_type), sigma,
-                         config=config)
+                         dt, kp0, kv0, sigma, config=config)

@@ -383,8 +383,9 @@ def bool_masks(value, shape, name: str) -> jax.Array:
     arr = _as_array(value, name)
     if tuple(arr.shape) != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
-    if arr.dtype != jnp.bool_:
+    if not (arr.dtype == jnp.bool_ or jnp.issubdtype(arr.dtype, jnp.integer)):
         raise TypeError(f"{name} must be boolean, got dtype {arr.dtype}")
+    arr = jnp.asarray(arr).astype(bool)
     if is_concrete(arr) and arr.size:
         host = np.asarray(arr).reshape(-1, shape[-1])
         empty = np.flatnonzero(~host.any(axis=-1))
