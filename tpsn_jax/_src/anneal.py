@@ -381,6 +381,8 @@ def _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
         rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
     prior = validate.log_prior(log_prior, x_nd.shape[0], y_md.shape[0], x_nd.dtype)
+    if normalize:
+        validate.normalized_params(x_nd, y_md, x_mask_n, y_mask_m, params)
     run = _normalized_jit if normalize else _tps_rpm_jit
     return run(x_nd, y_md, x_mask_n, y_mask_m, params, prior, bidirectional=bidirectional,
                **counts)
