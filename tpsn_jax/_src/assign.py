@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tpsn_jax._src import validate
 from tpsn_jax._src.linalg import mm
@@ -225,6 +226,7 @@ def outlier_sinkhorn(log_p, *, row_prior, col_prior, outlier_frac, n_iter=10, ro
         host = jnp.asarray(log_p_nm)
         if bool(jnp.any(jnp.isnan(host))) or bool(jnp.any(host == jnp.inf)):
             raise ValueError("log_p must not contain NaN or +inf")
+        validate.log_upper(np.asarray(host), "log_p")
     n, m = log_p_nm.shape
     n_iter = validate.count(n_iter, "n_iter")
     row_mask_n = validate.mask(row_mask, n, "row_mask")

@@ -269,8 +269,17 @@ def log_prior(value, n: int, m: int, dtype, name: str = "log_prior") -> Optional
         host = np.asarray(out)
         if np.any(np.isnan(host)) or np.any(host == np.inf):
             raise ValueError(f"{name} must not contain NaN or +inf")
-        _check_finite(host[np.isfinite(host)], name)
+        log_upper(host, name)
     return out
+
+
+def log_upper(host, name: str) -> None:
+    """Log-domain inputs: any negative value (it acts like ``-inf``), at most ``limit`` above 0."""
+    limit, _ = safe_range(host.dtype)
+    finite = host[np.isfinite(host)]
+    if finite.size and float(finite.max()) > limit:
+        raise ValueError(f"{name} has a value {float(finite.max()):.3g} above the safe range "
+                         f"<= {limit:.0e} of {host.dtype} for log-probabilities")
 
 
 def directions(value, shape, dtype, name: str, nonzero: bool = True) -> jax.Array:
