@@ -514,13 +514,22 @@ CONTRACT_BAD = [
     ("nearest_rotation shape", lambda: tj.nearest_rotation(np.ones((3, 2))), ValueError),
     ("voxel tiny", lambda: clouds.voxel_downsample(X, 1e-300), ValueError),
     ("voxel zero", lambda: clouds.voxel_downsample(X, 0.0), ValueError),
+    ("mesh string", lambda: tj.sharded_vmap(lambda a: a, "cpu"), TypeError),
+    ("mesh int", lambda: tj.sharded_vmap(lambda a: a, 3), TypeError),
+    ("buckets too small", lambda: clouds.bucket_size(12, [4]), ValueError),
+    ("buckets strings", lambda: clouds.bucket_size(12, ["a"]), ValueError),
+    ("buckets int", lambda: clouds.bucket_size(12, 5), TypeError),
+    ("buckets zero", lambda: clouds.bucket_size(12, [0, 16]), ValueError),
 ]
 
 
 @pytest.mark.parametrize("name,call,exc", CONTRACT_BAD, ids=[c[0] for c in CONTRACT_BAD])
 def test_contract_bad_input(name, call, exc):
-    with pytest.raises(exc):
+    with pytest.raises(exc) as info:
         call()
+    word = name.split(" ")[0]
+    if word in ("rot_coef", "log_prior", "mesh", "buckets", "voxel"):
+        assert word in str(info.value)
 
 
 @pytest.mark.parametrize("order", [">f8", ">f4", "<f8"])

@@ -556,11 +556,17 @@ def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 
         size = max(int(minimum), 1 << int(np.ceil(np.log2(n))))
         three_quarters = 3 * size // 4
         return three_quarters if size >= 2 * int(minimum) and three_quarters >= n else size
-    sizes = sorted(int(b) for b in buckets)
+    if isinstance(buckets, (str, bytes)) or not hasattr(buckets, "__iter__"):
+        raise TypeError(f"buckets must be a sequence of positive ints, got {buckets!r}")
+    items = list(buckets)
+    if not items or not all(isinstance(b, (int, np.integer)) and not isinstance(b, bool)
+                            and b >= 1 for b in items):
+        raise ValueError(f"buckets must be a non-empty sequence of positive ints, got {items!r}")
+    sizes = sorted(int(b) for b in items)
     for b in sizes:
         if b >= n:
             return b
-    raise ValueError(f"a cloud of {n} points exceeds the largest bucket {sizes[-1]}")
+    raise ValueError(f"buckets: a cloud of {n} points exceeds the largest bucket {sizes[-1]}")
 
 
 def pad_clouds(clouds, *, size: Optional[int] = None, buckets: Optional[Sequence[int]] = None,

@@ -158,6 +158,9 @@ def sharded_vmap(fn: Callable, mesh: Optional[Mesh] = None, *, in_axes=0,
       on CPU devices).
     """
     mesh = batch_mesh(axis_name=axis_name) if mesh is None else mesh
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"mesh must be a jax.sharding.Mesh (see batch_mesh), got "
+                        f"{type(mesh).__name__}")
     if axis_name not in mesh.shape:
         raise ValueError(f"mesh has no axis {axis_name!r}: axes {tuple(mesh.shape)}")
     return ShardedMap(fn, mesh, in_axes, axis_name, batched)
