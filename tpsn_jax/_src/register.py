@@ -194,6 +194,9 @@ class Registration:
         for name in ("warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
                      "source_mask"):
             _encode(getattr(self, name), name, out)
+        if hasattr(path, "write") and not isinstance(path, (str, os.PathLike)):
+            np.savez(path, **out)  # an open binary file: the caller owns atomicity
+            return
         path = os.fspath(path)
         if os.path.isdir(path):
             raise IsADirectoryError(f"path {path!r} is a folder; give a file name such as "
@@ -212,11 +215,12 @@ class Registration:
             truncated, a missing key, an unknown type tag, arrays of the wrong shape or
             batch size, NaN/inf coefficients); the message names the file.
         """
-        path = os.fspath(path)
-        if not os.path.exists(path):
-            raise FileNotFoundError(f"no such file: {path}")
-        if os.path.isdir(path):
-            raise ValueError(f"{path} is a folder, not a saved tpsn_jax Registration (.npz)")
+        if not (hasattr(path, "read") and not isinstance(path, (str, os.PathLike))):
+            path = os.fspath(path)  # else an open binary file
+            if not os.path.exists(path):
+                raise FileNotFoundError(f"no such file: {path}")
+            if os.path.isdir(path):
+                raise ValueError(f"{path} is a folder, not a saved tpsn_jax Registration (.npz)")
         try:
             with np.load(path, allow_pickle=False) as data:
                 flat = {k: data[k] for k in data.keys()}
