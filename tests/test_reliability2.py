@@ -913,3 +913,9 @@ def test_cli_register_then_warp_writes_finite_outputs(files, capsys):
     assert out.shape == POSES.shape and np.all(np.isfinite(out))
     leftovers = [p for p in os.listdir(root) if p.endswith(".tmp") or p.startswith(".")]
     assert leftovers == []
+
+
+def test_non_traceable_numpy_warp_is_still_applied():
+    """A warp written in NumPy cannot be checked abstractly; it is called as before."""
+    out = tj.warp_points(lambda p: np.asarray(p) * 2.0, X)
+    np.testing.assert_allclose(np.asarray(out), X * 2.0)

@@ -426,7 +426,10 @@ def warp(value, d: int, dtype, name: str = "warp") -> None:
     probe = jax.ShapeDtypeStruct((1, d), dtype)
     try:
         out = jax.eval_shape(value, probe)
-    except Exception as err:  # noqa: BLE001 - any failure means a mismatched warp
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
+            jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError):
+        return  # a NumPy (non-traceable) warp: it cannot be checked abstractly; it is just called
+    except Exception as err:  # noqa: BLE001 - any other failure means a mismatched warp
         raise ValueError(f"{name} cannot be applied to {d}-D points: {str(err).splitlines()[0]}"
                          ) from err
     if getattr(out, "shape", None) != (1, d):
