@@ -219,7 +219,7 @@ IMPEDANCE_BAD = [
     (dict(kp0=np.full((3, 3), np.nan)), ValueError, "kp0"),
     (dict(kp0="stiff"), TypeError, "kp0"),
     (dict(kp0=np.eye(2)), ValueError, "kp0"),
-    (dict(kv0=np.eye(3) * np.inf), ValueError, "kv0"),
+    (dict(kv0=np.full((3, 3), np.inf)), ValueError, "kv0"),
     (dict(kv0=None), TypeError, "kv0"),
     (dict(q=np.zeros((0, 8, 3)), u=np.zeros((0, 8, 3))), ValueError, "non-empty"),
     (dict(q=np.zeros((3, 8, 0)), u=np.zeros((3, 8, 3)), clip="none"), ValueError, "non-empty"),

@@ -16,7 +16,9 @@ writes a PNG.  ``--data`` takes any ``.npz`` with ``source`` and ``target``
 ``tpsn-jax warp warp.npz POINTS --out OUT`` applies it to any points, clouds
 (normals included) or ``(t, 4, 4)`` poses; ``tpsn-jax toy2d`` compares TPS-RPM
 and TPSN-RPM on the paper's 2-D toy shapes.  Bad input exits with status 2 and
-a one-line message (``TPSN_JAX_DEBUG=1`` shows the traceback instead).
+a one-line message, any other error with status 1, also in one line
+(``TPSN_JAX_DEBUG=1`` shows the traceback instead); output files are written to a
+temporary name and renamed, so a failed command leaves nothing partial.
 """
 
 from __future__ import annotations
