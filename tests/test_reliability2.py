@@ -3,7 +3,6 @@
 warps, DTW bands and memory, contracts, files, saved registrations, the command line)."""
 
 import os
-import zipfile
 
 import jax
 import numpy as np
