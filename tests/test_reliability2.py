@@ -241,6 +241,8 @@ SINGULAR = {  # degenerate demonstrations: finite gains, the prior gain where no
     "at rest": dict(q=np.zeros((3, 8, 3)), u=np.zeros((3, 8, 3))),
     "at rest, one demo": dict(q=np.ones((1, 8, 3)), u=np.zeros((1, 8, 3))),
     "one demo, per step": dict(q=RNG.normal(size=(1, 8, 3)), u=RNG.normal(size=(1, 8, 3)), sigma=0.0),
+    "one demo, zero prior weights": dict(q=RNG.normal(size=(1, 8, 3)), u=RNG.normal(size=(1, 8, 3)),
+                                         w_p=0.0, w_v=0.0, w_u=0.0),
     "no prior, at rest": dict(q=np.zeros((2, 8, 3)), u=np.zeros((2, 8, 3)), w_p=0.0, w_v=0.0),
     "moves along x only": dict(q=np.concatenate([RNG.normal(size=(3, 8, 1)), np.zeros((3, 8, 2))], -1)),
     "identical demos": dict(q=np.repeat(RNG.normal(size=(1, 8, 3)), 3, 0), u=np.zeros((3, 8, 3))),
