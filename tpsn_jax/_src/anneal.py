@@ -296,6 +296,12 @@ def validate_rpm_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fin
     dt = x_nd.dtype
     x_mask_n = validate.mask(x_mask, n, "x_mask")
     y_mask_m = validate.mask(y_mask, m, "y_mask")
+    # dense (n, m) correspondence blocks and the two bordered kernel systems
+    validate.dense_memory(
+        dt.itemsize * (8.0 * n * m + 4.0 * (n + d + 1) ** 2 + 4.0 * (m + d + 1) ** 2),
+        f"registering {n} onto {m} points",
+        "use tps_rpm_bij_subsampled (farthest-point control points) or voxel_downsample the "
+        "clouds first")
     counts = dict(n_iter=validate.count(n_iter, "n_iter"),
                   em_iter=validate.count(em_iter, "em_iter"),
                   sinkhorn_iters=validate.count(sinkhorn_iters, "sinkhorn_iters"))
@@ -375,6 +381,8 @@ def _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
         rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
     prior = validate.log_prior(log_prior, x_nd.shape[0], y_md.shape[0], x_nd.dtype)
+    if normalize:
+        validate.normalized_params(x_nd, y_md, x_mask_n, y_mask_m, params)
     run = _normalized_jit if normalize else _tps_rpm_jit
     return run(x_nd, y_md, x_mask_n, y_mask_m, params, prior, bidirectional=bidirectional,
                **counts)
