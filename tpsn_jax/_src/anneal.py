@@ -432,7 +432,8 @@ def tps_rpm(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0
 def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
                 bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None,
                 outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
-                log_prior=None, normalize=False) -> RegistrationResult:
+                log_prior=None, normalize=False, fused=False,
+                fused_config=None) -> RegistrationResult:
     """Bidirectional TPS-RPM: fits ``f: x -> y`` and ``g: y -> x`` together.
 
     The correspondence probability combines both directions with weights
@@ -445,7 +446,25 @@ def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_in
     >>> res = tps_rpm_bij(x, x + 0.01, n_iter=5)
     >>> res.corr.shape, res.cost.shape
     ((30, 30), (6,))
+
+    ``fused=True`` runs the same registration on the fused Pallas GPU kernels
+    (:mod:`tpsn_jax._src.fused`; float32, at most 256 points a cloud, no
+    ``log_prior`` or ``normalize``; ``fused_config`` a
+    :class:`tpsn_jax._src.fused.FusedConfig`); gradients still flow through
+    this pure-JAX loop.  Off a GPU the kernels run in Pallas interpret mode
+    (correct, slow): the default ``fused=False`` is the CPU path.
     """
+    if fused:
+        if log_prior is not None:
+            raise ValueError("log_prior is not supported with fused=True")
+        if normalize:
+            raise ValueError("normalize is not supported with fused=True")
+        from tpsn_jax._src import fused as fused_kernels  # noqa: PLC0415 (imports this module)
+        return fused_kernels.tps_rpm_bij_fused(
+            x, y, x_mask=x_mask, y_mask=y_mask, n_iter=n_iter, em_iter=em_iter,
+            bend_init=bend_init, bend_final=bend_final, temp_init=temp_init,
+            temp_final=temp_final, rot_coef=rot_coef, outlier_prior=outlier_prior,
+            outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters, config=fused_config)
     return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
                            temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
                            sinkhorn_iters, log_prior, bidirectional=True,

@@ -264,8 +264,8 @@ _DEFAULTS = dict(n_iter=20, em_iter=1, bend_init=0.1, bend_final=1e-4, temp_init
 
 def register_to_demos(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
                       bend_final=1e-4, temp_init=0.01, temp_final=1e-4, outlier_prior=0.1,
-                      outlier_frac=1e-2, sinkhorn_iters=10, mesh=None
-                      ) -> anneal.RegistrationResult:
+                      outlier_frac=1e-2, sinkhorn_iters=10, mesh=None, fused=False,
+                      fused_config=None) -> anneal.RegistrationResult:
     """Bidirectional TPS-RPM of every demonstration of ``bank`` onto one test cloud.
 
     The same registration as ``tps_rpm_bij(bank.x_knd[i], y, x_mask=bank.mask_kn[i],
@@ -281,6 +281,10 @@ def register_to_demos(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, b
       mesh: optional 1-D device mesh (:func:`tpsn_jax.batch_mesh`): the
         demonstrations are split across its devices, the test cloud is
         replicated; results equal the single-device call.
+      fused: run on the fused Pallas GPU kernels (:mod:`tpsn_jax._src.fused`:
+        a float32 bank, clouds of at most 256 points, no ``mesh``; gradients
+        through the pure-JAX loop; interpret mode, slow, off a GPU).
+      fused_config: optional :class:`tpsn_jax._src.fused.FusedConfig`.
 
     Returns:
       A :class:`RegistrationResult` whose fields have a leading ``k`` axis
@@ -289,6 +293,12 @@ def register_to_demos(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, b
     kw = dict(n_iter=n_iter, em_iter=em_iter, bend_init=bend_init, bend_final=bend_final,
               temp_init=temp_init, temp_final=temp_final, outlier_prior=outlier_prior,
               outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters)
+    if fused:
+        if mesh is not None:
+            raise ValueError("mesh is not supported with fused=True")
+        from tpsn_jax._src import fused as fused_kernels  # noqa: PLC0415 (imports this module)
+        return fused_kernels.register_to_demos_fused(bank, y, y_mask=y_mask, config=fused_config,
+                                                     **kw)
     y_md, y_mask_m, params, counts = _validated(bank, y, y_mask, kw, batched=False)
     if mesh is not None:
         run = _sharded_to_demos(mesh, tuple(sorted(counts.items())))
@@ -299,7 +309,8 @@ def register_to_demos(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, b
 
 def register_many(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
                   bend_final=1e-4, temp_init=0.01, temp_final=1e-4, outlier_prior=0.1,
-                  outlier_frac=1e-2, sinkhorn_iters=10, mesh=None) -> anneal.RegistrationResult:
+                  outlier_frac=1e-2, sinkhorn_iters=10, mesh=None, fused=False,
+                  fused_config=None) -> anneal.RegistrationResult:
     """:func:`register_to_demos` for a batch of test clouds: ``(b, m, d)`` -> ``(b, k)`` results.
 
     Args:
@@ -310,6 +321,7 @@ def register_many(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, bend_
         outlier_frac, sinkhorn_iters: as in :func:`tpsn_jax.tps_rpm_bij`.
       mesh: optional 1-D device mesh: the test clouds are split across its
         devices, the bank is replicated; results equal the single-device call.
+      fused, fused_config: as in :func:`register_to_demos`.
 
     Returns:
       A :class:`RegistrationResult` with leading ``(b, k)`` axes.
@@ -317,6 +329,12 @@ def register_many(bank: DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1, bend_
     kw = dict(n_iter=n_iter, em_iter=em_iter, bend_init=bend_init, bend_final=bend_final,
               temp_init=temp_init, temp_final=temp_final, outlier_prior=outlier_prior,
               outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters)
+    if fused:
+        if mesh is not None:
+            raise ValueError("mesh is not supported with fused=True")
+        from tpsn_jax._src import fused as fused_kernels  # noqa: PLC0415 (imports this module)
+        return fused_kernels.register_many_fused(bank, y, y_mask=y_mask, config=fused_config,
+                                                 **kw)
     y_bmd, y_mask_bm, params, counts = _validated(bank, y, y_mask, kw, batched=True)
     if mesh is not None:
         run = _sharded_many(mesh, tuple(sorted(counts.items())))

@@ -527,7 +527,7 @@ def _anneal_kernel(*, n, m, d, tile, rows, cols, sys_f, sys_g, n_iter, em_iter, 
 
         def step(s, carry):
             fxs, gys = carry
-            t = s // em_iter
+            t = s if em_iter == 1 else jax.lax.div(s, jnp.int32(em_iter))
             temp, bend = sched_ref[0, t], sched_ref[1, t]
             es = _estep_blocks(xs, fxs, xms, ys, gys, yms, n=n, m=m, tile=tile, temp=temp,
                                prior=prior, frac=frac, sinkhorn_iters=sinkhorn_iters)
@@ -541,11 +541,15 @@ def _anneal_kernel(*, n, m, d, tile, rows, cols, sys_f, sys_g, n_iter, em_iter, 
                 sys_rows=sys_g, centre=cen_g, scale=scl_g, rot=rot, bend=bend)
             costs = cost_f + cost_g
 
-            @pl.when(s % em_iter == em_iter - 1)
-            def _():
+            def store_trace():
                 vals = {(i,): costs[i] for i in range(6)}
                 vals[(6,)] = es.col_error
                 trace_ref[t, :] = _pack(vals, (8,))
+
+            if em_iter == 1:
+                store_trace()
+            else:
+                pl.when(jax.lax.rem(s, jnp.int32(em_iter)) == em_iter - 1)(store_trace)
 
             @pl.when(s == total - 1)
             def _():
