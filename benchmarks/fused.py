@@ -360,6 +360,11 @@ def run_all(*, n=150, demos=148, tests=None, chunk=64, configs=None, repeat=20,
             ceilings = result["ceilings"] = got
     if "single" in cases:
         step("single", lambda: case_single(n, repeat, configs))
+    if "accuracy" in cases:
+        cfg_a = best(f"tps_rpm_bij N={n}")
+        got = step("accuracy", lambda: case_accuracy(n, cfg_a))
+        if isinstance(got, dict):
+            result["accuracy"] = got
     if "bank" in cases:
         step("bank", lambda: case_bank(demos, n, repeat, configs, uniform=False))
     if "uniform" in cases:
@@ -370,11 +375,6 @@ def run_all(*, n=150, demos=148, tests=None, chunk=64, configs=None, repeat=20,
         step("many exact", lambda: case_many(demos, tests, n, rep, cfg_e, False, chunk))
         cfg_u = best(f"1 test vs {demos} demos, uniform")
         step("many uniform", lambda: case_many(demos, tests, n, rep, cfg_u, True, chunk))
-    if "accuracy" in cases:
-        cfg_a = best(f"tps_rpm_bij N={n}")
-        got = step("accuracy", lambda: case_accuracy(n, cfg_a))
-        if isinstance(got, dict):
-            result["accuracy"] = got
     return result
 
 

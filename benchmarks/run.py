@@ -2,7 +2,7 @@
 
 Usage::
 
-    python -m benchmarks.run [--quick] [--out FILE] [--cases single,tpsn,bank,many,scaling]
+    python -m benchmarks.run [--quick] [--out FILE] [--cases single,tpsn,bank,many,scaling,fused]
 
 Runs on whatever device JAX sees.  Every case reports the first-call compile
 time (``lower().compile()``) apart from the run time (median / min / max over
@@ -14,6 +14,11 @@ clouds: the pre-optimisation path of the library (all-log-domain Sinkhorn and
 ``benchmarks/numpy_rpm.py``, and pycpd's deformable CPD when a Python with pycpd
 is given by ``--cpd-python`` (it runs in that interpreter, in a subprocess).
 Accuracy is the RMSE of the warped source points against the known warp.
+
+Case ``fused`` (default on a GPU) runs ``benchmarks/fused.py``: the fused Pallas
+kernels beside the pure-JAX path (its own table and ``fused`` key in the JSON);
+on a CPU, only when asked for, at tiny sizes in Pallas interpret mode (a check
+of the command, not a timing).
 """
 
 from __future__ import annotations
@@ -338,16 +343,22 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
     parser.add_argument("--out", default=None, help="JSON file (default benchmarks/results/"
                         "perf_<platform>.json)")
-    parser.add_argument("--cases",
-                        default="single,tpsn,bank,uniform,many,scaling,ceilings,accuracy")
+    parser.add_argument("--cases", default=None,
+                        help="default: single,tpsn,bank,uniform,many,scaling,ceilings,accuracy"
+                        " (and fused on a GPU)")
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd installed (optional baseline)")
     parser.add_argument("--tests", type=int, default=None, help="test clouds in the many case")
     parser.add_argument("--chunk", type=int, default=None, help="tests per chunk (many case)")
     parser.add_argument("--sizes", default=None, help="comma-separated N of the scaling case")
+    parser.add_argument("--fused-configs", default="32x4",
+                        help="fused case: tile x warps, comma-separated")
     args = parser.parse_args(argv)
-    cases = set(args.cases.split(","))
     gpu = jax.devices()[0].platform != "cpu"
+    if args.cases is None:
+        args.cases = ("single,tpsn,bank,uniform,many,scaling,ceilings,accuracy"
+                      + (",fused" if gpu else ""))
+    cases = set(args.cases.split(","))
     repeat = 5 if args.quick else 20
     result = dict(info=device_info(), rows=[])
     rows = result["rows"]
@@ -390,11 +401,28 @@ def main(argv=None):
         print("  ceilings:", result["ceilings"], flush=True)
     if "accuracy" in cases:
         result["f32_vs_f64"] = f32_vs_f64()
-    print_table(result)
     out = args.out or os.path.join(HERE, "results", f"perf_{result['info']['platform']}.json")
+    if "fused" in cases:
+        from benchmarks import fused as fused_bench
+        small = {} if gpu else dict(n=20, demos=4)
+        configs = fused_bench.parse_configs(args.fused_configs if gpu else "8x4")
+        fused_cases = ("ceilings", "single", "bank", "uniform", "many", "accuracy")
+        if args.quick:
+            fused_cases = ("ceilings", "single", "bank", "uniform", "accuracy")
+        partial = os.path.splitext(out)[0] + "_fused_partial.json"
+        result["fused"] = fused_bench.run_all(configs=configs, repeat=repeat, cases=fused_cases,
+                                              chunk=args.chunk or 64,
+                                              tests=args.tests or (None if gpu else 2),
+                                              out=partial, **small)
+        os.remove(partial)
+    print_table(result)
+    if "fused" in result:
+        fused_bench.print_table(result["fused"])
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    with open(out, "w") as fh:
+    tmp = out + ".tmp"
+    with open(tmp, "w") as fh:
         json.dump(result, fh, indent=2)
+    os.replace(tmp, out)
     print("wrote", out)
 
 

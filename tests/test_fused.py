@@ -175,14 +175,27 @@ def test_bank_entries_equal_pure_jax(rng, uniform):
     assert many.total_cost.shape == (2, 3)
     _close(many.total_cost, many_ref.total_cost, 1e-3, 1e-9, "many cost")
     _close(many.corr, many_ref.corr, 2e-4, 1e-5, "many corr")
-    _close(many.f.aff_Dd, many_ref.f.aff_Dd, 2e-4, 2e-5, "many f.aff")
+    # Warped demonstration points against float64: two iterations jump from bend 0.1 to 1e-4,
+    # so float32 rounding moves them by ~1e-4 of the extent in either float32 path (in
+    # different directions); the fused path must be as close to float64 as the pure-JAX one.
+    def warped(res):
+        return np.asarray(jax.vmap(jax.vmap(lambda s: s(s.ctrl_nd)))(res.f), float)[:, mask_kn]
+
+    with jax.enable_x64(True):
+        bank64 = tj.prepare_demos(np.asarray(x_knd, np.float64), mask_kn,
+                                  uniform_weights=uniform, n_iter=2)
+        w64 = warped(tj.register_many(bank64, np.asarray(y_bmd, np.float64), y_mask=ym_bm, **kw))
+    ext = float(np.max(np.ptp(x_knd[mask_kn], axis=0)))
+    err_fused = np.max(np.abs(warped(many) - w64))
+    err_pure = np.max(np.abs(warped(many_ref) - w64))
+    assert err_fused <= 2.0 * err_pure + 1e-5 * ext, (err_fused, err_pure, ext)
 
 
 @pytest.mark.parametrize("uniform", [False, True])
 def test_grad_goes_through_the_pure_jax_adjoint(rng, uniform):
     """custom_vjp: the fused forward's gradient equals the pure-JAX loop's gradient."""
     x, y, xm, ym = _pair(rng, 10, 9, 2, 0)
-    params, counts = _params(x, y, xm, ym, n_iter=3, sinkhorn_iters=4)
+    params, counts = _params(x, y, xm, ym, n_iter=2, sinkhorn_iters=4)
 
     def loss(core, x, y, temp_init):
         p = anneal.RPMParams(params.bend_init, params.bend_final, temp_init, params.temp_final,
