@@ -273,7 +273,7 @@ def print_table(result):
     print(f"\ndevice: {info['platform']} ({info['device']}), {info['cores']} cores, "
           f"jax {info['jax']}, {info['date']}")
     print("\n| case | variant | compile s | median ms | min ms | max ms | fits/s | "
-          "% matmul ceil. | % copy BW (est.) | vs pure |")
+          "% matmul ceil. | % copy BW (est.) | fused vs pure: warp/extent (single), cost rel. |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in result["rows"]:
         if "error" in r:

@@ -162,8 +162,12 @@ def test_bank_entries_equal_pure_jax(rng, uniform):
     tests = [_pair(rng, 11, 11, 0, 0)[0] * 1.01, _pair(rng, 9, 9, 0, 0)[0]]
     y_bmd, ym_bm, _ = tj.clouds.pad_clouds(tests, size=11)
     y_bmd = y_bmd.astype(np.float32)
-    kw = dict(n_iter=2, sinkhorn_iters=4)
-    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform, n_iter=2)
+    # a gentler schedule than the default (two iterations from bend 0.1 straight to 1e-4
+    # would leave the fits at float32's conditioning limit, ~1e-4 of the extent apart in
+    # either float32 path)
+    sched = dict(n_iter=2, bend_init=0.1, bend_final=1e-2)
+    kw = dict(sched, sinkhorn_iters=4, temp_final=1e-3)
+    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform, **sched)
     one = tj.register_to_demos(bank, y_bmd[0], y_mask=ym_bm[0], fused=True, fused_config=CFG,
                                **kw)
     one_ref = tj.register_to_demos(bank, y_bmd[0], y_mask=ym_bm[0], **kw)
@@ -175,20 +179,14 @@ def test_bank_entries_equal_pure_jax(rng, uniform):
     assert many.total_cost.shape == (2, 3)
     _close(many.total_cost, many_ref.total_cost, 1e-3, 1e-9, "many cost")
     _close(many.corr, many_ref.corr, 2e-4, 1e-5, "many corr")
-    # Warped demonstration points against float64: two iterations jump from bend 0.1 to 1e-4,
-    # so float32 rounding moves them by ~1e-4 of the extent in either float32 path (in
-    # different directions); the fused path must be as close to float64 as the pure-JAX one.
-    def warped(res):
-        return np.asarray(jax.vmap(jax.vmap(lambda s: s(s.ctrl_nd)))(res.f), float)[:, mask_kn]
 
-    with jax.enable_x64(True):
-        bank64 = tj.prepare_demos(np.asarray(x_knd, np.float64), mask_kn,
-                                  uniform_weights=uniform, n_iter=2)
-        w64 = warped(tj.register_many(bank64, np.asarray(y_bmd, np.float64), y_mask=ym_bm, **kw))
+    def warped(res, side):
+        pts = np.asarray(jax.vmap(jax.vmap(lambda s: s(s.ctrl_nd)))(getattr(res, side)), float)
+        return pts[:, mask_kn] if side == "f" else np.moveaxis(pts, 1, 2)[ym_bm]
+
     ext = float(np.max(np.ptp(x_knd[mask_kn], axis=0)))
-    err_fused = np.max(np.abs(warped(many) - w64))
-    err_pure = np.max(np.abs(warped(many_ref) - w64))
-    assert err_fused <= 2.0 * err_pure + 1e-5 * ext, (err_fused, err_pure, ext)
+    for side in ("f", "g"):
+        _close(warped(many, side), warped(many_ref, side), 0.0, 5e-5 * ext, f"many {side}(p)")
 
 
 @pytest.mark.parametrize("uniform", [False, True])
