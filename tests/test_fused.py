@@ -153,9 +153,7 @@ def test_public_fused_entry_matches_float64_reference(rng):
     _close(res.cost, ref["cost"], 1e-2, 1e-9, "cost")
 
 
-@pytest.mark.parametrize("uniform", [False, True])
-def test_bank_entries_equal_pure_jax(rng, uniform):
-    """register_to_demos / register_many with ``fused=True``: exact and uniform banks."""
+def _bank_case(rng, uniform):
     demos = [_pair(rng, n, n, 0, 0)[0] for n in (12, 10, 9)]
     x_knd, mask_kn, _ = tj.clouds.pad_clouds(demos, size=12)
     x_knd = x_knd.astype(np.float32)
@@ -168,12 +166,25 @@ def test_bank_entries_equal_pure_jax(rng, uniform):
     sched = dict(n_iter=2, bend_init=0.1, bend_final=1e-2)
     kw = dict(sched, sinkhorn_iters=4, temp_final=1e-3)
     bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform, **sched)
+    return bank, x_knd, mask_kn, y_bmd, ym_bm, kw
+
+
+@pytest.mark.parametrize("uniform", [False, True])
+def test_register_to_demos_fused_equals_pure_jax(rng, uniform):
+    bank, _, _, y_bmd, ym_bm, kw = _bank_case(rng, uniform)
     one = tj.register_to_demos(bank, y_bmd[0], y_mask=ym_bm[0], fused=True, fused_config=CFG,
                                **kw)
     one_ref = tj.register_to_demos(bank, y_bmd[0], y_mask=ym_bm[0], **kw)
     assert one.total_cost.shape == (3,)
     _close(one.total_cost, one_ref.total_cost, 1e-3, 1e-9, "to_demos cost")
     _close(one.corr, one_ref.corr, 2e-4, 1e-5, "to_demos corr")
+    _close(one.g.aff_Dd, one_ref.g.aff_Dd, 2e-4, 2e-5, "to_demos g.aff")
+
+
+@pytest.mark.parametrize("uniform", [False, True])
+def test_register_many_fused_equals_pure_jax(rng, uniform):
+    """A (2 tests, 3 demos) batch, padded demonstrations and tests, exact and uniform banks."""
+    bank, x_knd, mask_kn, y_bmd, ym_bm, kw = _bank_case(rng, uniform)
     many = tj.register_many(bank, y_bmd, y_mask=ym_bm, fused=True, fused_config=CFG, **kw)
     many_ref = tj.register_many(bank, y_bmd, y_mask=ym_bm, **kw)
     assert many.total_cost.shape == (2, 3)
