@@ -353,6 +353,9 @@ def main(argv=None):
     parser.add_argument("--sizes", default=None, help="comma-separated N of the scaling case")
     parser.add_argument("--fused-configs", default="32x4",
                         help="fused case: tile x warps, comma-separated")
+    parser.add_argument("--fused-cases", default=None,
+                        help="fused case: its sub-cases (default ceilings,single,accuracy,bank,"
+                        "uniform,many; without many under --quick)")
     args = parser.parse_args(argv)
     gpu = jax.devices()[0].platform != "cpu"
     if args.cases is None:
@@ -409,6 +412,8 @@ def main(argv=None):
         fused_cases = ("ceilings", "single", "bank", "uniform", "many", "accuracy")
         if args.quick:
             fused_cases = ("ceilings", "single", "bank", "uniform", "accuracy")
+        if args.fused_cases:
+            fused_cases = tuple(args.fused_cases.split(","))
         partial = os.path.splitext(out)[0] + "_fused_partial.json"
         result["fused"] = fused_bench.run_all(configs=configs, repeat=repeat, cases=fused_cases,
                                               chunk=args.chunk or 64,
