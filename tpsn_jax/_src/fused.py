@@ -24,9 +24,9 @@ What is fused, and why
   arithmetic).  The system is not symmetric (the rotation term couples it
   through ``Z R``, and weights can be exactly 0), so a Cholesky or a
   fixed-count CG needs a reformulation that squares or rescales the kernel
-  matrix; an in-kernel pivoted LU of a ``154 x 154`` matrix in Triton's
-  block model (no dynamic indexing of register tensors) is several times
-  slower per SM than the cuBLAS batched LU.  :func:`tps_rpm_bij_fused` thus
+  matrix, and an in-kernel pivoted LU of a ``154 x 154`` matrix does not
+  fit Triton's block model (no dynamic indexing of register tensors; not
+  attempted).  :func:`tps_rpm_bij_fused` thus
   runs one fused E-step kernel plus the library's own LU solve
   (:func:`tpsn_jax._src.tps.solve_tps_system`) per iteration: the same
   system, solved the same way.
