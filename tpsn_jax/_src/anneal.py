@@ -173,19 +173,52 @@ class RPMParams:
     outlier_frac: jax.Array
 
 
-def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters):
+def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters, prior=None):
     n, m = log_p_nm.shape
     dt = log_p_nm.dtype
+    prior = params.outlier_prior if prior is None else prior
     return assign.outlier_sinkhorn_full(
-        log_p_nm, jnp.full((n,), params.outlier_prior, dt), jnp.full((m,), params.outlier_prior, dt),
+        log_p_nm, jnp.full((n,), prior, dt), jnp.full((m,), prior, dt),
         params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
+
+
+def translation_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats=None, y_stats=None):
+    """Median alignment without the per-axis scale: ``(ones_d, med_y - med_x)``.
+
+    The reference's per-axis extent ratio (:func:`median_scale_init`) is
+    undefined-to-wild on a nearly flat cloud (a sheet: its thickness is noise)
+    and biased by occlusion and outliers; in jointly normalised coordinates
+    (:func:`tpsn_jax.register`) the two clouds already share one scale.
+    """
+    _, med_x = cloud_stats(x_nd, x_mask_n) if x_stats is None else x_stats
+    _, med_y = cloud_stats(y_md, y_mask_m) if y_stats is None else y_stats
+    return jnp.ones_like(med_x), med_y - med_x
+
+
+INITS = {"median_scale": median_scale_init, "translation": translation_init}
+
+
+def median_spacing(p_nd, mask_n):
+    """Median nearest-neighbour distance of a masked cloud (traceable; ``(n, n)`` memory).
+
+    Returns 0 for fewer than two valid points.
+    """
+    d2_nn = kernels.pairwise_sqdist(p_nd, p_nd)
+    n = p_nd.shape[0]
+    off = mask_n[:, None] & mask_n[None, :] & ~jnp.eye(n, dtype=bool)
+    big = jnp.asarray(jnp.finfo(p_nd.dtype).max, p_nd.dtype)
+    nearest_n = jnp.min(jnp.where(off, d2_nn, big), axis=1)
+    ok_n = mask_n & (nearest_n < big)
+    med = masked_median(nearest_n, ok_n)
+    return jnp.where(jnp.any(ok_n), jnp.sqrt(jnp.maximum(med, 0.0)), jnp.zeros_like(med))
 
 
 def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, *,
                  n_iter: int, em_iter: int, sinkhorn_iters: int,
                  bidirectional: bool, sys_f=None, sys_g=None, x_stats=None,
                  y_stats=None, uniform_weights: bool = False, proj_f=None,
-                 proj_g=None, remat: bool = False) -> RegistrationResult:
+                 proj_g=None, remat: bool = False, prior_t=None,
+                 init: str = "median_scale") -> RegistrationResult:
     """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated.
 
     ``sys_f``/``sys_g`` (:func:`tps.prepare_tps_system` of ``x``/``y`` with
@@ -198,6 +231,11 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     depend on the targets only through a fixed affine map per iteration, which
     ``proj_f``/``proj_g`` may pass precomputed (``(g_tNn, h_tNd)`` stacked over
     the ``n_iter`` iterations, :func:`tps.tps_projection` of the bend schedule).
+
+    ``prior_t`` (``(n_iter,)``, optional) replaces ``params.outlier_prior`` by
+    one outlier prior per outer iteration; ``init`` (static) names the initial
+    affine map (:data:`INITS`: the reference's ``"median_scale"``, or
+    ``"translation"``).  The defaults are the reference algorithm.
     """
     if (proj_f is not None or proj_g is not None) and not uniform_weights:
         raise ValueError("proj_f / proj_g need uniform_weights=True")
@@ -209,7 +247,9 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     n_valid = jnp.sum(x_mask_n.astype(dt))
     m_valid = jnp.sum(y_mask_m.astype(dt))
 
-    scale_d, trans_d = median_scale_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats, y_stats)
+    if init not in INITS:
+        raise ValueError(f"init must be one of {tuple(INITS)}, got {init!r}")
+    scale_d, trans_d = INITS[init](x_nd, y_md, x_mask_n, y_mask_m, x_stats, y_stats)
     f0 = tps.affine_spline(x_nd, jnp.diag(scale_d), trans_d)
     g0 = tps.affine_spline(y_md, jnp.diag(1.0 / scale_d), -trans_d / scale_d)
     if sys_f is None:
@@ -225,7 +265,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
             return tps.apply_projection(system, proj, targ)
         return tps.solve_tps_system(system, targ, wt, bend)
 
-    def em_step(carry, bend, temp, pf, pg):
+    def em_step(carry, bend, temp, pf, pg, prior_i):
         # fx_nd = f(x), gy_md = g(y): the values of the last refit (one Gram product per fit)
         f, g, fx_nd, gy_md = carry[0], carry[1], carry[5], carry[6]
         fwd_nm = kernels.pairwise_sqdist(fx_nd, y_md)
@@ -235,7 +275,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
             log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
         else:
             log_p_nm = -fwd_nm / (2.0 * temp)
-        sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters)
+        sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters, prior_i)
         if uniform_weights:
             targ_nd, wt_n = uniform_targets(sk.corr_nm, y_md, fx_nd, x_mask_n)
         else:
@@ -257,8 +297,9 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
         return (f, g, sk.corr_nm, cost, sk.col_error, fx_nd, gy_md)
 
     def outer(carry, sched):
-        bend, temp, pf, pg = sched
-        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, pf, pg), carry)
+        bend, temp, pf, pg, prior_i = sched
+        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, pf, pg, prior_i),
+                                  carry)
         f, g, corr, cost, err = carry[:5]
         return carry, RPMTrace(temp, bend, cost, err)
 
@@ -270,7 +311,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
             jnp.zeros((), dt), fx0_nd, gy0_md)
     (f, g, corr, cost, _, _, _), trace = jax.lax.scan(outer, init,
-                                                      (bends_t, temps_t, proj_f, proj_g))
+                                                      (bends_t, temps_t, proj_f, proj_g, prior_t))
     return RegistrationResult(f, g, corr, cost, trace)
 
 
