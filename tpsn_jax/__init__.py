@@ -10,6 +10,8 @@ from tpsn_jax._src.anneal import RegistrationResult as RegistrationResult
 from tpsn_jax._src.anneal import RPMTrace as RPMTrace
 from tpsn_jax._src.anneal import tps_rpm as tps_rpm
 from tpsn_jax._src.anneal import tps_rpm_bij as tps_rpm_bij
+from tpsn_jax._src.anneal import tps_rpm_auto as tps_rpm_auto
+from tpsn_jax._src.anneal import AUTO_DEFAULTS as AUTO_DEFAULTS
 from tpsn_jax._src.assign import outlier_sinkhorn as outlier_sinkhorn
 from tpsn_jax._src.checks import checked as checked
 from tpsn_jax._src.dtw import DTWResult as DTWResult

@@ -495,3 +495,159 @@ def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_in
 
 tps_rpm.__doc__ += _COMMON_ARGS
 tps_rpm_bij.__doc__ += _COMMON_ARGS
+
+
+# ---- the robust, unit-free TPS-RPM behind ``register(method="auto")`` ----------------------------
+def unit_box(x_nd, y_md, x_mask_n, y_mask_m):
+    """Centre and side of the masked union's bounding box: ``(c_d, s)`` (``s > 0``)."""
+    pts = jnp.concatenate([x_nd, y_md])
+    mask = jnp.concatenate([x_mask_n, y_mask_m])[:, None]
+    big = jnp.asarray(jnp.finfo(pts.dtype).max, pts.dtype)
+    lo = jnp.min(jnp.where(mask, pts, big), axis=0)
+    hi = jnp.max(jnp.where(mask, pts, -big), axis=0)
+    side = jnp.max(hi - lo)
+    side = jnp.where(side > 0, side, jnp.ones_like(side))
+    return 0.5 * (lo + hi), side
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class AutoParams:
+    """Continuous hyper-parameters of :func:`tps_rpm_auto`, in unit-box units.
+
+    Attributes:
+      bend_init, bend_final: bending-coefficient schedule (log-spaced).
+      temp_init: first temperature (squared unit-box lengths: a fraction of
+        the union's largest side squared).
+      temp_spacing: the last temperature is ``temp_spacing * h^2``, ``h`` the
+        larger of the two clouds' median nearest-neighbour spacings.
+      rot_d: ``(d,)`` rotation coefficients.
+      outlier_prior: outlier prior at the last temperature.
+      prior_power: the prior of iteration ``t`` is
+        ``min(1, outlier_prior * (T_t / T_final) ** prior_power)``; with
+        ``d / 2`` it follows the Gaussian normalisation of a uniform outlier
+        component (CPD's ``w``): the prior relative to one match's
+        ``exp(-r^2 / 2T)`` grows like ``T^{d/2}``.
+      outlier_frac: outlier marginal fraction of the Sinkhorn (``1``: the
+        outlier row and column can take any number of points, so the
+        outlier fraction is estimated by the balancing, not fixed).
+    """
+
+    bend_init: jax.Array
+    bend_final: jax.Array
+    temp_init: jax.Array
+    temp_spacing: jax.Array
+    rot_d: jax.Array
+    outlier_prior: jax.Array
+    prior_power: jax.Array
+    outlier_frac: jax.Array
+
+
+def auto_schedule(xu_nd, yu_md, x_mask_n, y_mask_m, hp: AutoParams, n_iter: int):
+    """``(temp_init, temp_final, prior_t)`` of :func:`tps_rpm_auto` for clouds in the unit box."""
+    dt = xu_nd.dtype
+    h = jnp.maximum(median_spacing(xu_nd, x_mask_n), median_spacing(yu_md, y_mask_m))
+    tiny = jnp.asarray(1e-12, dt)
+    temp_final = jnp.maximum(hp.temp_spacing * h * h, tiny)
+    temp_init = jnp.maximum(hp.temp_init, temp_final)
+    temps_t = loglinspace(temp_init, temp_final, n_iter)
+    log_prior_t = jnp.log(hp.outlier_prior) + hp.prior_power * jnp.log(temps_t / temp_final)
+    return temp_init, temp_final, jnp.exp(jnp.minimum(log_prior_t, 0.0))
+
+
+def tps_rpm_auto_core(x_nd, y_md, x_mask_n, y_mask_m, hp: AutoParams, *, n_iter: int,
+                      em_iter: int, sinkhorn_iters: int, bidirectional: bool,
+                      init: str = "translation") -> RegistrationResult:
+    """Traceable :func:`tps_rpm_auto` (arguments validated)."""
+    c, s = unit_box(x_nd, y_md, x_mask_n, y_mask_m)
+    xu, yu = (x_nd - c[None, :]) / s, (y_md - c[None, :]) / s
+    temp_init, temp_final, prior_t = auto_schedule(xu, yu, x_mask_n, y_mask_m, hp, n_iter)
+    params = RPMParams(hp.bend_init, hp.bend_final, temp_init, temp_final, hp.rot_d,
+                       hp.outlier_prior, hp.outlier_frac)
+    res = tps_rpm_core(xu, yu, x_mask_n, y_mask_m, params, None, n_iter=n_iter, em_iter=em_iter,
+                       sinkhorn_iters=sinkhorn_iters, bidirectional=bidirectional,
+                       prior_t=prior_t, init=init)
+    f = denormalize_box(res.f, c, s)
+    g = None if res.g is None else denormalize_box(res.g, c, s)
+    return RegistrationResult(f, g, res.corr, res.cost, res.trace)
+
+
+def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline:
+    """``p -> s f((p - c) / s) + c`` rewritten exactly on the original centres."""
+    return denormalize_spline(f, centre, side)
+
+
+_auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
+    "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init"))
+
+# Chosen on the tuning set of benchmarks/accuracy.py (--tune); scored on its separate test set.
+AUTO_DEFAULTS = dict(n_iter=20, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-4,
+                     temp_init=0.03, temp_spacing=1.0, rot_coef=1e-4, outlier_prior=0.1,
+                     prior_power=0.0, outlier_frac=1.0, bidirectional=True, init="translation")
+
+
+def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
+                 em_iter=AUTO_DEFAULTS["em_iter"], bend_init=AUTO_DEFAULTS["bend_init"],
+                 bend_final=AUTO_DEFAULTS["bend_final"], temp_init=AUTO_DEFAULTS["temp_init"],
+                 temp_spacing=AUTO_DEFAULTS["temp_spacing"], rot_coef=AUTO_DEFAULTS["rot_coef"],
+                 outlier_prior=AUTO_DEFAULTS["outlier_prior"],
+                 prior_power=AUTO_DEFAULTS["prior_power"],
+                 outlier_frac=AUTO_DEFAULTS["outlier_frac"],
+                 sinkhorn_iters=AUTO_DEFAULTS["sinkhorn_iters"],
+                 bidirectional=AUTO_DEFAULTS["bidirectional"],
+                 init=AUTO_DEFAULTS["init"]) -> RegistrationResult:
+    r"""Unit-free, outlier-robust TPS-RPM: the algorithm behind ``register(method="auto")``.
+
+    The two clouds are mapped together to the unit box (centre and largest
+    side of the union's bounding box), registered there by :func:`tps_rpm`'s
+    annealing, and the warps are rewritten exactly on the original
+    coordinates, so the result does not depend on the clouds' units or
+    placement.  What differs from the reference defaults, each chosen on a
+    tuning set of synthetic clouds (``benchmarks/accuracy.py``):
+
+    * the last temperature follows the clouds' sampling density:
+      ``T_final = temp_spacing * h^2``, ``h`` the larger median
+      nearest-neighbour spacing (in unit-box units);
+    * the outlier row and column take any number of points
+      (``outlier_frac=1``): the outlier fraction is estimated by the balancing
+      against the prior, not fixed at 1 %;
+    * the outlier prior may follow the temperature (``prior_power``);
+    * the initial map is the median translation (``init="translation"``);
+      the reference's per-axis extent ratio is wild on flat clouds;
+    * the rotation coefficient is uniform.
+
+    Args:
+      x, y, x_mask, y_mask, n_iter, em_iter, sinkhorn_iters: as in
+        :func:`tps_rpm`.
+      bend_init, bend_final: bending schedule in unit-box units.
+      temp_init: first temperature in squared unit-box lengths.
+      temp_spacing: ``T_final / h^2``.
+      rot_coef: scalar or ``(d,)``, unit-box units.
+      outlier_prior, prior_power, outlier_frac: see :class:`AutoParams`.
+      bidirectional: fit ``g: y -> x`` too (static).
+      init: ``"translation"`` or ``"median_scale"`` (static).
+
+    Returns:
+      A :class:`RegistrationResult` in the caller's units, except ``cost``
+      and ``trace`` (unit-box units).
+    """
+    x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
+    n, d = x_nd.shape
+    dt = x_nd.dtype
+    x_mask_n = validate.mask(x_mask, n, "x_mask")
+    y_mask_m = validate.mask(y_mask, y_md.shape[0], "y_mask")
+    counts = dict(n_iter=validate.count(n_iter, "n_iter"),
+                  em_iter=validate.count(em_iter, "em_iter"),
+                  sinkhorn_iters=validate.count(sinkhorn_iters, "sinkhorn_iters"))
+    bend_init, bend_final = validate.schedule(bend_init, bend_final, "bend", dt)
+    if init not in INITS:
+        raise ValueError(f"init must be one of {tuple(INITS)}, got {init!r}")
+    hp = AutoParams(bend_init, bend_final,
+                    validate.positive_scalar(temp_init, "temp_init", dt),
+                    validate.positive_scalar(temp_spacing, "temp_spacing", dt),
+                    validate.rot_coef(rot_coef, d, dt),
+                    validate.positive_scalar(outlier_prior, "outlier_prior", dt),
+                    validate.scalar(prior_power, "prior_power", dt, positive=False),
+                    validate.positive_scalar(outlier_frac, "outlier_frac", dt))
+    return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
+                     init=init, **counts)

@@ -1,0 +1,416 @@
+"""Registration accuracy on synthetic clouds with a known warp: ``tj.register`` against CPD.
+
+Protocol (fixed before any score was looked at; the tuning set and the test set are disjoint):
+
+* **Families** (base units metres; ``--units mm`` multiplies every coordinate by 1000):
+  ``rope`` (3-D: a smooth random curve ~0.6 m long on a table, points on a 1 cm tube around
+  it), ``towel`` (3-D: a 0.5 x 0.35 m sheet with 5 mm wrinkles, nearly flat), ``patch`` (3-D: a
+  0.4 x 0.4 m height field with three 4-8 cm bumps), ``contour`` (2-D: a closed curve
+  ``r = 0.2 (1 + sum_k a_k cos(k t + phi_k))``, k = 2..5, the shape family of the TPS-RPM / CPD
+  2-D benchmarks).  Shapes come from the seed.
+* **Warp**: a rotation about the vertical axis (|angle| < 0.35 rad) and, in 3-D, a tilt about a
+  horizontal axis (< 0.1 rad), a translation (< 5 % of the diagonal), and four Gaussian bumps of
+  amplitude 6 % and width 25 % of the source's bounding-box diagonal.
+* **Test cloud**: the warped source points with Gaussian noise of 0.2 % of the diagonal (the
+  protocol of the TPS-RPM and CPD papers: the points correspond, their order is shuffled);
+  **occlusion** removes the fraction ``occ`` of them nearest to a random one (a missing chunk);
+  **outliers** add ``out * (kept points)`` points uniform in the warped cloud's bounding box
+  grown by 5 % of each side.
+* **Score**: RMSE over *all* source points of ``f(x_i) - warp(x_i)`` (the occluded part
+  included) as % of the warped source's bounding-box diagonal; wall time per registration.
+  **Floor**: a TPS fit with the *known* correspondences ``x_i -> warp(x_i) + noise`` over the
+  source points whose true image was not occluded (best of four bends in the unit box).
+* **Tuning set** (``--set tune``; the only set the defaults of ``register(method="auto")`` were
+  chosen on): seeds 100+, conditions clean, 20 % outliers, 20 % occlusion, 5 % outliers + 20 %
+  occlusion, n in {150, 400}, metres.  **Test set** (``--set test``, the default): seeds 0+,
+  conditions clean, 10 % outliers, 10 % occlusion, 10 % + 10 % ("hard"), n in {100, 500, 2000}
+  (2000: one seed), metres and millimetres.
+* **Methods**: ``register()`` with no argument (``auto``), the lfd algorithm with lfd defaults
+  in the caller's units (``tps_rpm_bij``: what ``register()`` ran before), and with
+  ``--cpd-python`` (an interpreter with pycpd and probreg) in a subprocess, CPD: pycpd
+  deformable and rigid + deformable (``w = 0`` and ``w = 0.1``), probreg nonrigid and
+  rigid + nonrigid (defaults; 2-D clouds embedded at z = 0 for probreg's 3-D rigid step).
+  CPD gets each cloud normalised to zero mean and unit RMS radius (the CPD paper's
+  normalisation) and its result mapped back, so its library defaults (``beta = 2``) are in
+  the units they were designed for and CPD is unit-invariant.
+
+``python benchmarks/accuracy.py [--set test|tune] [--cpd-python PY] [--quick]`` prints a table
+and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/accuracy``).
+``--tune`` runs the tuning sweep over ``tps_rpm_auto``'s hyper-parameters on the tuning set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+FAMILIES = ("rope", "towel", "patch", "contour")
+TEST_CONDITIONS = {"clean": (0.0, 0.0), "outliers": (0.1, 0.0), "occlusion": (0.0, 0.1),
+                   "hard": (0.1, 0.1)}
+TUNE_CONDITIONS = {"clean": (0.0, 0.0), "outliers": (0.2, 0.0), "occlusion": (0.0, 0.2),
+                   "hard": (0.05, 0.2)}
+NOISE = 0.002  # of the diagonal
+
+
+# ---- shapes ---------------------------------------------------------------------------------
+def _sample_curve(curve, n, rng, dense=4000):
+    t = np.linspace(0.0, 1.0, dense)
+    pts = curve(t)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)]) / np.sum(seg)
+    return curve(np.interp(rng.uniform(size=n), arc, t))
+
+
+def shape_params(family, seed):
+    rng = np.random.default_rng(10_000 + seed)
+    if family == "rope":
+        return dict(k=rng.uniform(0.8, 1.8, 2), phi=rng.uniform(0, 2 * np.pi, 3),
+                    amp=rng.uniform(0.06, 0.14, 2))
+    if family == "towel":
+        return dict(k=rng.uniform(2.0, 5.0, 2), phi=rng.uniform(0, 2 * np.pi, 2))
+    if family == "patch":
+        return dict(c=rng.uniform(-0.15, 0.15, (3, 2)), h=rng.uniform(0.04, 0.08, 3)
+                    * rng.choice([-1, 1], 3), w=rng.uniform(0.06, 0.12, 3))
+    if family == "contour":
+        return dict(a=rng.uniform(0.02, 0.12, 4) / np.arange(2, 6) * 2,
+                    phi=rng.uniform(0, 2 * np.pi, 4))
+    raise ValueError(family)
+
+
+def sample_shape(family, p, n, rng):
+    """``n`` points of the shape with parameters ``p`` (metres)."""
+    if family == "rope":
+        def curve(s):
+            return np.stack([0.6 * (s - 0.5),
+                             p["amp"][0] * np.sin(2 * np.pi * p["k"][0] * s + p["phi"][0]),
+                             0.02 + 0.03 * p["amp"][1] * np.sin(2 * np.pi * p["k"][1] * s
+                                                                + p["phi"][1])], axis=1)
+        centre = _sample_curve(curve, n, rng)
+        off = rng.normal(size=(n, 3))
+        return centre + 0.01 * off / np.linalg.norm(off, axis=1, keepdims=True)
+    if family == "towel":
+        u = rng.uniform([-0.25, -0.175], [0.25, 0.175], (n, 2))
+        z = 0.005 * np.sin(2 * np.pi * p["k"][0] * u[:, 0] + p["phi"][0]) * np.cos(
+            2 * np.pi * p["k"][1] * u[:, 1] + p["phi"][1])
+        return np.column_stack([u, z])
+    if family == "patch":
+        u = rng.uniform(-0.2, 0.2, (n, 2))
+        z = sum(h * np.exp(-np.sum((u - c) ** 2, axis=1) / (2 * w * w))
+                for c, h, w in zip(p["c"], p["h"], p["w"]))
+        return np.column_stack([u, z])
+    if family == "contour":
+        def curve(s):
+            t = 2 * np.pi * s
+            r = 0.2 * (1 + sum(a * np.cos(k * t + f) for a, k, f in zip(p["a"], range(2, 6),
+                                                                        p["phi"])))
+            return np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
+        return _sample_curve(curve, n, rng)
+    raise ValueError(family)
+
+
+def diagonal(p):
+    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
+
+
+class Warp:
+    """The known smooth warp of a case (metres, fixed by the seed)."""
+
+    def __init__(self, x, seed):
+        rng = np.random.default_rng(20_000 + seed)
+        d = x.shape[1]
+        diag = diagonal(x)
+        self.c = 0.5 * (x.max(axis=0) + x.min(axis=0))
+        a = rng.uniform(-0.35, 0.35)
+        rot = np.eye(d)
+        rot[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        if d == 3:
+            axis = np.array([np.cos(b := rng.uniform(0, 2 * np.pi)), np.sin(b), 0.0])
+            tilt = rng.uniform(-0.1, 0.1)
+            kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            rot = (np.eye(3) + np.sin(tilt) * kx + (1 - np.cos(tilt)) * kx @ kx) @ rot
+        self.rot = rot
+        self.t = rng.uniform(-0.05, 0.05, d) * diag
+        lo, hi = x.min(axis=0), x.max(axis=0)
+        self.bumps = [(rng.uniform(lo, hi), rng.normal(size=d)) for _ in range(4)]
+        self.bumps = [(b, 0.06 * diag * v / np.linalg.norm(v)) for b, v in self.bumps]
+        self.width = 0.25 * diag
+
+    def __call__(self, p):
+        out = (p - self.c) @ self.rot.T + self.c + self.t
+        for b, v in self.bumps:
+            out = out + np.exp(-np.sum((p - b) ** 2, axis=1) / (2 * self.width ** 2))[:, None] * v
+        return out
+
+
+def make_case(family, n, outliers, occlusion, seed, units="m"):
+    """One registration problem.  Returns a dict of float64 arrays in ``units``."""
+    p = shape_params(family, seed)
+    rng = np.random.default_rng(seed * 7919 + FAMILIES.index(family))
+    x = sample_shape(family, p, n, rng)
+    warp = Warp(x, seed)
+    truth = warp(x)
+    diag = diagonal(truth)
+    noisy_truth = truth + rng.normal(scale=NOISE * diag, size=truth.shape)
+    y = noisy_truth
+    visible_x = np.ones(n, bool)
+    if occlusion > 0:
+        centre = truth[rng.integers(n)]
+        d2 = np.sum((truth - centre) ** 2, axis=1)
+        visible_x = d2 > np.sort(d2)[int(round(occlusion * n)) - 1]
+        y = noisy_truth[visible_x]
+    if outliers > 0:
+        lo, hi = truth.min(axis=0), truth.max(axis=0)
+        grow = 0.05 * (hi - lo)
+        y = np.concatenate([y, rng.uniform(lo - grow, hi + grow, (int(round(outliers * len(y))),
+                                                                  y.shape[1]))])
+    y = y[rng.permutation(len(y))]
+    scale = 1000.0 if units == "mm" else 1.0
+    return dict(x=x * scale, y=y * scale, truth=truth * scale, noisy_truth=noisy_truth * scale,
+                visible=visible_x, diag=diag * scale)
+
+
+def rmse_pct(warped, case):
+    err = np.sqrt(np.mean(np.sum((np.asarray(warped, float) - case["truth"]) ** 2, axis=1)))
+    return 100.0 * err / case["diag"]
+
+
+def case_grid(which, quick=False):
+    """``(family, condition, n, seed, units)`` tuples of a set."""
+    out = []
+    if which == "tune":
+        for fam, cond, n, seed in itertools.product(FAMILIES, TUNE_CONDITIONS, (150, 400),
+                                                    (100, 101)):
+            out.append((fam, cond, n, seed, "m"))
+        return out[::4] if quick else out
+    sizes = (100, 500) if quick else (100, 500, 2000)
+    for fam, cond, n, units in itertools.product(FAMILIES, TEST_CONDITIONS, sizes, ("m", "mm")):
+        seeds = (0,) if (n == 2000 or quick) else (0, 1)
+        for seed in seeds:
+            out.append((fam, cond, n, seed, units))
+    return out
+
+
+def build(spec):
+    fam, cond, n, seed, units = spec
+    levels = (TUNE_CONDITIONS if seed >= 100 else TEST_CONDITIONS)[cond]
+    return make_case(fam, n, levels[0], levels[1], seed, units)
+
+
+# ---- our methods --------------------------------------------------------------------------
+def run_ours(case, method, **kw):
+    import jax
+
+    import tpsn_jax as tj
+
+    x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+    if method == "register":
+        fn = lambda: tj.register(x, y, **kw)
+        warp = lambda r: r.transform(x)
+    elif method == "tps_rpm_bij":
+        fn = lambda: tj.tps_rpm_bij(x, y, **kw)
+        warp = lambda r: r.f(x)
+    elif method == "auto":
+        fn = lambda: tj.tps_rpm_auto(x, y, **kw)
+        warp = lambda r: r.f(x)
+    else:
+        raise ValueError(method)
+    t0 = time.perf_counter()
+    res = fn()
+    out = np.asarray(jax.block_until_ready(warp(res)))
+    return out, time.perf_counter() - t0
+
+
+def floor(case):
+    import tpsn_jax as tj
+
+    vis = case["visible"]
+    x = case["x"][vis].astype(np.float32)
+    y = case["noisy_truth"][vis].astype(np.float32)
+    best = np.inf
+    for bend in (1e-5, 1e-4, 1e-3, 1e-2):
+        reg = tj.register(x, y, method="tps", bend_coef=bend)
+        best = min(best, rmse_pct(reg.transform(case["x"].astype(np.float32)), case))
+    return best
+
+
+# ---- CPD in another interpreter -------------------------------------------------------------
+CPD_VARIANTS = ("pycpd D", "pycpd RD", "pycpd D w=0.1", "pycpd RD w=0.1", "probreg D",
+                "probreg RD")
+_CPD_SCRIPT = r"""
+import json, sys, time, numpy as np
+data = np.load(sys.argv[1])
+variants = json.loads(sys.argv[2])
+out = {}
+
+def norm(p):
+    c = p.mean(axis=0)
+    s = np.sqrt(np.mean(np.sum((p - c) ** 2, axis=1)))
+    return (p - c) / s, c, s
+
+def pycpd_run(x, y, rigid, w):
+    from pycpd import DeformableRegistration, RigidRegistration
+    if rigid:
+        x, _ = RigidRegistration(X=y, Y=x, w=w).register()
+    ty, _ = DeformableRegistration(X=y, Y=x, w=w).register()
+    return ty
+
+def probreg_run(x, y, rigid):
+    from probreg import cpd
+    d = x.shape[1]
+    if rigid:
+        x3 = np.column_stack([x, np.zeros(len(x))]) if d == 2 else x
+        y3 = np.column_stack([y, np.zeros(len(y))]) if d == 2 else y
+        tf, _, _ = cpd.registration_cpd(x3, y3, tf_type_name="rigid")
+        x = np.asarray(tf.transform(x3))[:, :d]
+    tf, _, _ = cpd.registration_cpd(x, y, tf_type_name="nonrigid")
+    return np.asarray(tf.transform(x))
+
+for key in sorted({k.rsplit("/", 1)[0] for k in data.files}):
+    x, y = data[key + "/x"], data[key + "/y"]
+    xn, _, _ = norm(x)
+    yn, cy, sy = norm(y)
+    for v in variants:
+        t0 = time.perf_counter()
+        try:
+            if v.startswith("pycpd"):
+                ty = pycpd_run(xn, yn, " RD" in v, 0.1 if "w=0.1" in v else 0.0)
+            else:
+                ty = probreg_run(xn, yn, " RD" in v)
+            out[key + "|" + v] = dict(warped=(ty * sy + cy).tolist(),
+                                      time_s=time.perf_counter() - t0)
+        except Exception as err:
+            out[key + "|" + v] = dict(error=repr(err)[:300])
+json.dump(out, open(sys.argv[3], "w"))
+"""
+
+
+def run_cpd(cases, python, variants=CPD_VARIANTS):
+    """``{(key, variant): (warped or None, time_s, error)}`` for ``cases = {key: case}``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        data, script, out = (os.path.join(tmp, f) for f in ("d.npz", "cpd.py", "out.json"))
+        np.savez(data, **{f"{k}/x": c["x"] for k, c in cases.items()},
+                 **{f"{k}/y": c["y"] for k, c in cases.items()})
+        with open(script, "w") as fh:
+            fh.write(_CPD_SCRIPT)
+        proc = subprocess.run([python, script, data, json.dumps(list(variants)), out],
+                              capture_output=True, text=True, timeout=6 * 3600)
+        if proc.returncode != 0:
+            raise RuntimeError(f"CPD subprocess failed: {proc.stderr[-800:]}")
+        raw = json.load(open(out))
+    res = {}
+    for key, val in raw.items():
+        k, v = key.split("|")
+        res[(k, v)] = ((np.asarray(val["warped"]) if "warped" in val else None),
+                       val.get("time_s"), val.get("error"))
+    return res
+
+
+def key_of(spec):
+    return "_".join(str(s) for s in spec)
+
+
+# ---- tuning: coordinate search over tps_rpm_auto's hyper-parameters on the tuning set ---------
+TUNE_GRID = (
+    ("temp_spacing", (0.1, 0.25, 0.5, 1.0)),
+    ("bend_final", (1e-4, 3e-4, 1e-3, 3e-3, 1e-2)),
+    ("bend_init", (0.03, 0.1, 0.3, 1.0)),
+    ("temp_init", (0.01, 0.03, 0.1)),
+    ("outlier_prior", (0.3, 0.1, 0.03, 0.01)),
+    ("prior_power", (0.0, 0.5, 1.5)),
+    ("outlier_frac", (0.1, 1.0)),
+    ("bidirectional", (True, False)),
+    ("init", ("translation", "median_scale")),
+    ("rot_coef", (1e-4, 1e-3, 1e-2)),
+)
+
+
+def _padded(case):
+    from tpsn_jax import clouds
+
+    x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+    px = clouds.pad_clouds([x], size=clouds.bucket_size(len(x)))
+    py = clouds.pad_clouds([y], size=clouds.bucket_size(len(y)))
+    return px.points[0], py.points[0], px.mask[0], py.mask[0]
+
+
+def score_setting(cases, setting):
+    """Geometric mean RMSE (% of the diagonal) of ``tps_rpm_auto(**setting)`` and per-case values."""
+    import jax
+
+    import tpsn_jax as tj
+
+    errs = []
+    for case, (x, y, mx, my) in cases:
+        res = tj.tps_rpm_auto(x, y, x_mask=mx, y_mask=my, **setting)
+        errs.append(rmse_pct(np.asarray(jax.block_until_ready(res.f(x)))[mx], case))
+    errs = np.asarray(errs)
+    return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
+
+
+def tune(out_dir, passes=2, quick=False):
+    """Greedy coordinate search (each factor in ``TUNE_GRID`` order, ``passes`` sweeps)."""
+    import tpsn_jax as tj
+
+    specs = case_grid("tune", quick)
+    cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
+    setting = {k: v for k, v in tj.AUTO_DEFAULTS.items() if k not in ("n_iter", "em_iter",
+                                                                       "sinkhorn_iters")}
+    log = []
+    best, errs = score_setting(cases, setting)
+    log.append(dict(setting=dict(setting), score=best, errors=errs))
+    print(f"start {best:.3f} {setting}", flush=True)
+    for p in range(passes):
+        for name, values in TUNE_GRID:
+            for v in values:
+                if v == setting[name]:
+                    continue
+                trial = dict(setting, **{name: v})
+                t0 = time.perf_counter()
+                score, errs = score_setting(cases, trial)
+                log.append(dict(setting=trial, score=score, errors=errs))
+                print(f"pass {p} {name}={v}: {score:.3f} (best {best:.3f}) "
+                      f"{time.perf_counter() - t0:.0f} s", flush=True)
+                if score < best:
+                    best, setting = score, trial
+            _write_json(os.path.join(out_dir, "tuning.json"), dict(
+                cases=[key_of(s) for s in specs], grid=[list(g) for g in TUNE_GRID],
+                chosen=setting, score=best, log=log))
+    print(f"chosen {best:.3f} {setting}", flush=True)
+    return setting
+
+
+def _write_json(path, obj):
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, default=float)
+    os.replace(tmp, path)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--set", choices=("test", "tune"), default="test")
+    parser.add_argument("--tune", action="store_true", help="run the tuning sweep (tuning set)")
+    parser.add_argument("--passes", type=int, default=2)
+    parser.add_argument("--cpd-python", default=None,
+                        help="a Python interpreter with pycpd and probreg (optional baselines)")
+    parser.add_argument("--quick", action="store_true", help="a quarter of the cases")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
+                                                      "accuracy"))
+    args = parser.parse_args(argv)
+    if args.tune:
+        tune(args.out, args.passes, args.quick)
+        return 0
+    return evaluate(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
