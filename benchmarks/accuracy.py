@@ -22,7 +22,7 @@ Protocol (fixed before any score was looked at; the tuning set and the test set 
   source points whose true image was not occluded (best of four bends in the unit box).
 * **Tuning set** (``--set tune``; the only set the defaults of ``register(method="auto")`` were
   chosen on): seeds 100+, conditions clean, 20 % outliers, 20 % occlusion, 5 % outliers + 20 %
-  occlusion, n in {150, 400}, metres.  **Test set** (``--set test``, the default): seeds 0+,
+  occlusion, n in {120, 250}, metres, one seed.  **Test set** (``--set test``, the default): seeds 0+,
   conditions clean, 10 % outliers, 10 % occlusion, 10 % + 10 % ("hard"), n in {100, 500, 2000}
   (2000: one seed), metres and millimetres.
 * **Methods**: ``register()`` with no argument (``auto``), the lfd algorithm with lfd defaults
@@ -186,8 +186,8 @@ def case_grid(which, quick=False):
     """``(family, condition, n, seed, units)`` tuples of a set."""
     out = []
     if which == "tune":
-        for fam, cond, n, seed in itertools.product(FAMILIES, TUNE_CONDITIONS, (150, 400),
-                                                    (100, 101)):
+        for fam, cond, n, seed in itertools.product(FAMILIES, TUNE_CONDITIONS, (120, 250),
+                                                    (100,)):
             out.append((fam, cond, n, seed, "m"))
         return out[::4] if quick else out
     sizes = (100, 500) if quick else (100, 500, 2000)
@@ -319,17 +319,18 @@ def key_of(spec):
 
 # ---- tuning: coordinate search over tps_rpm_auto's hyper-parameters on the tuning set ---------
 TUNE_GRID = (
-    ("temp_spacing", (0.1, 0.25, 0.5, 1.0)),
-    ("bend_final", (1e-4, 3e-4, 1e-3, 3e-3, 1e-2)),
-    ("bend_init", (0.03, 0.1, 0.3, 1.0)),
-    ("temp_init", (0.01, 0.03, 0.1)),
-    ("outlier_prior", (0.3, 0.1, 0.03, 0.01)),
-    ("prior_power", (0.0, 0.5, 1.5)),
+    ("temp_spacing", (0.03, 0.1, 0.3)),
+    ("bend_final", (1e-4, 1e-3, 1e-2)),
+    ("outlier_prior", (0.3, 0.1, 0.01)),
+    ("prior_power", (0.0, 1.5)),
     ("outlier_frac", (0.1, 1.0)),
     ("bidirectional", (True, False)),
     ("init", ("translation", "median_scale")),
-    ("rot_coef", (1e-4, 1e-3, 1e-2)),
+    ("temp_init", (0.01, 0.03, 0.1)),
+    ("bend_init", (0.03, 0.1, 0.3)),
+    ("rot_coef", (1e-4, 1e-2)),
 )
+TUNE_START = dict(temp_spacing=0.1)  # from a first, aborted pass on larger clouds (tuning set)
 
 
 def _padded(case):
@@ -355,7 +356,7 @@ def score_setting(cases, setting):
     return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
 
 
-def tune(out_dir, passes=2, quick=False):
+def tune(out_dir, passes=1, quick=False):
     """Greedy coordinate search (each factor in ``TUNE_GRID`` order, ``passes`` sweeps)."""
     import tpsn_jax as tj
 
@@ -363,6 +364,7 @@ def tune(out_dir, passes=2, quick=False):
     cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
     setting = {k: v for k, v in tj.AUTO_DEFAULTS.items() if k not in ("n_iter", "em_iter",
                                                                        "sinkhorn_iters")}
+    setting.update(TUNE_START)
     log = []
     best, errs = score_setting(cases, setting)
     log.append(dict(setting=dict(setting), score=best, errors=errs))
@@ -399,7 +401,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--set", choices=("test", "tune"), default="test")
     parser.add_argument("--tune", action="store_true", help="run the tuning sweep (tuning set)")
-    parser.add_argument("--passes", type=int, default=2)
+    parser.add_argument("--passes", type=int, default=1)
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd and probreg (optional baselines)")
     parser.add_argument("--quick", action="store_true", help="a quarter of the cases")

@@ -43,6 +43,8 @@ def _reg(method, **kw):
         normals = dict(source_normals=U, target_normals=V)
     elif method == "tpsn":
         normals = dict(source_normals=U, target_normals=U)
+    kw.setdefault("normalize", False)  # the functional API's (lfd's) units
+    kw.setdefault("pad", False)  # exact shapes: equal to the functional API to rounding
     return tj.register(X, target, method=method, **normals, **dict(opts, **kw))
 
 

@@ -12,7 +12,10 @@ writes a PNG.  ``--data`` takes any ``.npz`` with ``source`` and ``target``
 ``(n, 3)``/``(m, 3)`` arrays (and optionally ``truth``, the true warped source).
 
 ``tpsn-jax register SRC TGT [--method M] [--normals auto|file] --out warp.npz
-[--plot warp.png]`` registers two clouds or meshes and saves the warp;
+[--plot warp.png]`` registers two clouds or meshes and saves the warp (clouds
+are padded to size buckets, so each bucket compiles once; with
+``TPSN_JAX_CACHE=DIR`` the compiled programs persist across calls, see
+``_enable_compilation_cache``);
 ``tpsn-jax warp warp.npz POINTS --out OUT`` applies it to any points, clouds
 (normals included) or ``(t, 4, 4)`` poses; ``tpsn-jax toy2d`` compares TPS-RPM
 and TPSN-RPM on the paper's 2-D toy shapes.  Bad input exits with status 2 and
@@ -100,7 +103,10 @@ def _enable_compilation_cache():
     ``~/.cache/tpsn_jax``), where one episode program compiles for tens of
     seconds.  On CPU it is off unless ``TPSN_JAX_CACHE`` names a folder: XLA's
     CPU cache loader logs an error about CPU tuning features on every load.
-    ``TPSN_JAX_CACHE=""`` turns it off everywhere.
+    ``TPSN_JAX_CACHE=""`` turns it off everywhere.  Used by ``insertion``,
+    ``erase``, ``register`` and ``warp``: e.g. ``TPSN_JAX_CACHE=~/.cache/tpsn_jax
+    tpsn-jax register a.ply b.ply`` pays each size bucket's compile once, not
+    once per call.
     """
     import jax
 
@@ -216,6 +222,7 @@ def _progress(total, desc):
 
 
 def _register(args) -> int:
+    _enable_compilation_cache()
     import tpsn_jax as tj
     from tpsn_jax import clouds
 
@@ -253,7 +260,7 @@ def _register(args) -> int:
         kw["target_normals"] = kw.pop("target_normals") if isinstance(
             kw.get("target_normals"), np.ndarray) else _auto(y)
     t0 = time.perf_counter()
-    reg = tj.register(x, y, method=method, normalize=args.normalize, **kw)
+    reg = tj.register(x, y, method=method, normalize=not args.no_normalize, **kw)
     warped = np.asarray(reg.transform(x))
     elapsed = time.perf_counter() - t0
     bar.update()
@@ -292,6 +299,7 @@ def _warp(args) -> int:
 
     if not _os.path.isfile(args.warp):
         raise FileNotFoundError(f"no such file: {args.warp}")
+    _enable_compilation_cache()
     try:
         reg = tj.Registration.load(args.warp)
     except (OSError, KeyError) as err:
@@ -375,14 +383,17 @@ def add_ux_commands(sub) -> None:
                          "applies to any points.")
     reg.add_argument("source", help="source (demonstration) cloud or mesh")
     reg.add_argument("target", help="target (test) cloud or mesh")
-    reg.add_argument("--method", choices=METHODS, default="tps-rpm-bij", help="registration method")
+    reg.add_argument("--method", choices=METHODS, default="tps-rpm-bij",
+                     help="registration method (auto: the robust default of tj.register)")
     reg.add_argument("--normals", choices=("auto", "file"), default="auto",
                      help="normals for the normal methods: PCA estimates or the file's own")
     reg.add_argument("--n-points", type=int, default=None,
                      help="sample this many surface points from meshes (default: vertices)")
     reg.add_argument("--voxel", type=float, default=None, help="voxel-downsample first (file units)")
     reg.add_argument("--normalize", action="store_true",
-                     help="register in the unit box (clouds far from metre scale)")
+                     help="register in the unit box (the default; kept for old scripts)")
+    reg.add_argument("--no-normalize", action="store_true",
+                     help="run the method in the files' units (lfd's defaults assume metres)")
     reg.add_argument("--n-iter", type=int, default=None, help="annealing iterations")
     reg.add_argument("--out", default="warp.npz", help="warp file to write (.npz)")
     reg.add_argument("--plot", default=None, help="PNG figure to write (optional)")

@@ -631,6 +631,17 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
       A :class:`RegistrationResult` in the caller's units, except ``cost``
       and ``trace`` (unit-box units).
     """
+    x_nd, y_md, x_mask_n, y_mask_m, hp, counts = validate_auto_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_spacing,
+        rot_coef, outlier_prior, prior_power, outlier_frac, sinkhorn_iters, init)
+    return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
+                     init=init, **counts)
+
+
+def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
+                       temp_spacing, rot_coef, outlier_prior, prior_power, outlier_frac,
+                       sinkhorn_iters, init):
+    """Eager checks of :func:`tps_rpm_auto`'s arguments: ``(x, y, x_mask, y_mask, hp, counts)``."""
     x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
     n, d = x_nd.shape
     dt = x_nd.dtype
@@ -649,5 +660,4 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
                     validate.positive_scalar(outlier_prior, "outlier_prior", dt),
                     validate.scalar(prior_power, "prior_power", dt, positive=False),
                     validate.positive_scalar(outlier_frac, "outlier_frac", dt))
-    return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
-                     init=init, **counts)
+    return x_nd, y_md, x_mask_n, y_mask_m, hp, counts

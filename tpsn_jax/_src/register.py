@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import warnings
 from typing import Any, Optional
 
 import jax
@@ -37,12 +38,13 @@ import numpy as np
 from tpsn_jax._src import anneal, clouds, normal_anneal, normals, tps, trajectory, validate
 from tpsn_jax._src.linalg import einsum, mm
 
-METHODS = ("tps", "tps-rpm", "tps-rpm-bij", "tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
+METHODS = ("auto", "tps", "tps-rpm", "tps-rpm-bij", "tpsn", "tpsn-rpm", "tps-rpm-then-tpsn",
+           "tps-rpma")
 NORMAL_METHODS = ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
 KNOWN_CORRESPONDENCE = ("tps", "tpsn")
 
 _FUNCTIONS = {
-    "tps": tps.fit_tps, "tps-rpm": anneal.tps_rpm, "tps-rpm-bij": anneal.tps_rpm_bij,
+    "auto": anneal.tps_rpm_auto, "tps": tps.fit_tps, "tps-rpm": anneal.tps_rpm, "tps-rpm-bij": anneal.tps_rpm_bij,
     "tpsn": normals.fit_tpsn, "tpsn-rpm": normal_anneal.tpsn_rpm,
     "tps-rpm-then-tpsn": normal_anneal.tps_rpm_then_tpsn, "tps-rpma": normal_anneal.tps_rpma,
 }
@@ -257,16 +259,7 @@ def _first_array(warp):
 
 
 # ---- normalisation ---------------------------------------------------------------------------
-def unit_box(x_nd, y_md, x_mask_n, y_mask_m):
-    """Centre and side of the masked union's bounding box: ``(c_d, s)`` (``s > 0``)."""
-    pts = jnp.concatenate([x_nd, y_md])
-    mask = jnp.concatenate([x_mask_n, y_mask_m])[:, None]
-    big = jnp.asarray(jnp.finfo(pts.dtype).max, pts.dtype)
-    lo = jnp.min(jnp.where(mask, pts, big), axis=0)
-    hi = jnp.max(jnp.where(mask, pts, -big), axis=0)
-    side = jnp.max(hi - lo)
-    side = jnp.where(side > 0, side, jnp.ones_like(side))
-    return 0.5 * (lo + hi), side
+unit_box = anneal.unit_box
 
 
 def denormalize(f, centre, side):
@@ -365,6 +358,8 @@ def _call(method, x_nd, y_md, xs, xu, ys, yv, opts, normalize):
         x_mask, y_mask = opts.get("x_mask"), opts.get("y_mask")
     x_mask_n = jnp.ones(x_nd.shape[0], bool) if x_mask is None else jnp.asarray(x_mask, bool)
     y_mask_m = jnp.ones(y_md.shape[0], bool) if y_mask is None else jnp.asarray(y_mask, bool)
+    normalized = bool(normalize) or method == "auto"
+    normalize = bool(normalize) and method != "auto"  # auto works in the unit box itself
     if normalize:
         centre, side = unit_box(x_nd, y_md, x_mask_n, y_mask_m)
         unit = lambda p: (p - centre[None, :]) / side
@@ -397,7 +392,7 @@ def _call(method, x_nd, y_md, xs, xu, ys, yv, opts, normalize):
                           jnp.asarray(opts["bend_coef"], x_nd.dtype), rot_d)
         corr = jnp.where(x_mask_n[:, None], jnp.eye(x_nd.shape[0], dtype=x_nd.dtype), 0.0)
         res = anneal.RegistrationResult(f, None, corr, cost, None, jnp.eye(k, dtype=x_nd.dtype))
-    elif method in ("tps-rpm", "tps-rpm-bij"):
+    elif method in ("auto", "tps-rpm", "tps-rpm-bij"):
         res = fn(x_nd, y_md, **opts)
     else:
         res = fn(x_nd, y_md, xs, xu, ys, yv, **opts)
@@ -407,7 +402,7 @@ def _call(method, x_nd, y_md, xs, xu, ys, yv, opts, normalize):
         g = None if g is None else denormalize(g, centre, side)
     return Registration(warp=f, inverse=g, correspondence=res.corr,
                         normal_correspondence=res.normal_corr, cost=res.cost, trace=res.trace,
-                        source_mask=x_mask_n, method=method, normalized=normalize)
+                        source_mask=x_mask_n, method=method, normalized=normalized)
 
 
 def _prepare(method, source, target, source_normals, target_normals, source_sites, target_sites,
@@ -437,18 +432,195 @@ def _prepare(method, source, target, source_normals, target_normals, source_site
     return method, x_nd, y_md, xs, xu, ys, yv, opts
 
 
-def register(source, target, *, method: str = "tps-rpm-bij", source_normals=None,
-             target_normals=None, source_sites=None, target_sites=None, normalize: bool = False,
-             normal_radius: Optional[float] = None, **options) -> Registration:
+# options that select a program (static under jit); every other option is data
+_STATIC_OPTIONS = {"n_iter", "em_iter", "sinkhorn_iters", "sign_invariant", "normal_scale",
+                   "bidirectional", "init"}
+# per-point options and the cloud whose rows they follow: padded with False / 0 like the cloud
+_PER_POINT = {"mask": ("x",), "x_mask": ("x",), "y_mask": ("y",), "weights": ("x",),
+              "x_normal_mask": ("xs",), "y_normal_mask": ("ys",), "normal_mask": ("xs",),
+              "normal_weights": ("xs",), "log_prior": ("x", "y")}
+_MASK_KEYS = {"x": {"tps": "mask", "tpsn": "mask"}, "y": {}, "xs": {"tpsn": "normal_mask"},
+              "ys": {}}
+
+
+def _mask_key(method, side):
+    if method in KNOWN_CORRESPONDENCE:
+        return _MASK_KEYS[side].get(method)
+    return {"x": "x_mask", "y": "y_mask", "xs": "x_normal_mask", "ys": "y_normal_mask"}[side]
+
+
+def _pad_cloud(arr, size):
+    """Rows padded by repeating the first row (finite, masked out)."""
+    arr = np.asarray(arr)
+    out = np.empty((size,) + arr.shape[1:], arr.dtype)
+    out[:len(arr)] = arr
+    out[len(arr):] = arr[0]
+    return out
+
+
+def _jit_call(method, x_nd, y_md, xs, xu, ys, yv, dyn, static, normalize):
+    return _call(method, x_nd, y_md, xs, xu, ys, yv, dict(dyn, **dict(static)), normalize)
+
+
+_jitted_call = jax.jit(_jit_call, static_argnames=("method", "static", "normalize"))
+
+
+def _split_options(opts):
+    static, dyn = {}, {}
+    for key, value in opts.items():
+        if key in _STATIC_OPTIONS or value is None or isinstance(value, (bool, str)):
+            static[key] = value
+        else:
+            dyn[key] = value
+    return tuple(sorted(static.items())), dyn
+
+
+def _sizes(method, n, m, k, l, buckets):
+    size = lambda c: None if c is None else clouds.bucket_size(int(c), buckets)
+    if method in KNOWN_CORRESPONDENCE:  # one target row per source row (and normal)
+        return size(n), size(n), size(k), size(k)
+    return size(n), size(m), size(k), size(l)
+
+
+def _pad_problem(method, x_nd, y_md, xs, xu, ys, yv, opts, buckets):
+    """Pads the clouds (and per-point options) to bucket sizes with masks (host-side NumPy)."""
+    n, m = x_nd.shape[0], y_md.shape[0]
+    k = None if xs is None else xs.shape[0]
+    l = None if ys is None else ys.shape[0]
+    N, M, K, L = _sizes(method, n, m, k, l, buckets)
+    counts = {"x": (n, N), "y": (m, M), "xs": (k, K), "ys": (l, L)}
+    dt = np.dtype(x_nd.dtype)
+    opts = dict(opts)
+    for side in ("x", "y", "xs", "ys"):  # the masks the padding needs
+        key = _mask_key(method, side)
+        valid, size = counts[side]
+        if key is None or valid is None or valid == size:
+            continue
+        if opts.get(key) is None:
+            opts[key] = np.ones(valid, bool)
+    for key, sides in _PER_POINT.items():
+        value = opts.get(key)
+        if value is None:
+            continue
+        arr = np.asarray(value)
+        if arr.ndim == 0:
+            continue
+        for axis, side in enumerate(sides):
+            valid, size = counts[side]
+            if size is None or arr.shape[axis] != valid:
+                continue
+            widths = [(0, 0)] * arr.ndim
+            widths[axis] = (0, size - valid)
+            arr = np.pad(arr, widths, constant_values=False if arr.dtype == bool else 0)
+        opts[key] = arr
+    px = _pad_cloud(np.asarray(x_nd), N)
+    py = _pad_cloud(np.asarray(y_md), M)
+    pxs = pxu = pys = pyv = None
+    if xs is not None:
+        pxs, pxu = _pad_cloud(np.asarray(xs), K), _pad_cloud(np.asarray(xu), K)
+        pys, pyv = _pad_cloud(np.asarray(ys), L), _pad_cloud(np.asarray(yv), L)
+    return (jnp.asarray(px, dt), jnp.asarray(py, dt),
+            *(None if a is None else jnp.asarray(a, dt) for a in (pxs, pxu, pys, pyv)),
+            opts, (n, m, k, l))
+
+
+def _unpad(reg, n, m, k, l):
+    """The correspondences and source mask at the caller's sizes; the warps keep the bucket's
+    padded centres (zero weights), so applying them compiles once per bucket too."""
+    host = lambda a, *idx: jnp.asarray(np.asarray(a)[idx])
+    ncorr = reg.normal_correspondence
+    if ncorr is not None:
+        ncorr = host(ncorr, slice(0, k), slice(0, k if reg.method == "tpsn" else l))
+    m_cols = n if reg.method in KNOWN_CORRESPONDENCE else m
+    return dataclasses.replace(reg, correspondence=host(reg.correspondence, slice(0, n),
+                                                        slice(0, m_cols)),
+                               normal_correspondence=ncorr,
+                               source_mask=host(reg.source_mask, slice(0, n)))
+
+
+def _eager_checks(method, x_nd, y_md, xs, xu, ys, yv, opts):
+    """The functional API's value checks, run on the unpadded arguments before the jit."""
+    params = inspect.signature(_FUNCTIONS[method]).parameters
+    get = lambda k: opts.get(k, params[k].default)
+    if method == "auto":
+        anneal.validate_auto_args(x_nd, y_md, *(get(k) for k in (
+            "x_mask", "y_mask", "n_iter", "em_iter", "bend_init", "bend_final", "temp_init",
+            "temp_spacing", "rot_coef", "outlier_prior", "prior_power", "outlier_frac",
+            "sinkhorn_iters", "init")))
+        return
+    anneal.validate_rpm_args(x_nd, y_md, *(get(k) for k in (
+        "x_mask", "y_mask", "n_iter", "em_iter", "bend_init", "bend_final", "temp_init",
+        "temp_final", "rot_coef", "outlier_prior", "outlier_frac", "sinkhorn_iters")))
+    dt = x_nd.dtype
+    if "log_prior" in params:
+        validate.log_prior(get("log_prior"), x_nd.shape[0], y_md.shape[0], dt)
+    if xs is not None:
+        normal_anneal._validate_normals(x_nd, y_md, xs, xu, ys, yv, get("x_normal_mask"),
+                                        get("y_normal_mask"))
+    if method == "tpsn-rpm":
+        normal_anneal.validate_normal_params(*(get(k) for k in (
+            "normal_temp_init", "normal_temp_final", "beta_init", "beta_final",
+            "normal_outlier_prior", "normal_outlier_frac")), dt)
+    for key in ("beta", "eps"):
+        if key in params:
+            validate.positive_scalar(get(key), key, dt)
+    if "normal_gate" in params:
+        validate.scalar(get("normal_gate"), "normal_gate", dt, positive=False)
+
+
+def _check_extent(method, x_nd, y_md, normalize):
+    """Errors and warnings for clouds whose extent makes the defaults meaningless."""
+    if not (validate.is_concrete(x_nd) and validate.is_concrete(y_md)):
+        return
+    x, y = np.asarray(x_nd, float), np.asarray(y_md, float)
+    ext_x = float(np.max(np.ptp(x, axis=0)))
+    ext_y = float(np.max(np.ptp(y, axis=0)))
+    both = float(np.max(np.ptp(np.concatenate([x, y]), axis=0)))
+    if both == 0.0 and method not in KNOWN_CORRESPONDENCE:
+        raise ValueError("source and target are all one point: nothing to register")
+    small, big = min(ext_x, ext_y), max(ext_x, ext_y)
+    if big > 0 and small < big / 20.0:
+        warnings.warn(f"the source spans {ext_x:.3g} and the target {ext_y:.3g} (largest side): "
+                      "a factor of more than 20; are they in the same units?", stacklevel=3)
+    if not normalize and method != "auto" and not (1e-2 <= both <= 1e2):
+        warnings.warn(f"normalize=False: the clouds span {both:.3g} units but the defaults of "
+                      f"method={method!r} are for metre-scale scenes (temperatures in m^2); "
+                      "use normalize=True (the default) or scale the hyper-parameters",
+                      stacklevel=3)
+
+
+def _check_matched(reg, n, m):
+    """Warns when (almost) no point found a correspondence: the warp is then near its init."""
+    if reg.method in KNOWN_CORRESPONDENCE or not validate.is_concrete(reg.correspondence):
+        return
+    mass = float(np.sum(np.asarray(reg.correspondence, float)))
+    if not np.isfinite(mass):
+        warnings.warn("the registration produced non-finite correspondences", stacklevel=3)
+    elif mass < 0.1 * min(n, m):
+        warnings.warn(f"only {mass:.3g} of min(n, m) = {min(n, m)} points were matched (the rest "
+                      "went to the outliers): the warp stays near its initial affine map; the "
+                      "temperature schedule or outlier prior does not fit these clouds",
+                      stacklevel=3)
+
+
+def register(source, target, *, method: str = "auto", source_normals=None,
+             target_normals=None, source_sites=None, target_sites=None, normalize: bool = True,
+             normal_radius: Optional[float] = None, pad: bool = True, buckets=None,
+             **options) -> Registration:
     r"""Registers ``source`` onto ``target``; the result warps any points.
 
     Methods (``method=``):
 
     ============================ ===============================================
+    ``"auto"`` (default)         robust, unit-free TPS-RPM
+                                 (:func:`~tpsn_jax.tps_rpm_auto`: final
+                                 temperature from the point spacing, outlier
+                                 fraction estimated, defaults tuned on
+                                 synthetic clouds with outliers and occlusion)
     ``"tps"``                    known correspondences ``source[i] <-> target[i]``
                                  (:func:`~tpsn_jax.fit_tps`; default ``bend_coef=1e-4``)
     ``"tps-rpm"``                TPS-RPM (:func:`~tpsn_jax.tps_rpm`)
-    ``"tps-rpm-bij"`` (default)  bidirectional TPS-RPM (:func:`~tpsn_jax.tps_rpm_bij`)
+    ``"tps-rpm-bij"``            bidirectional TPS-RPM (:func:`~tpsn_jax.tps_rpm_bij`)
     ``"tpsn"``                   known point and normal correspondences
                                  (:func:`~tpsn_jax.fit_tpsn`)
     ``"tpsn-rpm"``               TPSN-RPM, paper Algorithm 2 (:func:`~tpsn_jax.tpsn_rpm`)
@@ -456,6 +628,25 @@ def register(source, target, *, method: str = "tps-rpm-bij", source_normals=None
     ``"tps-rpma"``               baseline with artificial points
                                  (:func:`~tpsn_jax.tps_rpma`, default ``eps=0.01``)
     ============================ ===============================================
+
+    **Units.**  By default (``normalize=True``) both clouds are mapped to the
+    unit box (centre and largest side of their union's bounding box),
+    registered there with every hyper-parameter in unit-box units, and the
+    warp is rewritten exactly on the original coordinates: metres,
+    millimetres or any 2-D units give the same relative result.  The
+    functional API (:func:`~tpsn_jax.tps_rpm`, :func:`~tpsn_jax.tps_rpm_bij`,
+    ...) keeps the reference's metre units.  Clouds all at one point raise
+    ``ValueError``; a source and target whose extents differ by more than 20x,
+    or ``normalize=False`` on clouds far from metre scale, warn; so does a
+    result where almost no point found a correspondence.
+
+    **Shapes.**  With ``pad=True`` (default) the clouds (and normal sites)
+    are padded to bucket sizes (:func:`tpsn_jax.clouds.bucket_size`, or
+    ``buckets``) with masks and the whole registration is one compiled
+    program per method, option set and bucket: a stream of clouds of varying
+    size compiles once per bucket.  Padded points carry no mass; the result
+    equals the unpadded registration up to float rounding.  ``warp`` and
+    ``inverse`` keep the padded centres (with zero weights).
 
     Normal methods need normals: ``(n, d)`` arrays (one per point, sites =
     the points), ``(k, d)`` arrays with ``*_sites``, or ``"auto"`` (PCA
@@ -465,15 +656,19 @@ def register(source, target, *, method: str = "tps-rpm-bij", source_normals=None
 
     Args:
       source: ``(n, d)`` source (demonstration) cloud, numpy or JAX, ``d`` in
-        {2, 3}, metres for the defaults.
-      target: ``(m, d)`` target (test) cloud (``m = n`` for ``tps``/``tpsn``).
+        {2, 3}, any units.
+      target: ``(m, d)`` target (test) cloud in the same units (``m = n`` for
+        ``tps``/``tpsn``).
       method: one of the names above (``_`` accepted for ``-``).
       source_normals, target_normals: see above (``tpsn``: ``target_normals``
         is the ``(k, d)`` image of each source normal).
       source_sites, target_sites: ``(k, d)`` normal sites (default the points).
-      normalize: register in the unit box and map the result back (see the
-        module docstring; hyper-parameters are then in unit-box units).
+      normalize: register in the unit box and map the result back (see
+        above); False runs the method in the caller's units (lfd's defaults
+        are for metres).  ``"auto"`` always works in the unit box.
       normal_radius: PCA radius for ``"auto"`` normals (cloud units).
+      pad: pad to size buckets (see above).
+      buckets: bucket sizes (default :func:`~tpsn_jax.clouds.bucket_size`'s).
       **options: passed on to the method's function (``n_iter``,
         ``bend_init``, ``temp_final``, ``x_mask``, ``bend_coef``, ...);
         unknown names raise ``TypeError``.
@@ -490,7 +685,21 @@ def register(source, target, *, method: str = "tps-rpm-bij", source_normals=None
     method, x_nd, y_md, xs, xu, ys, yv, opts = _prepare(
         method, source, target, source_normals, target_normals, source_sites, target_sites,
         normal_radius, options)
-    return _call(method, x_nd, y_md, xs, xu, ys, yv, opts, bool(normalize))
+    _check_extent(method, x_nd, y_md, bool(normalize))
+    concrete = all(validate.is_concrete(a) for a in (x_nd, y_md)) and all(
+        validate.is_concrete(v) for v in opts.values() if isinstance(v, jax.Array))
+    if not (pad and concrete) or method in KNOWN_CORRESPONDENCE:
+        # inside the caller's jit the shapes are the caller's; known correspondences: one solve
+        return _call(method, x_nd, y_md, xs, xu, ys, yv, opts, bool(normalize))
+    _eager_checks(method, x_nd, y_md, xs, xu, ys, yv, opts)
+    px, py, pxs, pxu, pys, pyv, popts, (n, m, k, l) = _pad_problem(
+        method, x_nd, y_md, xs, xu, ys, yv, opts, buckets)
+    static, dyn = _split_options(popts)
+    reg = _jitted_call(method, px, py, pxs, pxu, pys, pyv, dyn, static=static,
+                       normalize=bool(normalize))
+    reg = _unpad(reg, n, m, k, l)
+    _check_matched(reg, n, m)
+    return reg
 
 
 def _as_list(value, count, name):
@@ -513,9 +722,9 @@ def _batched(fn, mesh):
     return sharding.sharded_vmap(fn, mesh)
 
 
-def register_batch(sources, target, *, method: str = "tps-rpm-bij", source_normals=None,
+def register_batch(sources, target, *, method: str = "auto", source_normals=None,
                    target_normals=None, source_sites=None, target_sites=None,
-                   normalize: bool = False, normal_radius: Optional[float] = None,
+                   normalize: bool = True, normal_radius: Optional[float] = None,
                    buckets=None, mesh=None, **options) -> Registration:
     """Registers many sources (demonstrations) against one target in one ``vmap``.
 
