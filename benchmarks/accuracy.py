@@ -19,7 +19,8 @@ Protocol (fixed before any score was looked at; the tuning set and the test set 
 * **Score**: RMSE over *all* source points of ``f(x_i) - warp(x_i)`` (the occluded part
   included) as % of the warped source's bounding-box diagonal; wall time per registration.
   **Floor**: a TPS fit with the *known* correspondences ``x_i -> warp(x_i) + noise`` over the
-  source points whose true image was not occluded (best of four bends in the unit box).
+  source points whose true image was not occluded (the best of six bends, 1e-5 to 1, in the unit
+  box: an oracle choice).
 * **Tuning set** (``--set tune``; the only set the defaults of ``register(method="auto")`` were
   chosen on): seeds 100+, conditions clean, 20 % outliers, 20 % occlusion, 5 % outliers + 20 %
   occlusion, n in {120, 250}, metres, one seed.  **Test set** (``--set test``, the default): seeds 0+,
@@ -182,15 +183,15 @@ def rmse_pct(warped, case):
     return 100.0 * err / case["diag"]
 
 
-def case_grid(which, quick=False):
-    """``(family, condition, n, seed, units)`` tuples of a set."""
+def case_grid(which, quick=False, sizes=None):
+    """``(family, condition, n, seed, units)`` tuples of a set (``sizes``: a subset of n)."""
     out = []
     if which == "tune":
         for fam, cond, n, seed in itertools.product(FAMILIES, TUNE_CONDITIONS, (120, 250),
                                                     (100,)):
             out.append((fam, cond, n, seed, "m"))
         return out[::4] if quick else out
-    sizes = (100, 500) if quick else (100, 500, 2000)
+    sizes = sizes or ((100, 500) if quick else (100, 500, 2000))
     for fam, cond, n, units in itertools.product(FAMILIES, TEST_CONDITIONS, sizes, ("m", "mm")):
         seeds = (0,) if (n == 2000 or quick) else (0, 1)
         for seed in seeds:
@@ -235,7 +236,7 @@ def floor(case):
     x = case["x"][vis].astype(np.float32)
     y = case["noisy_truth"][vis].astype(np.float32)
     best = np.inf
-    for bend in (1e-5, 1e-4, 1e-3, 1e-2):
+    for bend in (1e-5, 1e-4, 1e-3, 1e-2, 0.1, 1.0):
         reg = tj.register(x, y, method="tps", bend_coef=bend)
         best = min(best, rmse_pct(reg.transform(case["x"].astype(np.float32)), case))
     return best
@@ -331,6 +332,19 @@ TUNE_GRID = (
     ("rot_coef", (1e-4, 1e-2)),
 )
 TUNE_START = dict(temp_spacing=0.1)  # from a first, aborted pass on larger clouds (tuning set)
+# second pass (--refine): around pass 1's choice, further out where pass 1 chose an end value
+TUNE_GRID_REFINE = (
+    ("temp_spacing", (0.01, 0.03)),
+    ("outlier_prior", (1e-4, 3e-4, 1e-3, 3e-3, 0.01)),
+    ("bend_final", (3e-4, 1e-3, 3e-3)),
+    ("temp_init", (3e-3, 0.01)),
+    ("bidirectional", (True, False)),
+    ("prior_power", (0.0, 0.5)),
+    ("rot_coef", (1e-5, 1e-4, 1e-3)),
+)
+PASS1_CHOICE = dict(bend_init=0.1, bend_final=1e-3, temp_init=0.01, temp_spacing=0.03,
+                    rot_coef=1e-4, outlier_prior=0.01, prior_power=0.0, outlier_frac=1.0,
+                    bidirectional=False, init="translation")
 
 
 def _padded(case):
@@ -356,8 +370,12 @@ def score_setting(cases, setting):
     return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
 
 
-def tune(out_dir, passes=1, quick=False):
-    """Greedy coordinate search (each factor in ``TUNE_GRID`` order, ``passes`` sweeps)."""
+def tune(out_dir, passes=1, quick=False, refine=False):
+    """Greedy coordinate search (each factor in ``TUNE_GRID`` order, ``passes`` sweeps).
+
+    Pass 1 starts from ``TUNE_START`` over ``TUNE_GRID`` (``tuning_pass1.json``); ``refine``
+    starts from its choice over ``TUNE_GRID_REFINE`` (``tuning.json``).
+    """
     import tpsn_jax as tj
 
     specs = case_grid("tune", quick)
@@ -365,12 +383,15 @@ def tune(out_dir, passes=1, quick=False):
     setting = {k: v for k, v in tj.AUTO_DEFAULTS.items() if k not in ("n_iter", "em_iter",
                                                                        "sinkhorn_iters")}
     setting.update(TUNE_START)
+    grid = TUNE_GRID
+    if refine:
+        setting, grid = dict(PASS1_CHOICE), TUNE_GRID_REFINE
     log = []
     best, errs = score_setting(cases, setting)
     log.append(dict(setting=dict(setting), score=best, errors=errs))
     print(f"start {best:.3f} {setting}", flush=True)
     for p in range(passes):
-        for name, values in TUNE_GRID:
+        for name, values in grid:
             for v in values:
                 if v == setting[name]:
                     continue
@@ -383,7 +404,7 @@ def tune(out_dir, passes=1, quick=False):
                 if score < best:
                     best, setting = score, trial
             _write_json(os.path.join(out_dir, "tuning.json"), dict(
-                cases=[key_of(s) for s in specs], grid=[list(g) for g in TUNE_GRID],
+                cases=[key_of(s) for s in specs], grid=[list(g) for g in grid],
                 chosen=setting, score=best, log=log))
     print(f"chosen {best:.3f} {setting}", flush=True)
     return setting
@@ -397,19 +418,183 @@ def _write_json(path, obj):
     os.replace(tmp, path)
 
 
+# ---- the test set --------------------------------------------------------------------------
+def evaluate(args):
+    import jax
+
+    sizes = tuple(int(v) for v in args.sizes.split(",")) if args.sizes else None
+    specs = case_grid("test", args.quick, sizes)
+    rows = {}
+    cases = {}
+    t_start = time.perf_counter()
+    for i, spec in enumerate(specs):
+        fam, cond, n, seed, units = spec
+        case = build(spec)
+        row = dict(family=fam, condition=cond, n=n, m=len(case["y"]), seed=seed, units=units)
+        warped, _ = run_ours(case, "register")  # compiles once per bucket
+        warped, t = run_ours(case, "register")
+        row["register"] = rmse_pct(warped, case)
+        row["register_s"] = t
+        if units == "m":
+            row["floor"] = floor(case)
+            warped, t = run_ours(case, "tps_rpm_bij")
+            row["lfd"] = rmse_pct(warped, case)
+            cases[key_of(spec)] = case
+        rows[key_of(spec)] = row
+        print(f"[{i + 1}/{len(specs)} {time.perf_counter() - t_start:.0f} s] {key_of(spec)}: "
+              f"register {row['register']:.3f} % ({row['register_s']:.2f} s)"
+              + (f", lfd {row['lfd']:.3f} %, floor {row['floor']:.3f} %" if units == "m" else ""),
+              flush=True)
+    if args.cpd_python:
+        big = {k: c for k, c in cases.items() if rows[k]["n"] >= 2000}
+        small = {k: c for k, c in cases.items() if rows[k]["n"] < 2000}
+        print(f"CPD on {len(small)} + {len(big)} clouds ...", flush=True)
+        res = run_cpd(small, args.cpd_python)
+        if big:
+            res.update(run_cpd(big, args.cpd_python, variants=CPD_VARIANTS_LARGE))
+        for (k, v), (warped, t, err) in res.items():
+            rows[k].setdefault("cpd", {})[v] = (dict(error=err) if warped is None else
+                                                dict(rmse=rmse_pct(warped, cases[k]), time_s=t))
+    out = dict(machine=args.machine, jax=jax.__version__, protocol=__doc__, rows=list(rows.values()))
+    tag = "" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)
+    _write_json(os.path.join(args.out, f"accuracy{tag}.json"), out)
+    table = markdown(list(rows.values()))
+    with open(os.path.join(args.out, f"accuracy{tag}.md.tmp"), "w") as fh:
+        fh.write(table)
+    os.replace(os.path.join(args.out, f"accuracy{tag}.md.tmp"),
+               os.path.join(args.out, f"accuracy{tag}.md"))
+    print(table)
+    return 0
+
+
+CPD_VARIANTS_LARGE = ("pycpd D", "pycpd RD w=0.1", "probreg D", "probreg RD")
+
+
+def _best_cpd(row):
+    got = {v: r["rmse"] for v, r in row.get("cpd", {}).items() if "rmse" in r}
+    if not got:
+        return None, None, None
+    v = min(got, key=got.get)
+    return v, got[v], row["cpd"][v]["time_s"]
+
+
+def markdown(rows):
+    """Per (family, condition, n): seed-averaged errors (% of the diagonal) and times."""
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["family"], r["condition"], r["n"]), []).append(r)
+    lines = ["| family | condition | n | floor | register() | register() mm | lfd tps_rpm_bij "
+             "| best CPD | CPD variant | register / CPD | register s | CPD s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    wins = {"hard": [0, 0], "all": [0, 0]}
+    for (fam, cond, n), rs in groups.items():
+        m_rows = [r for r in rs if r["units"] == "m"]
+        mm_rows = [r for r in rs if r["units"] == "mm"]
+        mean = lambda key, rr: float(np.mean([r[key] for r in rr])) if rr else float("nan")
+        best = [_best_cpd(r) for r in m_rows]
+        cpd = [b[1] for b in best if b[1] is not None]
+        # the best CPD variant of the group: the lowest seed-averaged error
+        variants = {}
+        for r in m_rows:
+            for v, res in r.get("cpd", {}).items():
+                if "rmse" in res:
+                    variants.setdefault(v, []).append((res["rmse"], res["time_s"]))
+        full = {v: x for v, x in variants.items() if len(x) == len(m_rows)}
+        if full:
+            bv = min(full, key=lambda v: np.mean([e for e, _ in full[v]]))
+            be = float(np.mean([e for e, _ in full[bv]]))
+            bt = float(np.mean([t for _, t in full[bv]]))
+        else:
+            bv, be, bt = "-", float("nan"), float("nan")
+        ours = mean("register", m_rows)
+        ratio = ours / be if np.isfinite(be) else float("nan")
+        if np.isfinite(ratio):
+            for key in ("all",) + (("hard",) if cond == "hard" else ()):
+                wins[key][0] += ratio <= 1.0
+                wins[key][1] += 1
+        lines.append(f"| {fam} | {cond} | {n} | {mean('floor', m_rows):.3f} | {ours:.3f} | "
+                     f"{mean('register', mm_rows):.3f} | {mean('lfd', m_rows):.3f} | {be:.3f} | "
+                     f"{bv} | {ratio:.2f} | {mean('register_s', m_rows):.2f} | {bt:.2f} |")
+        del cpd
+    lines.append("")
+    lines.append(f"register() within 1.0x of the best CPD variant: hard {wins['hard'][0]} of "
+                 f"{wins['hard'][1]} (family, n) cells, all conditions {wins['all'][0]} of "
+                 f"{wins['all'][1]}.")
+    return "\n".join(lines) + "\n"
+
+
+# ---- size buckets: compiles and the cost of padding ------------------------------------------
+def buckets(out_dir, count=20, source_n=300, seed=9):
+    """20 targets of sizes drawn from 50-1,000 against one source: XLA compiles per call
+    (``jax.monitoring``), warm bucketed vs warm exact-size (``pad=False``) time."""
+    import jax
+
+    import tpsn_jax as tj
+    from tpsn_jax import clouds
+
+    compiles = [0]
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda ev, d, **kw: compiles.__setitem__(0, compiles[0] + (
+            ev == "/jax/core/compile/backend_compile_duration")))
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(50, 1001, count)
+    x = sample_shape("patch", shape_params("patch", seed), source_n, rng).astype(np.float32)
+
+    def timed(y, **kw):
+        t0 = time.perf_counter()
+        jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
+        return time.perf_counter() - t0
+
+    rows = []
+    for m in sizes:
+        y = Warp(x, seed)(sample_shape("patch", shape_params("patch", seed), int(m), rng))
+        y = y.astype(np.float32)
+        c0 = compiles[0]
+        first = timed(y)
+        row = dict(m=int(m), bucket=clouds.bucket_size(int(m)), compiles=compiles[0] - c0,
+                   first_s=first)
+        row["warm_s"] = min(timed(y) for _ in range(2))
+        timed(y, pad=False)
+        row["exact_s"] = min(timed(y, pad=False) for _ in range(2))
+        row["ratio"] = row["warm_s"] / row["exact_s"]
+        rows.append(row)
+        print(row, flush=True)
+    ratios = np.array([r["ratio"] for r in rows])
+    per_bucket = {}
+    for r in rows:
+        per_bucket[r["bucket"]] = per_bucket.get(r["bucket"], 0) + r["compiles"]
+    summary = dict(source_n=source_n, calls=count, buckets=len(per_bucket),
+                   compiles=int(sum(r["compiles"] for r in rows)),
+                   max_compiles_per_bucket=int(max(per_bucket.values())),
+                   ratio_median=float(np.median(ratios)), ratio_max=float(ratios.max()),
+                   ratio_mean=float(ratios.mean()))
+    print(summary)
+    _write_json(os.path.join(out_dir, "buckets.json"), dict(summary=summary, rows=rows))
+    return summary
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--set", choices=("test", "tune"), default="test")
     parser.add_argument("--tune", action="store_true", help="run the tuning sweep (tuning set)")
     parser.add_argument("--passes", type=int, default=1)
+    parser.add_argument("--refine", action="store_true", help="the second tuning pass")
+    parser.add_argument("--buckets", action="store_true",
+                        help="compile counts and padding cost of a stream of sizes")
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd and probreg (optional baselines)")
     parser.add_argument("--quick", action="store_true", help="a quarter of the cases")
+    parser.add_argument("--sizes", default=None, help="comma-separated subset of n (test set)")
+    parser.add_argument("--machine", default="development CPU, 2 cores (x86_64), no GPU",
+                        help="the machine, for the JSON")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                       "accuracy"))
     args = parser.parse_args(argv)
+    if args.buckets:
+        buckets(args.out)
+        return 0
     if args.tune:
-        tune(args.out, args.passes, args.quick)
+        tune(args.out, args.passes, args.quick, args.refine)
         return 0
     return evaluate(args)
 

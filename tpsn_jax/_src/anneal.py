@@ -463,6 +463,11 @@ def tps_rpm(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0
     ``p_ij = exp(-|f(x_i) - y_j|^2 / (2 T))`` and balances it with outliers,
     each M-step refits ``f`` to the soft targets (see the module docstring for
     every convention).  ``result.g`` is None; ``result.cost`` has 3 terms.
+
+    This is the reference (lfd) algorithm with lfd's defaults, in the
+    caller's units: the defaults are for metre-scale scenes (temperatures in
+    m^2) and do nothing useful on millimetre clouds.  :func:`tpsn_jax.register`
+    (unit box, robust defaults) or :func:`tps_rpm_auto` are unit-free.
     """
     return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
                            temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
@@ -479,6 +484,8 @@ def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_in
     The correspondence probability combines both directions with weights
     ``1/n`` and ``1/m`` (the reference ``lfd/registration/tps.py``
     ``tps_rpm_bij``); ``result.cost`` has 6 terms (``f``'s, then ``g``'s).
+    Like :func:`tps_rpm` it keeps lfd's defaults in the caller's units
+    (metre-scale scenes); :func:`tpsn_jax.register` is unit-free.
 
     >>> import numpy as np
     >>> rng = np.random.default_rng(0)
@@ -580,10 +587,11 @@ def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline
 _auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
     "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init"))
 
-# Chosen on the tuning set of benchmarks/accuracy.py (--tune); scored on its separate test set.
-AUTO_DEFAULTS = dict(n_iter=20, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-4,
-                     temp_init=0.03, temp_spacing=1.0, rot_coef=1e-4, outlier_prior=0.1,
-                     prior_power=0.0, outlier_frac=1.0, bidirectional=True, init="translation")
+# Chosen on the tuning set of benchmarks/accuracy.py (--tune, then --tune --refine; logs in
+# benchmarks/results/accuracy/tuning*.json), scored on its separate test set.
+AUTO_DEFAULTS = dict(n_iter=20, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-3,
+                     temp_init=0.01, temp_spacing=0.03, rot_coef=1e-4, outlier_prior=1e-4,
+                     prior_power=0.0, outlier_frac=1.0, bidirectional=False, init="translation")
 
 
 def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
