@@ -186,9 +186,9 @@ def rmse_pct(warped, case):
 def case_grid(which, quick=False, sizes=None):
     """``(family, condition, n, seed, units)`` tuples of a set (``sizes``: a subset of n)."""
     out = []
-    if which == "tune":
-        for fam, cond, n, seed in itertools.product(FAMILIES, TUNE_CONDITIONS, (120, 250),
-                                                    (100,)):
+    if which in ("tune", "tune2"):
+        grid = (((120, 250), (100,)) if which == "tune" else ((120, 250, 600), (100, 101)))
+        for fam, cond, n, seed in itertools.product(FAMILIES, TUNE_CONDITIONS, *grid):
             out.append((fam, cond, n, seed, "m"))
         return out[::4] if quick else out
     sizes = sizes or ((100, 500) if quick else (100, 500, 2000))
@@ -345,6 +345,19 @@ TUNE_GRID_REFINE = (
 PASS1_CHOICE = dict(bend_init=0.1, bend_final=1e-3, temp_init=0.01, temp_spacing=0.03,
                     rot_coef=1e-4, outlier_prior=0.01, prior_power=0.0, outlier_frac=1.0,
                     bidirectional=False, init="translation")
+# tuning set v2 (--tune --v2): the first tuning set (one seed, n <= 250) held no dense curve,
+# and the first test run showed contours of 500 points failing with every v1 setting; v2 adds a
+# seed and n = 600 and the cap on the annealing ratio, and starts from the v1 choice
+TUNE_GRID_V2 = (
+    ("temp_ratio", (100.0, 1e3, 1e4, 1e9)),
+    ("temp_init", (0.01, 0.03, 0.1)),
+    ("temp_spacing", (0.03, 0.1, 0.3)),
+    ("outlier_prior", (1e-4, 1e-3, 1e-2)),
+    ("bend_final", (3e-4, 1e-3)),
+    ("bidirectional", (True, False)),
+    ("init", ("translation", "median_scale")),
+)
+V1_CHOICE = dict(PASS1_CHOICE, outlier_prior=1e-4, temp_ratio=1e9)
 
 
 def _padded(case):
@@ -370,7 +383,7 @@ def score_setting(cases, setting):
     return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
 
 
-def tune(out_dir, passes=1, quick=False, refine=False):
+def tune(out_dir, passes=1, quick=False, refine=False, v2=False):
     """Greedy coordinate search (each factor in ``TUNE_GRID`` order, ``passes`` sweeps).
 
     Pass 1 starts from ``TUNE_START`` over ``TUNE_GRID`` (``tuning_pass1.json``); ``refine``
@@ -378,7 +391,7 @@ def tune(out_dir, passes=1, quick=False, refine=False):
     """
     import tpsn_jax as tj
 
-    specs = case_grid("tune", quick)
+    specs = case_grid("tune2" if v2 else "tune", quick)
     cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
     setting = {k: v for k, v in tj.AUTO_DEFAULTS.items() if k not in ("n_iter", "em_iter",
                                                                        "sinkhorn_iters")}
@@ -386,6 +399,8 @@ def tune(out_dir, passes=1, quick=False, refine=False):
     grid = TUNE_GRID
     if refine:
         setting, grid = dict(PASS1_CHOICE), TUNE_GRID_REFINE
+    if v2:
+        setting, grid = dict(V1_CHOICE), TUNE_GRID_V2
     log = []
     best, errs = score_setting(cases, setting)
     log.append(dict(setting=dict(setting), score=best, errors=errs))
@@ -403,7 +418,7 @@ def tune(out_dir, passes=1, quick=False, refine=False):
                       f"{time.perf_counter() - t0:.0f} s", flush=True)
                 if score < best:
                     best, setting = score, trial
-            _write_json(os.path.join(out_dir, "tuning.json"), dict(
+            _write_json(os.path.join(out_dir, "tuning_v2.json" if v2 else "tuning.json"), dict(
                 cases=[key_of(s) for s in specs], grid=[list(g) for g in grid],
                 chosen=setting, score=best, log=log))
     print(f"chosen {best:.3f} {setting}", flush=True)
@@ -431,6 +446,13 @@ def evaluate(args):
         fam, cond, n, seed, units = spec
         case = build(spec)
         row = dict(family=fam, condition=cond, n=n, m=len(case["y"]), seed=seed, units=units)
+        if args.conditions and cond not in args.conditions.split(","):
+            continue
+        if args.cpd_only:
+            if units == "m":
+                cases[key_of(spec)] = case
+                rows[key_of(spec)] = row
+            continue
         warped, _ = run_ours(case, "register")  # compiles once per bucket
         warped, t = run_ours(case, "register")
         row["register"] = rmse_pct(warped, case)
@@ -445,19 +467,29 @@ def evaluate(args):
               f"register {row['register']:.3f} % ({row['register_s']:.2f} s)"
               + (f", lfd {row['lfd']:.3f} %, floor {row['floor']:.3f} %" if units == "m" else ""),
               flush=True)
-    if args.cpd_python:
+    if args.cpd_from:  # CPD does not depend on this package: reuse an earlier run's results
+        for path in args.cpd_from.split(","):
+            for old in json.load(open(path))["rows"]:
+                k = key_of((old["family"], old["condition"], old["n"], old["seed"], old["units"]))
+                if k in rows and "cpd" in old:
+                    rows[k]["cpd"] = old["cpd"]
+    elif args.cpd_python:
         big = {k: c for k, c in cases.items() if rows[k]["n"] >= 2000}
         small = {k: c for k, c in cases.items() if rows[k]["n"] < 2000}
         print(f"CPD on {len(small)} + {len(big)} clouds ...", flush=True)
         res = run_cpd(small, args.cpd_python)
         if big:
-            res.update(run_cpd(big, args.cpd_python, variants=CPD_VARIANTS_LARGE))
+            res.update(run_cpd(big, args.cpd_python, variants=(
+                args.cpd_variants.split(",") if args.cpd_variants else CPD_VARIANTS_LARGE)))
         for (k, v), (warped, t, err) in res.items():
             rows[k].setdefault("cpd", {})[v] = (dict(error=err) if warped is None else
                                                 dict(rmse=rmse_pct(warped, cases[k]), time_s=t))
     out = dict(machine=args.machine, jax=jax.__version__, protocol=__doc__, rows=list(rows.values()))
-    tag = "" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)
+    tag = ("" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
+        "_cpd" if args.cpd_only else "")
     _write_json(os.path.join(args.out, f"accuracy{tag}.json"), out)
+    if args.cpd_only:
+        return 0
     table = markdown(list(rows.values()))
     with open(os.path.join(args.out, f"accuracy{tag}.md.tmp"), "w") as fh:
         fh.write(table)
@@ -579,12 +611,18 @@ def main(argv=None):
     parser.add_argument("--tune", action="store_true", help="run the tuning sweep (tuning set)")
     parser.add_argument("--passes", type=int, default=1)
     parser.add_argument("--refine", action="store_true", help="the second tuning pass")
+    parser.add_argument("--v2", action="store_true", help="tuning set v2 (see TUNE_GRID_V2)")
     parser.add_argument("--buckets", action="store_true",
                         help="compile counts and padding cost of a stream of sizes")
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd and probreg (optional baselines)")
     parser.add_argument("--quick", action="store_true", help="a quarter of the cases")
     parser.add_argument("--sizes", default=None, help="comma-separated subset of n (test set)")
+    parser.add_argument("--conditions", default=None, help="comma-separated subset of conditions")
+    parser.add_argument("--cpd-only", action="store_true", help="run only the CPD baselines")
+    parser.add_argument("--cpd-variants", default=None, help="CPD variants for n >= 2000")
+    parser.add_argument("--cpd-from", default=None,
+                        help="reuse the CPD results of earlier accuracy JSON files (comma-separated)")
     parser.add_argument("--machine", default="development CPU, 2 cores (x86_64), no GPU",
                         help="the machine, for the JSON")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
@@ -594,7 +632,7 @@ def main(argv=None):
         buckets(args.out)
         return 0
     if args.tune:
-        tune(args.out, args.passes, args.quick, args.refine)
+        tune(args.out, args.passes, args.quick, args.refine, args.v2)
         return 0
     return evaluate(args)
 

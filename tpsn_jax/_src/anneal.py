@@ -527,7 +527,11 @@ class AutoParams:
       temp_init: first temperature (squared unit-box lengths: a fraction of
         the union's largest side squared).
       temp_spacing: the last temperature is ``temp_spacing * h^2``, ``h`` the
-        larger of the two clouds' median nearest-neighbour spacings.
+        larger of the two clouds' median nearest-neighbour spacings, but at
+        least ``temp_init / temp_ratio``.
+      temp_ratio: the largest ``temp_init / temp_final`` (a curve's spacing
+        falls like ``1 / n``: without the cap a dense contour would be
+        annealed over many decades in ``n_iter`` steps, too fast to track).
       rot_d: ``(d,)`` rotation coefficients.
       outlier_prior: outlier prior at the last temperature.
       prior_power: the prior of iteration ``t`` is
@@ -548,6 +552,7 @@ class AutoParams:
     outlier_prior: jax.Array
     prior_power: jax.Array
     outlier_frac: jax.Array
+    temp_ratio: jax.Array
 
 
 def auto_schedule(xu_nd, yu_md, x_mask_n, y_mask_m, hp: AutoParams, n_iter: int):
@@ -555,7 +560,8 @@ def auto_schedule(xu_nd, yu_md, x_mask_n, y_mask_m, hp: AutoParams, n_iter: int)
     dt = xu_nd.dtype
     h = jnp.maximum(median_spacing(xu_nd, x_mask_n), median_spacing(yu_md, y_mask_m))
     tiny = jnp.asarray(1e-12, dt)
-    temp_final = jnp.maximum(hp.temp_spacing * h * h, tiny)
+    temp_final = jnp.maximum(jnp.maximum(hp.temp_spacing * h * h, hp.temp_init / hp.temp_ratio),
+                             tiny)
     temp_init = jnp.maximum(hp.temp_init, temp_final)
     temps_t = loglinspace(temp_init, temp_final, n_iter)
     log_prior_t = jnp.log(hp.outlier_prior) + hp.prior_power * jnp.log(temps_t / temp_final)
@@ -590,14 +596,16 @@ _auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
 # Chosen on the tuning set of benchmarks/accuracy.py (--tune, then --tune --refine; logs in
 # benchmarks/results/accuracy/tuning*.json), scored on its separate test set.
 AUTO_DEFAULTS = dict(n_iter=20, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-3,
-                     temp_init=0.01, temp_spacing=0.03, rot_coef=1e-4, outlier_prior=1e-4,
-                     prior_power=0.0, outlier_frac=1.0, bidirectional=False, init="translation")
+                     temp_init=0.01, temp_spacing=0.03, temp_ratio=1e9, rot_coef=1e-4,
+                     outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
+                     init="translation")
 
 
 def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
                  em_iter=AUTO_DEFAULTS["em_iter"], bend_init=AUTO_DEFAULTS["bend_init"],
                  bend_final=AUTO_DEFAULTS["bend_final"], temp_init=AUTO_DEFAULTS["temp_init"],
-                 temp_spacing=AUTO_DEFAULTS["temp_spacing"], rot_coef=AUTO_DEFAULTS["rot_coef"],
+                 temp_spacing=AUTO_DEFAULTS["temp_spacing"],
+                 temp_ratio=AUTO_DEFAULTS["temp_ratio"], rot_coef=AUTO_DEFAULTS["rot_coef"],
                  outlier_prior=AUTO_DEFAULTS["outlier_prior"],
                  prior_power=AUTO_DEFAULTS["prior_power"],
                  outlier_frac=AUTO_DEFAULTS["outlier_frac"],
@@ -630,6 +638,7 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
       bend_init, bend_final: bending schedule in unit-box units.
       temp_init: first temperature in squared unit-box lengths.
       temp_spacing: ``T_final / h^2``.
+      temp_ratio: the largest ``temp_init / T_final``.
       rot_coef: scalar or ``(d,)``, unit-box units.
       outlier_prior, prior_power, outlier_frac: see :class:`AutoParams`.
       bidirectional: fit ``g: y -> x`` too (static).
@@ -641,14 +650,14 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
     """
     x_nd, y_md, x_mask_n, y_mask_m, hp, counts = validate_auto_args(
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_spacing,
-        rot_coef, outlier_prior, prior_power, outlier_frac, sinkhorn_iters, init)
+        rot_coef, outlier_prior, prior_power, outlier_frac, sinkhorn_iters, init, temp_ratio)
     return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
                      init=init, **counts)
 
 
 def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
                        temp_spacing, rot_coef, outlier_prior, prior_power, outlier_frac,
-                       sinkhorn_iters, init):
+                       sinkhorn_iters, init, temp_ratio=1e9):
     """Eager checks of :func:`tps_rpm_auto`'s arguments: ``(x, y, x_mask, y_mask, hp, counts)``."""
     x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
     n, d = x_nd.shape
@@ -667,5 +676,6 @@ def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fi
                     validate.rot_coef(rot_coef, d, dt),
                     validate.positive_scalar(outlier_prior, "outlier_prior", dt),
                     validate.scalar(prior_power, "prior_power", dt, positive=False),
-                    validate.positive_scalar(outlier_frac, "outlier_frac", dt))
+                    validate.positive_scalar(outlier_frac, "outlier_frac", dt),
+                    validate.positive_scalar(temp_ratio, "temp_ratio", dt))
     return x_nd, y_md, x_mask_n, y_mask_m, hp, counts

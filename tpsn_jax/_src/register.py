@@ -541,12 +541,22 @@ def _unpad(reg, n, m, k, l):
 def _eager_checks(method, x_nd, y_md, xs, xu, ys, yv, opts):
     """The functional API's value checks, run on the unpadded arguments before the jit."""
     params = inspect.signature(_FUNCTIONS[method]).parameters
-    get = lambda k: opts.get(k, params[k].default)
+    sizes = {"x_mask": x_nd.shape[0], "y_mask": y_md.shape[0],
+             "x_normal_mask": None if xs is None else xs.shape[0],
+             "y_normal_mask": None if ys is None else ys.shape[0]}
+
+    def get(key):
+        value = opts.get(key, params[key].default)
+        if value is None and sizes.get(key) is not None:
+            # a host array: jnp.ones((n,)) would compile a broadcast for every new size
+            return np.ones(sizes[key], bool)
+        return value
+
     if method == "auto":
         anneal.validate_auto_args(x_nd, y_md, *(get(k) for k in (
             "x_mask", "y_mask", "n_iter", "em_iter", "bend_init", "bend_final", "temp_init",
             "temp_spacing", "rot_coef", "outlier_prior", "prior_power", "outlier_frac",
-            "sinkhorn_iters", "init")))
+            "sinkhorn_iters", "init", "temp_ratio")))
         return
     anneal.validate_rpm_args(x_nd, y_md, *(get(k) for k in (
         "x_mask", "y_mask", "n_iter", "em_iter", "bend_init", "bend_final", "temp_init",
