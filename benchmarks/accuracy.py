@@ -358,6 +358,49 @@ TUNE_GRID_V2 = (
     ("init", ("translation", "median_scale")),
 )
 V1_CHOICE = dict(PASS1_CHOICE, outlier_prior=1e-4, temp_ratio=1e9)
+# tuning set v2, third round (--tune --v3): the greedy v2 search cost ~8 min a setting, too slow
+# to finish, so a short designed list is scored instead, each candidate a model-based change
+# written down before any was scored: a hotter start (T_init = 0.1, about CPD's initial
+# sigma^2 = mean squared distance / d of clouds filling the unit box), the cap on the annealing
+# ratio, slower annealing (more iterations), the outlier prior of a uniform component (CPD's w:
+# relative to one Gaussian match it grows like T^{d/2}, prior_power 1 to 1.5), and the
+# backward term.  Choice: the lowest geometric mean; the count of cases above 1 % is reported.
+V3_CANDIDATES = (
+    dict(),
+    dict(temp_init=0.1),
+    dict(temp_ratio=1e3),
+    dict(temp_init=0.1, temp_ratio=1e3),
+    dict(temp_init=0.1, temp_ratio=1e3, n_iter=40),
+    dict(temp_init=0.1, temp_ratio=1e4, n_iter=40),
+    dict(temp_init=0.1, temp_ratio=1e3, prior_power=1.0),
+    dict(temp_init=0.1, temp_ratio=1e3, n_iter=40, prior_power=1.0, outlier_prior=1e-3),
+    dict(temp_init=0.1, temp_ratio=1e3, bidirectional=True),
+)
+
+
+def tune_v3(out_dir, quick=False, only=None):
+    """Scores ``V3_CANDIDATES`` (changes to ``V1_CHOICE``) on tuning set v2 (``tuning_v3.json``;
+    ``only``: a subset of their indices, ``tuning_v3_<i>.json``)."""
+    specs = case_grid("tune2", quick)
+    cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
+    log = []
+    name = "tuning_v3.json" if only is None else f"tuning_v3_{'_'.join(map(str, only))}.json"
+    for i, change in enumerate(V3_CANDIDATES):
+        if only is not None and i not in only:
+            continue
+        setting = dict(V1_CHOICE, **change)
+        t0 = time.perf_counter()
+        score, errs = score_setting(cases, setting)
+        bad = [key_of(s) for s, e in zip(specs, errs) if e > 1.0]
+        log.append(dict(index=i, change=change, setting=setting, score=score, above_1pct=len(bad),
+                        worst=float(max(errs)), bad=bad, errors=errs))
+        print(f"[{i}] {change}: {score:.3f}, {len(bad)} above 1 %, worst {max(errs):.2f} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        best = min(log, key=lambda r: r["score"])
+        _write_json(os.path.join(out_dir, name), dict(
+            cases=[key_of(s) for s in specs], base=V1_CHOICE, indices=only, chosen=best["setting"],
+            score=best["score"], log=log))
+    return best["setting"]
 
 
 def _padded(case):
@@ -612,6 +655,10 @@ def main(argv=None):
     parser.add_argument("--passes", type=int, default=1)
     parser.add_argument("--refine", action="store_true", help="the second tuning pass")
     parser.add_argument("--v2", action="store_true", help="tuning set v2 (see TUNE_GRID_V2)")
+    parser.add_argument("--v3", action="store_true",
+                        help="score V3_CANDIDATES on tuning set v2 (with --tune)")
+    parser.add_argument("--candidates", default=None,
+                        help="comma-separated indices of V3_CANDIDATES (with --tune --v3)")
     parser.add_argument("--buckets", action="store_true",
                         help="compile counts and padding cost of a stream of sizes")
     parser.add_argument("--cpd-python", default=None,
@@ -630,6 +677,10 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.buckets:
         buckets(args.out)
+        return 0
+    if args.tune and args.v3:
+        tune_v3(args.out, args.quick, None if args.candidates is None else
+                [int(v) for v in args.candidates.split(",")])
         return 0
     if args.tune:
         tune(args.out, args.passes, args.quick, args.refine, args.v2)
