@@ -375,6 +375,10 @@ V3_CANDIDATES = (
     dict(temp_init=0.1, temp_ratio=1e3, prior_power=1.0),
     dict(temp_init=0.1, temp_ratio=1e3, n_iter=40, prior_power=1.0, outlier_prior=1e-3),
     dict(temp_init=0.1, temp_ratio=1e3, bidirectional=True),
+    # added after 0-3 and 6 were scored (the hot start lost everywhere, so 4, 5, 7 and 8, built
+    # on it, were stopped unscored): the other two changes on top of the best so far (2)
+    dict(temp_ratio=1e3, n_iter=40),
+    dict(temp_ratio=1e3, prior_power=1.0),
 )
 
 
@@ -484,6 +488,11 @@ def evaluate(args):
     specs = case_grid("test", args.quick, sizes)
     rows = {}
     cases = {}
+    reuse = {}
+    for path in (args.reuse_from.split(",") if args.reuse_from else ()):
+        for old in json.load(open(path))["rows"]:
+            reuse[key_of((old["family"], old["condition"], old["n"], old["seed"],
+                          old["units"]))] = old
     t_start = time.perf_counter()
     for i, spec in enumerate(specs):
         fam, cond, n, seed, units = spec
@@ -501,9 +510,13 @@ def evaluate(args):
         row["register"] = rmse_pct(warped, case)
         row["register_s"] = t
         if units == "m":
-            row["floor"] = floor(case)
-            warped, t = run_ours(case, "tps_rpm_bij")
-            row["lfd"] = rmse_pct(warped, case)
+            old = reuse.get(key_of(spec), {})
+            if "floor" in old and "lfd" in old:  # neither depends on register()'s defaults
+                row["floor"], row["lfd"] = old["floor"], old["lfd"]
+            else:
+                row["floor"] = floor(case)
+                warped, t = run_ours(case, "tps_rpm_bij")
+                row["lfd"] = rmse_pct(warped, case)
             cases[key_of(spec)] = case
         rows[key_of(spec)] = row
         print(f"[{i + 1}/{len(specs)} {time.perf_counter() - t_start:.0f} s] {key_of(spec)}: "
@@ -529,7 +542,7 @@ def evaluate(args):
                                                 dict(rmse=rmse_pct(warped, cases[k]), time_s=t))
     out = dict(machine=args.machine, jax=jax.__version__, protocol=__doc__, rows=list(rows.values()))
     tag = ("" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
-        "_cpd" if args.cpd_only else "")
+        "_cpd" if args.cpd_only else "") + args.tag
     _write_json(os.path.join(args.out, f"accuracy{tag}.json"), out)
     if args.cpd_only:
         return 0
@@ -670,6 +683,9 @@ def main(argv=None):
     parser.add_argument("--cpd-variants", default=None, help="CPD variants for n >= 2000")
     parser.add_argument("--cpd-from", default=None,
                         help="reuse the CPD results of earlier accuracy JSON files (comma-separated)")
+    parser.add_argument("--reuse-from", default=None,
+                        help="reuse the floor and lfd columns of earlier accuracy JSON files")
+    parser.add_argument("--tag", default="", help="suffix of the output file names")
     parser.add_argument("--machine", default="development CPU, 2 cores (x86_64), no GPU",
                         help="the machine, for the JSON")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",

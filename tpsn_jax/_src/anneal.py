@@ -596,7 +596,7 @@ _auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
 # Chosen on the tuning set of benchmarks/accuracy.py (--tune, then --tune --refine; logs in
 # benchmarks/results/accuracy/tuning*.json), scored on its separate test set.
 AUTO_DEFAULTS = dict(n_iter=20, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-3,
-                     temp_init=0.01, temp_spacing=0.03, temp_ratio=1e9, rot_coef=1e-4,
+                     temp_init=0.01, temp_spacing=0.03, temp_ratio=1e3, rot_coef=1e-4,
                      outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
                      init="translation")
 
@@ -657,7 +657,7 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
 
 def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
                        temp_spacing, rot_coef, outlier_prior, prior_power, outlier_frac,
-                       sinkhorn_iters, init, temp_ratio=1e9):
+                       sinkhorn_iters, init, temp_ratio=AUTO_DEFAULTS["temp_ratio"]):
     """Eager checks of :func:`tps_rpm_auto`'s arguments: ``(x, y, x_mask, y_mask, hp, counts)``."""
     x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
     n, d = x_nd.shape
