@@ -488,6 +488,10 @@ def evaluate(args):
     specs = case_grid("test", args.quick, sizes)
     rows = {}
     cases = {}
+    from tpsn_jax import clouds
+
+    warm = set()
+    partial = os.path.join(args.out, f"accuracy_partial{args.tag}.json")
     reuse = {}
     for path in (args.reuse_from.split(",") if args.reuse_from else ()):
         for old in json.load(open(path))["rows"]:
@@ -505,7 +509,10 @@ def evaluate(args):
                 cases[key_of(spec)] = case
                 rows[key_of(spec)] = row
             continue
-        warped, _ = run_ours(case, "register")  # compiles once per bucket
+        bucket = tuple(clouds.bucket_size(len(case[k])) for k in ("x", "y"))
+        if bucket not in warm:  # the first call of a bucket compiles; time a warm one
+            run_ours(case, "register")
+            warm.add(bucket)
         warped, t = run_ours(case, "register")
         row["register"] = rmse_pct(warped, case)
         row["register_s"] = t
@@ -519,6 +526,7 @@ def evaluate(args):
                 row["lfd"] = rmse_pct(warped, case)
             cases[key_of(spec)] = case
         rows[key_of(spec)] = row
+        _write_json(partial, dict(rows=list(rows.values())))
         print(f"[{i + 1}/{len(specs)} {time.perf_counter() - t_start:.0f} s] {key_of(spec)}: "
               f"register {row['register']:.3f} % ({row['register_s']:.2f} s)"
               + (f", lfd {row['lfd']:.3f} %, floor {row['floor']:.3f} %" if units == "m" else ""),
@@ -661,6 +669,30 @@ def buckets(out_dir, count=20, source_n=300, seed=9):
     return summary
 
 
+def merge_tables(paths, out_path):
+    """Merges the rows of accuracy JSON files (a later file adds the keys an earlier one lacks:
+    e.g. a register() run and a CPD-only run of the same cases) and writes the JSON and table."""
+    rows, meta = {}, {}
+    for path in paths:
+        data = json.load(open(path))
+        meta.update({k: v for k, v in data.items() if k != "rows"})
+        for r in data["rows"]:
+            key = key_of((r["family"], r["condition"], r["n"], r["seed"], r["units"]))
+            if key in rows:
+                for k, v in r.items():
+                    rows[key].setdefault(k, v)
+            else:
+                rows[key] = dict(r)
+    rows = [r for r in rows.values() if "register" in r]
+    _write_json(out_path + ".json", dict(meta, sources=[os.path.basename(p) for p in paths],
+                                         rows=rows))
+    table = markdown(rows)
+    with open(out_path + ".md.tmp", "w") as fh:
+        fh.write(table)
+    os.replace(out_path + ".md.tmp", out_path + ".md")
+    print(table)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--set", choices=("test", "tune"), default="test")
@@ -690,7 +722,13 @@ def main(argv=None):
                         help="the machine, for the JSON")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                       "accuracy"))
+    parser.add_argument("--merge", default=None,
+                        help="comma-separated accuracy JSON files to merge into --merge-out")
+    parser.add_argument("--merge-out", default=None, help="output path without extension")
     args = parser.parse_args(argv)
+    if args.merge:
+        merge_tables(args.merge.split(","), args.merge_out)
+        return 0
     if args.buckets:
         buckets(args.out)
         return 0

@@ -593,9 +593,10 @@ def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline
 _auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
     "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init"))
 
-# Chosen on the tuning set of benchmarks/accuracy.py (--tune, then --tune --refine; logs in
-# benchmarks/results/accuracy/tuning*.json), scored on its separate test set.
-AUTO_DEFAULTS = dict(n_iter=20, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-3,
+# Chosen on the tuning sets of benchmarks/accuracy.py (--tune, --tune --refine, then --tune --v3:
+# the ratio cap and 40 iterations; logs in benchmarks/results/accuracy/tuning*.json), scored on
+# its separate test set.
+AUTO_DEFAULTS = dict(n_iter=40, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-3,
                      temp_init=0.01, temp_spacing=0.03, temp_ratio=1e3, rot_coef=1e-4,
                      outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
                      init="translation")
@@ -623,7 +624,8 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
 
     * the last temperature follows the clouds' sampling density:
       ``T_final = temp_spacing * h^2``, ``h`` the larger median
-      nearest-neighbour spacing (in unit-box units);
+      nearest-neighbour spacing (in unit-box units), but at most
+      ``temp_ratio`` below the first, annealed over 40 iterations (lfd: 20);
     * the outlier row and column take any number of points
       (``outlier_frac=1``): the outlier fraction is estimated by the balancing
       against the prior, not fixed at 1 %;
