@@ -620,9 +620,12 @@ def markdown(rows):
 
 
 # ---- size buckets: compiles and the cost of padding ------------------------------------------
-def buckets(out_dir, count=20, source_n=300, seed=9):
+def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
     """20 targets of sizes drawn from 50-1,000 against one source: XLA compiles per call
-    (``jax.monitoring``), warm bucketed vs warm exact-size (``pad=False``) time."""
+    (``jax.monitoring``), and on every ``timed_every``-th size the warm bucketed vs warm
+    exact-size (``pad=False``) time (best of ``pairs`` alternating pairs).  A first call on a
+    20-point target (bucket 24, outside the stream) takes the one-off compiles of the process
+    (eager checks' scalar conversions), so the counts are those of the buckets."""
     import jax
 
     import tpsn_jax as tj
@@ -635,35 +638,46 @@ def buckets(out_dir, count=20, source_n=300, seed=9):
     rng = np.random.default_rng(seed)
     sizes = rng.integers(50, 1001, count)
     x = sample_shape("patch", shape_params("patch", seed), source_n, rng).astype(np.float32)
+    warp = Warp(x, seed)
+
+    def target(m):
+        return warp(sample_shape("patch", shape_params("patch", seed), int(m), rng)).astype(
+            np.float32)
 
     def timed(y, **kw):
         t0 = time.perf_counter()
         jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
         return time.perf_counter() - t0
 
+    c0 = compiles[0]
+    timed(target(20))
+    warmup = dict(compiles=compiles[0] - c0)
     rows = []
-    for m in sizes:
-        y = Warp(x, seed)(sample_shape("patch", shape_params("patch", seed), int(m), rng))
-        y = y.astype(np.float32)
+    for i, m in enumerate(sizes):
+        y = target(m)
         c0 = compiles[0]
         first = timed(y)
         row = dict(m=int(m), bucket=clouds.bucket_size(int(m)), compiles=compiles[0] - c0,
                    first_s=first)
-        row["warm_s"] = min(timed(y) for _ in range(2))
-        timed(y, pad=False)
-        row["exact_s"] = min(timed(y, pad=False) for _ in range(2))
-        row["ratio"] = row["warm_s"] / row["exact_s"]
+        if i % timed_every == 0:
+            timed(y, pad=False)  # compiles the exact size
+            warm, exact = [], []
+            for _ in range(pairs):
+                warm.append(timed(y))
+                exact.append(timed(y, pad=False))
+            row.update(warm_s=min(warm), exact_s=min(exact), ratio=min(warm) / min(exact))
         rows.append(row)
         print(row, flush=True)
-    ratios = np.array([r["ratio"] for r in rows])
+    ratios = np.array([r["ratio"] for r in rows if "ratio" in r])
     per_bucket = {}
     for r in rows:
         per_bucket[r["bucket"]] = per_bucket.get(r["bucket"], 0) + r["compiles"]
     summary = dict(source_n=source_n, calls=count, buckets=len(per_bucket),
-                   compiles=int(sum(r["compiles"] for r in rows)),
+                   compiles=int(sum(r["compiles"] for r in rows)), warmup=warmup,
                    max_compiles_per_bucket=int(max(per_bucket.values())),
-                   ratio_median=float(np.median(ratios)), ratio_max=float(ratios.max()),
-                   ratio_mean=float(ratios.mean()))
+                   compiles_per_bucket={int(k): int(v) for k, v in sorted(per_bucket.items())},
+                   timed=len(ratios), ratio_median=float(np.median(ratios)),
+                   ratio_max=float(ratios.max()), ratio_min=float(ratios.min()))
     print(summary)
     _write_json(os.path.join(out_dir, "buckets.json"), dict(summary=summary, rows=rows))
     return summary
