@@ -37,7 +37,10 @@ Protocol (fixed before any score was looked at; the tuning set and the test set 
 
 ``python benchmarks/accuracy.py [--set test|tune] [--cpd-python PY] [--quick]`` prints a table
 and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/accuracy``).
-``--tune`` runs the tuning sweep over ``tps_rpm_auto``'s hyper-parameters on the tuning set.
+``--tune`` runs the tuning sweep over ``tps_rpm_auto``'s hyper-parameters on the tuning set
+(``--refine``, ``--v2``: later rounds; ``--v3 [--candidates i,j]``: the designed list
+``V3_CANDIDATES`` on tuning set v2); ``--buckets`` counts compiles over a stream of sizes;
+``--merge`` joins the rows of several result files into one table.
 """
 
 from __future__ import annotations
