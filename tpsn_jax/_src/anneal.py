@@ -173,19 +173,52 @@ class RPMParams:
     outlier_frac: jax.Array
 
 
-def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters):
+def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters, prior=None):
     n, m = log_p_nm.shape
     dt = log_p_nm.dtype
+    prior = params.outlier_prior if prior is None else prior
     return assign.outlier_sinkhorn_full(
-        log_p_nm, jnp.full((n,), params.outlier_prior, dt), jnp.full((m,), params.outlier_prior, dt),
+        log_p_nm, jnp.full((n,), prior, dt), jnp.full((m,), prior, dt),
         params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
+
+
+def translation_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats=None, y_stats=None):
+    """Median alignment without the per-axis scale: ``(ones_d, med_y - med_x)``.
+
+    The reference's per-axis extent ratio (:func:`median_scale_init`) is
+    undefined-to-wild on a nearly flat cloud (a sheet: its thickness is noise)
+    and biased by occlusion and outliers; in jointly normalised coordinates
+    (:func:`tpsn_jax.register`) the two clouds already share one scale.
+    """
+    _, med_x = cloud_stats(x_nd, x_mask_n) if x_stats is None else x_stats
+    _, med_y = cloud_stats(y_md, y_mask_m) if y_stats is None else y_stats
+    return jnp.ones_like(med_x), med_y - med_x
+
+
+INITS = {"median_scale": median_scale_init, "translation": translation_init}
+
+
+def median_spacing(p_nd, mask_n):
+    """Median nearest-neighbour distance of a masked cloud (traceable; ``(n, n)`` memory).
+
+    Returns 0 for fewer than two valid points.
+    """
+    d2_nn = kernels.pairwise_sqdist(p_nd, p_nd)
+    n = p_nd.shape[0]
+    off = mask_n[:, None] & mask_n[None, :] & ~jnp.eye(n, dtype=bool)
+    big = jnp.asarray(jnp.finfo(p_nd.dtype).max, p_nd.dtype)
+    nearest_n = jnp.min(jnp.where(off, d2_nn, big), axis=1)
+    ok_n = mask_n & (nearest_n < big)
+    med = masked_median(nearest_n, ok_n)
+    return jnp.where(jnp.any(ok_n), jnp.sqrt(jnp.maximum(med, 0.0)), jnp.zeros_like(med))
 
 
 def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, *,
                  n_iter: int, em_iter: int, sinkhorn_iters: int,
                  bidirectional: bool, sys_f=None, sys_g=None, x_stats=None,
                  y_stats=None, uniform_weights: bool = False, proj_f=None,
-                 proj_g=None, remat: bool = False) -> RegistrationResult:
+                 proj_g=None, remat: bool = False, prior_t=None,
+                 init: str = "median_scale") -> RegistrationResult:
     """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated.
 
     ``sys_f``/``sys_g`` (:func:`tps.prepare_tps_system` of ``x``/``y`` with
@@ -198,6 +231,11 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     depend on the targets only through a fixed affine map per iteration, which
     ``proj_f``/``proj_g`` may pass precomputed (``(g_tNn, h_tNd)`` stacked over
     the ``n_iter`` iterations, :func:`tps.tps_projection` of the bend schedule).
+
+    ``prior_t`` (``(n_iter,)``, optional) replaces ``params.outlier_prior`` by
+    one outlier prior per outer iteration; ``init`` (static) names the initial
+    affine map (:data:`INITS`: the reference's ``"median_scale"``, or
+    ``"translation"``).  The defaults are the reference algorithm.
     """
     if (proj_f is not None or proj_g is not None) and not uniform_weights:
         raise ValueError("proj_f / proj_g need uniform_weights=True")
@@ -209,7 +247,9 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     n_valid = jnp.sum(x_mask_n.astype(dt))
     m_valid = jnp.sum(y_mask_m.astype(dt))
 
-    scale_d, trans_d = median_scale_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats, y_stats)
+    if init not in INITS:
+        raise ValueError(f"init must be one of {tuple(INITS)}, got {init!r}")
+    scale_d, trans_d = INITS[init](x_nd, y_md, x_mask_n, y_mask_m, x_stats, y_stats)
     f0 = tps.affine_spline(x_nd, jnp.diag(scale_d), trans_d)
     g0 = tps.affine_spline(y_md, jnp.diag(1.0 / scale_d), -trans_d / scale_d)
     if sys_f is None:
@@ -225,7 +265,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
             return tps.apply_projection(system, proj, targ)
         return tps.solve_tps_system(system, targ, wt, bend)
 
-    def em_step(carry, bend, temp, pf, pg):
+    def em_step(carry, bend, temp, pf, pg, prior_i):
         # fx_nd = f(x), gy_md = g(y): the values of the last refit (one Gram product per fit)
         f, g, fx_nd, gy_md = carry[0], carry[1], carry[5], carry[6]
         fwd_nm = kernels.pairwise_sqdist(fx_nd, y_md)
@@ -235,7 +275,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
             log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
         else:
             log_p_nm = -fwd_nm / (2.0 * temp)
-        sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters)
+        sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters, prior_i)
         if uniform_weights:
             targ_nd, wt_n = uniform_targets(sk.corr_nm, y_md, fx_nd, x_mask_n)
         else:
@@ -257,8 +297,9 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
         return (f, g, sk.corr_nm, cost, sk.col_error, fx_nd, gy_md)
 
     def outer(carry, sched):
-        bend, temp, pf, pg = sched
-        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, pf, pg), carry)
+        bend, temp, pf, pg, prior_i = sched
+        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, pf, pg, prior_i),
+                                  carry)
         f, g, corr, cost, err = carry[:5]
         return carry, RPMTrace(temp, bend, cost, err)
 
@@ -270,7 +311,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
             jnp.zeros((), dt), fx0_nd, gy0_md)
     (f, g, corr, cost, _, _, _), trace = jax.lax.scan(outer, init,
-                                                      (bends_t, temps_t, proj_f, proj_g))
+                                                      (bends_t, temps_t, proj_f, proj_g, prior_t))
     return RegistrationResult(f, g, corr, cost, trace)
 
 
@@ -430,6 +471,11 @@ def tps_rpm(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0
     ``p_ij = exp(-|f(x_i) - y_j|^2 / (2 T))`` and balances it with outliers,
     each M-step refits ``f`` to the soft targets (see the module docstring for
     every convention).  ``result.g`` is None; ``result.cost`` has 3 terms.
+
+    This is the reference (lfd) algorithm with lfd's defaults, in the
+    caller's units: the defaults are for metre-scale scenes (temperatures in
+    m^2) and do nothing useful on millimetre clouds.  :func:`tpsn_jax.register`
+    (unit box, robust defaults) or :func:`tps_rpm_auto` are unit-free.
     """
     return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
                            temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
@@ -447,6 +493,8 @@ def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_in
     The correspondence probability combines both directions with weights
     ``1/n`` and ``1/m`` (the reference ``lfd/registration/tps.py``
     ``tps_rpm_bij``); ``result.cost`` has 6 terms (``f``'s, then ``g``'s).
+    Like :func:`tps_rpm` it keeps lfd's defaults in the caller's units
+    (metre-scale scenes); :func:`tpsn_jax.register` is unit-free.
 
     >>> import numpy as np
     >>> rng = np.random.default_rng(0)
@@ -481,3 +529,182 @@ def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_in
 
 tps_rpm.__doc__ += _COMMON_ARGS
 tps_rpm_bij.__doc__ += _COMMON_ARGS
+
+
+# ---- the robust, unit-free TPS-RPM behind ``register(method="auto")`` ----------------------------
+def unit_box(x_nd, y_md, x_mask_n, y_mask_m):
+    """Centre and side of the masked union's bounding box: ``(c_d, s)`` (``s > 0``)."""
+    pts = jnp.concatenate([x_nd, y_md])
+    mask = jnp.concatenate([x_mask_n, y_mask_m])[:, None]
+    big = jnp.asarray(jnp.finfo(pts.dtype).max, pts.dtype)
+    lo = jnp.min(jnp.where(mask, pts, big), axis=0)
+    hi = jnp.max(jnp.where(mask, pts, -big), axis=0)
+    side = jnp.max(hi - lo)
+    side = jnp.where(side > 0, side, jnp.ones_like(side))
+    return 0.5 * (lo + hi), side
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class AutoParams:
+    """Continuous hyper-parameters of :func:`tps_rpm_auto`, in unit-box units.
+
+    Attributes:
+      bend_init, bend_final: bending-coefficient schedule (log-spaced).
+      temp_init: first temperature (squared unit-box lengths: a fraction of
+        the union's largest side squared).
+      temp_spacing: the last temperature is ``temp_spacing * h^2``, ``h`` the
+        larger of the two clouds' median nearest-neighbour spacings, but at
+        least ``temp_init / temp_ratio``.
+      temp_ratio: the largest ``temp_init / temp_final`` (a curve's spacing
+        falls like ``1 / n``: without the cap a dense contour would be
+        annealed over many decades in ``n_iter`` steps, too fast to track).
+      rot_d: ``(d,)`` rotation coefficients.
+      outlier_prior: outlier prior at the last temperature.
+      prior_power: the prior of iteration ``t`` is
+        ``min(1, outlier_prior * (T_t / T_final) ** prior_power)``; with
+        ``d / 2`` it follows the Gaussian normalisation of a uniform outlier
+        component (CPD's ``w``): the prior relative to one match's
+        ``exp(-r^2 / 2T)`` grows like ``T^{d/2}``.
+      outlier_frac: outlier marginal fraction of the Sinkhorn (``1``: the
+        outlier row and column can take any number of points, so the
+        outlier fraction is estimated by the balancing, not fixed).
+    """
+
+    bend_init: jax.Array
+    bend_final: jax.Array
+    temp_init: jax.Array
+    temp_spacing: jax.Array
+    rot_d: jax.Array
+    outlier_prior: jax.Array
+    prior_power: jax.Array
+    outlier_frac: jax.Array
+    temp_ratio: jax.Array
+
+
+def auto_schedule(xu_nd, yu_md, x_mask_n, y_mask_m, hp: AutoParams, n_iter: int):
+    """``(temp_init, temp_final, prior_t)`` of :func:`tps_rpm_auto` for clouds in the unit box."""
+    dt = xu_nd.dtype
+    h = jnp.maximum(median_spacing(xu_nd, x_mask_n), median_spacing(yu_md, y_mask_m))
+    tiny = jnp.asarray(1e-12, dt)
+    temp_final = jnp.maximum(jnp.maximum(hp.temp_spacing * h * h, hp.temp_init / hp.temp_ratio),
+                             tiny)
+    temp_init = jnp.maximum(hp.temp_init, temp_final)
+    temps_t = loglinspace(temp_init, temp_final, n_iter)
+    log_prior_t = jnp.log(hp.outlier_prior) + hp.prior_power * jnp.log(temps_t / temp_final)
+    return temp_init, temp_final, jnp.exp(jnp.minimum(log_prior_t, 0.0))
+
+
+def tps_rpm_auto_core(x_nd, y_md, x_mask_n, y_mask_m, hp: AutoParams, *, n_iter: int,
+                      em_iter: int, sinkhorn_iters: int, bidirectional: bool,
+                      init: str = "translation") -> RegistrationResult:
+    """Traceable :func:`tps_rpm_auto` (arguments validated)."""
+    c, s = unit_box(x_nd, y_md, x_mask_n, y_mask_m)
+    xu, yu = (x_nd - c[None, :]) / s, (y_md - c[None, :]) / s
+    temp_init, temp_final, prior_t = auto_schedule(xu, yu, x_mask_n, y_mask_m, hp, n_iter)
+    params = RPMParams(hp.bend_init, hp.bend_final, temp_init, temp_final, hp.rot_d,
+                       hp.outlier_prior, hp.outlier_frac)
+    res = tps_rpm_core(xu, yu, x_mask_n, y_mask_m, params, None, n_iter=n_iter, em_iter=em_iter,
+                       sinkhorn_iters=sinkhorn_iters, bidirectional=bidirectional,
+                       prior_t=prior_t, init=init)
+    f = denormalize_box(res.f, c, s)
+    g = None if res.g is None else denormalize_box(res.g, c, s)
+    return RegistrationResult(f, g, res.corr, res.cost, res.trace)
+
+
+def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline:
+    """``p -> s f((p - c) / s) + c`` rewritten exactly on the original centres."""
+    return denormalize_spline(f, centre, side)
+
+
+_auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
+    "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init"))
+
+# Chosen on the tuning sets of benchmarks/accuracy.py (--tune, --tune --refine, then --tune --v3:
+# the ratio cap and 40 iterations; logs in benchmarks/results/accuracy/tuning*.json), scored on
+# its separate test set.
+AUTO_DEFAULTS = dict(n_iter=40, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-3,
+                     temp_init=0.01, temp_spacing=0.03, temp_ratio=1e3, rot_coef=1e-4,
+                     outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
+                     init="translation")
+
+
+def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
+                 em_iter=AUTO_DEFAULTS["em_iter"], bend_init=AUTO_DEFAULTS["bend_init"],
+                 bend_final=AUTO_DEFAULTS["bend_final"], temp_init=AUTO_DEFAULTS["temp_init"],
+                 temp_spacing=AUTO_DEFAULTS["temp_spacing"],
+                 temp_ratio=AUTO_DEFAULTS["temp_ratio"], rot_coef=AUTO_DEFAULTS["rot_coef"],
+                 outlier_prior=AUTO_DEFAULTS["outlier_prior"],
+                 prior_power=AUTO_DEFAULTS["prior_power"],
+                 outlier_frac=AUTO_DEFAULTS["outlier_frac"],
+                 sinkhorn_iters=AUTO_DEFAULTS["sinkhorn_iters"],
+                 bidirectional=AUTO_DEFAULTS["bidirectional"],
+                 init=AUTO_DEFAULTS["init"]) -> RegistrationResult:
+    r"""Unit-free, outlier-robust TPS-RPM: the algorithm behind ``register(method="auto")``.
+
+    The two clouds are mapped together to the unit box (centre and largest
+    side of the union's bounding box), registered there by :func:`tps_rpm`'s
+    annealing, and the warps are rewritten exactly on the original
+    coordinates, so the result does not depend on the clouds' units or
+    placement.  What differs from the reference defaults, each chosen on a
+    tuning set of synthetic clouds (``benchmarks/accuracy.py``):
+
+    * the last temperature follows the clouds' sampling density:
+      ``T_final = temp_spacing * h^2``, ``h`` the larger median
+      nearest-neighbour spacing (in unit-box units), but at most
+      ``temp_ratio`` below the first, annealed over 40 iterations (lfd: 20);
+    * the outlier row and column take any number of points
+      (``outlier_frac=1``): the outlier fraction is estimated by the balancing
+      against the prior, not fixed at 1 %;
+    * the outlier prior may follow the temperature (``prior_power``);
+    * the initial map is the median translation (``init="translation"``);
+      the reference's per-axis extent ratio is wild on flat clouds;
+    * the rotation coefficient is uniform.
+
+    Args:
+      x, y, x_mask, y_mask, n_iter, em_iter, sinkhorn_iters: as in
+        :func:`tps_rpm`.
+      bend_init, bend_final: bending schedule in unit-box units.
+      temp_init: first temperature in squared unit-box lengths.
+      temp_spacing: ``T_final / h^2``.
+      temp_ratio: the largest ``temp_init / T_final``.
+      rot_coef: scalar or ``(d,)``, unit-box units.
+      outlier_prior, prior_power, outlier_frac: see :class:`AutoParams`.
+      bidirectional: fit ``g: y -> x`` too (static).
+      init: ``"translation"`` or ``"median_scale"`` (static).
+
+    Returns:
+      A :class:`RegistrationResult` in the caller's units, except ``cost``
+      and ``trace`` (unit-box units).
+    """
+    x_nd, y_md, x_mask_n, y_mask_m, hp, counts = validate_auto_args(
+        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_spacing,
+        rot_coef, outlier_prior, prior_power, outlier_frac, sinkhorn_iters, init, temp_ratio)
+    return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
+                     init=init, **counts)
+
+
+def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
+                       temp_spacing, rot_coef, outlier_prior, prior_power, outlier_frac,
+                       sinkhorn_iters, init, temp_ratio=AUTO_DEFAULTS["temp_ratio"]):
+    """Eager checks of :func:`tps_rpm_auto`'s arguments: ``(x, y, x_mask, y_mask, hp, counts)``."""
+    x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
+    n, d = x_nd.shape
+    dt = x_nd.dtype
+    x_mask_n = validate.mask(x_mask, n, "x_mask")
+    y_mask_m = validate.mask(y_mask, y_md.shape[0], "y_mask")
+    counts = dict(n_iter=validate.count(n_iter, "n_iter"),
+                  em_iter=validate.count(em_iter, "em_iter"),
+                  sinkhorn_iters=validate.count(sinkhorn_iters, "sinkhorn_iters"))
+    bend_init, bend_final = validate.schedule(bend_init, bend_final, "bend", dt)
+    if init not in INITS:
+        raise ValueError(f"init must be one of {tuple(INITS)}, got {init!r}")
+    hp = AutoParams(bend_init, bend_final,
+                    validate.positive_scalar(temp_init, "temp_init", dt),
+                    validate.positive_scalar(temp_spacing, "temp_spacing", dt),
+                    validate.rot_coef(rot_coef, d, dt),
+                    validate.positive_scalar(outlier_prior, "outlier_prior", dt),
+                    validate.scalar(prior_power, "prior_power", dt, positive=False),
+                    validate.positive_scalar(outlier_frac, "outlier_frac", dt),
+                    validate.positive_scalar(temp_ratio, "temp_ratio", dt))
+    return x_nd, y_md, x_mask_n, y_mask_m, hp, counts

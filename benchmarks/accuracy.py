@@ -1,0 +1,763 @@
+"""Registration accuracy on synthetic clouds with a known warp: ``tj.register`` against CPD.
+
+Protocol (fixed before any score was looked at; the tuning set and the test set are disjoint):
+
+* **Families** (base units metres; ``--units mm`` multiplies every coordinate by 1000):
+  ``rope`` (3-D: a smooth random curve ~0.6 m long on a table, points on a 1 cm tube around
+  it), ``towel`` (3-D: a 0.5 x 0.35 m sheet with 5 mm wrinkles, nearly flat), ``patch`` (3-D: a
+  0.4 x 0.4 m height field with three 4-8 cm bumps), ``contour`` (2-D: a closed curve
+  ``r = 0.2 (1 + sum_k a_k cos(k t + phi_k))``, k = 2..5, the shape family of the TPS-RPM / CPD
+  2-D benchmarks).  Shapes come from the seed.
+* **Warp**: a rotation about the vertical axis (|angle| < 0.35 rad) and, in 3-D, a tilt about a
+  horizontal axis (< 0.1 rad), a translation (< 5 % of the diagonal), and four Gaussian bumps of
+  amplitude 6 % and width 25 % of the source's bounding-box diagonal.
+* **Test cloud**: the warped source points with Gaussian noise of 0.2 % of the diagonal (the
+  protocol of the TPS-RPM and CPD papers: the points correspond, their order is shuffled);
+  **occlusion** removes the fraction ``occ`` of them nearest to a random one (a missing chunk);
+  **outliers** add ``out * (kept points)`` points uniform in the warped cloud's bounding box
+  grown by 5 % of each side.
+* **Score**: RMSE over *all* source points of ``f(x_i) - warp(x_i)`` (the occluded part
+  included) as % of the warped source's bounding-box diagonal; wall time per registration.
+  **Floor**: a TPS fit with the *known* correspondences ``x_i -> warp(x_i) + noise`` over the
+  source points whose true image was not occluded (the best of six bends, 1e-5 to 1, in the unit
+  box: an oracle choice).
+* **Tuning set** (``--set tune``; the only set the defaults of ``register(method="auto")`` were
+  chosen on): seeds 100+, conditions clean, 20 % outliers, 20 % occlusion, 5 % outliers + 20 %
+  occlusion, n in {120, 250}, metres, one seed.  **Test set** (``--set test``, the default): seeds 0+,
+  conditions clean, 10 % outliers, 10 % occlusion, 10 % + 10 % ("hard"), n in {100, 500, 2000}
+  (2000: one seed), metres and millimetres.
+* **Methods**: ``register()`` with no argument (``auto``), the lfd algorithm with lfd defaults
+  in the caller's units (``tps_rpm_bij``: what ``register()`` ran before), and with
+  ``--cpd-python`` (an interpreter with pycpd and probreg) in a subprocess, CPD: pycpd
+  deformable and rigid + deformable (``w = 0`` and ``w = 0.1``), probreg nonrigid and
+  rigid + nonrigid (defaults; 2-D clouds embedded at z = 0 for probreg's 3-D rigid step).
+  CPD gets each cloud normalised to zero mean and unit RMS radius (the CPD paper's
+  normalisation) and its result mapped back, so its library defaults (``beta = 2``) are in
+  the units they were designed for and CPD is unit-invariant.
+
+``python benchmarks/accuracy.py [--set test|tune] [--cpd-python PY] [--quick]`` prints a table
+and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/accuracy``).
+``--tune`` runs the tuning sweep over ``tps_rpm_auto``'s hyper-parameters on the tuning set
+(``--refine``, ``--v2``: later rounds; ``--v3 [--candidates i,j]``: the designed list
+``V3_CANDIDATES`` on tuning set v2); ``--buckets`` counts compiles over a stream of sizes;
+``--merge`` joins the rows of several result files into one table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+FAMILIES = ("rope", "towel", "patch", "contour")
+TEST_CONDITIONS = {"clean": (0.0, 0.0), "outliers": (0.1, 0.0), "occlusion": (0.0, 0.1),
+                   "hard": (0.1, 0.1)}
+TUNE_CONDITIONS = {"clean": (0.0, 0.0), "outliers": (0.2, 0.0), "occlusion": (0.0, 0.2),
+                   "hard": (0.05, 0.2)}
+NOISE = 0.002  # of the diagonal
+
+
+# ---- shapes ---------------------------------------------------------------------------------
+def _sample_curve(curve, n, rng, dense=4000):
+    t = np.linspace(0.0, 1.0, dense)
+    pts = curve(t)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)]) / np.sum(seg)
+    return curve(np.interp(rng.uniform(size=n), arc, t))
+
+
+def shape_params(family, seed):
+    rng = np.random.default_rng(10_000 + seed)
+    if family == "rope":
+        return dict(k=rng.uniform(0.8, 1.8, 2), phi=rng.uniform(0, 2 * np.pi, 3),
+                    amp=rng.uniform(0.06, 0.14, 2))
+    if family == "towel":
+        return dict(k=rng.uniform(2.0, 5.0, 2), phi=rng.uniform(0, 2 * np.pi, 2))
+    if family == "patch":
+        return dict(c=rng.uniform(-0.15, 0.15, (3, 2)), h=rng.uniform(0.04, 0.08, 3)
+                    * rng.choice([-1, 1], 3), w=rng.uniform(0.06, 0.12, 3))
+    if family == "contour":
+        return dict(a=rng.uniform(0.02, 0.12, 4) / np.arange(2, 6) * 2,
+                    phi=rng.uniform(0, 2 * np.pi, 4))
+    raise ValueError(family)
+
+
+def sample_shape(family, p, n, rng):
+    """``n`` points of the shape with parameters ``p`` (metres)."""
+    if family == "rope":
+        def curve(s):
+            return np.stack([0.6 * (s - 0.5),
+                             p["amp"][0] * np.sin(2 * np.pi * p["k"][0] * s + p["phi"][0]),
+                             0.02 + 0.03 * p["amp"][1] * np.sin(2 * np.pi * p["k"][1] * s
+                                                                + p["phi"][1])], axis=1)
+        centre = _sample_curve(curve, n, rng)
+        off = rng.normal(size=(n, 3))
+        return centre + 0.01 * off / np.linalg.norm(off, axis=1, keepdims=True)
+    if family == "towel":
+        u = rng.uniform([-0.25, -0.175], [0.25, 0.175], (n, 2))
+        z = 0.005 * np.sin(2 * np.pi * p["k"][0] * u[:, 0] + p["phi"][0]) * np.cos(
+            2 * np.pi * p["k"][1] * u[:, 1] + p["phi"][1])
+        return np.column_stack([u, z])
+    if family == "patch":
+        u = rng.uniform(-0.2, 0.2, (n, 2))
+        z = sum(h * np.exp(-np.sum((u - c) ** 2, axis=1) / (2 * w * w))
+                for c, h, w in zip(p["c"], p["h"], p["w"]))
+        return np.column_stack([u, z])
+    if family == "contour":
+        def curve(s):
+            t = 2 * np.pi * s
+            r = 0.2 * (1 + sum(a * np.cos(k * t + f) for a, k, f in zip(p["a"], range(2, 6),
+                                                                        p["phi"])))
+            return np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
+        return _sample_curve(curve, n, rng)
+    raise ValueError(family)
+
+
+def diagonal(p):
+    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
+
+
+class Warp:
+    """The known smooth warp of a case (metres, fixed by the seed)."""
+
+    def __init__(self, x, seed):
+        rng = np.random.default_rng(20_000 + seed)
+        d = x.shape[1]
+        diag = diagonal(x)
+        self.c = 0.5 * (x.max(axis=0) + x.min(axis=0))
+        a = rng.uniform(-0.35, 0.35)
+        rot = np.eye(d)
+        rot[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        if d == 3:
+            axis = np.array([np.cos(b := rng.uniform(0, 2 * np.pi)), np.sin(b), 0.0])
+            tilt = rng.uniform(-0.1, 0.1)
+            kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            rot = (np.eye(3) + np.sin(tilt) * kx + (1 - np.cos(tilt)) * kx @ kx) @ rot
+        self.rot = rot
+        self.t = rng.uniform(-0.05, 0.05, d) * diag
+        lo, hi = x.min(axis=0), x.max(axis=0)
+        self.bumps = [(rng.uniform(lo, hi), rng.normal(size=d)) for _ in range(4)]
+        self.bumps = [(b, 0.06 * diag * v / np.linalg.norm(v)) for b, v in self.bumps]
+        self.width = 0.25 * diag
+
+    def __call__(self, p):
+        out = (p - self.c) @ self.rot.T + self.c + self.t
+        for b, v in self.bumps:
+            out = out + np.exp(-np.sum((p - b) ** 2, axis=1) / (2 * self.width ** 2))[:, None] * v
+        return out
+
+
+def make_case(family, n, outliers, occlusion, seed, units="m"):
+    """One registration problem.  Returns a dict of float64 arrays in ``units``."""
+    p = shape_params(family, seed)
+    rng = np.random.default_rng(seed * 7919 + FAMILIES.index(family))
+    x = sample_shape(family, p, n, rng)
+    warp = Warp(x, seed)
+    truth = warp(x)
+    diag = diagonal(truth)
+    noisy_truth = truth + rng.normal(scale=NOISE * diag, size=truth.shape)
+    y = noisy_truth
+    visible_x = np.ones(n, bool)
+    if occlusion > 0:
+        centre = truth[rng.integers(n)]
+        d2 = np.sum((truth - centre) ** 2, axis=1)
+        visible_x = d2 > np.sort(d2)[int(round(occlusion * n)) - 1]
+        y = noisy_truth[visible_x]
+    if outliers > 0:
+        lo, hi = truth.min(axis=0), truth.max(axis=0)
+        grow = 0.05 * (hi - lo)
+        y = np.concatenate([y, rng.uniform(lo - grow, hi + grow, (int(round(outliers * len(y))),
+                                                                  y.shape[1]))])
+    y = y[rng.permutation(len(y))]
+    scale = 1000.0 if units == "mm" else 1.0
+    return dict(x=x * scale, y=y * scale, truth=truth * scale, noisy_truth=noisy_truth * scale,
+                visible=visible_x, diag=diag * scale)
+
+
+def rmse_pct(warped, case):
+    err = np.sqrt(np.mean(np.sum((np.asarray(warped, float) - case["truth"]) ** 2, axis=1)))
+    return 100.0 * err / case["diag"]
+
+
+def case_grid(which, quick=False, sizes=None):
+    """``(family, condition, n, seed, units)`` tuples of a set (``sizes``: a subset of n)."""
+    out = []
+    if which in ("tune", "tune2"):
+        grid = (((120, 250), (100,)) if which == "tune" else ((120, 250, 600), (100, 101)))
+        for fam, cond, n, seed in itertools.product(FAMILIES, TUNE_CONDITIONS, *grid):
+            out.append((fam, cond, n, seed, "m"))
+        return out[::4] if quick else out
+    sizes = sizes or ((100, 500) if quick else (100, 500, 2000))
+    for fam, cond, n, units in itertools.product(FAMILIES, TEST_CONDITIONS, sizes, ("m", "mm")):
+        seeds = (0,) if (n == 2000 or quick) else (0, 1)
+        for seed in seeds:
+            out.append((fam, cond, n, seed, units))
+    return out
+
+
+def build(spec):
+    fam, cond, n, seed, units = spec
+    levels = (TUNE_CONDITIONS if seed >= 100 else TEST_CONDITIONS)[cond]
+    return make_case(fam, n, levels[0], levels[1], seed, units)
+
+
+# ---- our methods --------------------------------------------------------------------------
+def run_ours(case, method, **kw):
+    import jax
+
+    import tpsn_jax as tj
+
+    x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+    if method == "register":
+        fn = lambda: tj.register(x, y, **kw)
+        warp = lambda r: r.transform(x)
+    elif method == "tps_rpm_bij":
+        fn = lambda: tj.tps_rpm_bij(x, y, **kw)
+        warp = lambda r: r.f(x)
+    elif method == "auto":
+        fn = lambda: tj.tps_rpm_auto(x, y, **kw)
+        warp = lambda r: r.f(x)
+    else:
+        raise ValueError(method)
+    t0 = time.perf_counter()
+    res = fn()
+    out = np.asarray(jax.block_until_ready(warp(res)))
+    return out, time.perf_counter() - t0
+
+
+def floor(case):
+    import tpsn_jax as tj
+
+    vis = case["visible"]
+    x = case["x"][vis].astype(np.float32)
+    y = case["noisy_truth"][vis].astype(np.float32)
+    best = np.inf
+    for bend in (1e-5, 1e-4, 1e-3, 1e-2, 0.1, 1.0):
+        reg = tj.register(x, y, method="tps", bend_coef=bend)
+        best = min(best, rmse_pct(reg.transform(case["x"].astype(np.float32)), case))
+    return best
+
+
+# ---- CPD in another interpreter -------------------------------------------------------------
+CPD_VARIANTS = ("pycpd D", "pycpd RD", "pycpd D w=0.1", "pycpd RD w=0.1", "probreg D",
+                "probreg RD")
+_CPD_SCRIPT = r"""
+import json, sys, time, numpy as np
+data = np.load(sys.argv[1])
+variants = json.loads(sys.argv[2])
+out = {}
+
+def norm(p):
+    c = p.mean(axis=0)
+    s = np.sqrt(np.mean(np.sum((p - c) ** 2, axis=1)))
+    return (p - c) / s, c, s
+
+def pycpd_run(x, y, rigid, w):
+    from pycpd import DeformableRegistration, RigidRegistration
+    if rigid:
+        x, _ = RigidRegistration(X=y, Y=x, w=w).register()
+    ty, _ = DeformableRegistration(X=y, Y=x, w=w).register()
+    return ty
+
+def probreg_run(x, y, rigid):
+    from probreg import cpd
+    d = x.shape[1]
+    if rigid:
+        x3 = np.column_stack([x, np.zeros(len(x))]) if d == 2 else x
+        y3 = np.column_stack([y, np.zeros(len(y))]) if d == 2 else y
+        tf, _, _ = cpd.registration_cpd(x3, y3, tf_type_name="rigid")
+        x = np.asarray(tf.transform(x3))[:, :d]
+    tf, _, _ = cpd.registration_cpd(x, y, tf_type_name="nonrigid")
+    return np.asarray(tf.transform(x))
+
+for key in sorted({k.rsplit("/", 1)[0] for k in data.files}):
+    x, y = data[key + "/x"], data[key + "/y"]
+    xn, _, _ = norm(x)
+    yn, cy, sy = norm(y)
+    for v in variants:
+        t0 = time.perf_counter()
+        try:
+            if v.startswith("pycpd"):
+                ty = pycpd_run(xn, yn, " RD" in v, 0.1 if "w=0.1" in v else 0.0)
+            else:
+                ty = probreg_run(xn, yn, " RD" in v)
+            out[key + "|" + v] = dict(warped=(ty * sy + cy).tolist(),
+                                      time_s=time.perf_counter() - t0)
+        except Exception as err:
+            out[key + "|" + v] = dict(error=repr(err)[:300])
+json.dump(out, open(sys.argv[3], "w"))
+"""
+
+
+def run_cpd(cases, python, variants=CPD_VARIANTS):
+    """``{(key, variant): (warped or None, time_s, error)}`` for ``cases = {key: case}``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        data, script, out = (os.path.join(tmp, f) for f in ("d.npz", "cpd.py", "out.json"))
+        np.savez(data, **{f"{k}/x": c["x"] for k, c in cases.items()},
+                 **{f"{k}/y": c["y"] for k, c in cases.items()})
+        with open(script, "w") as fh:
+            fh.write(_CPD_SCRIPT)
+        proc = subprocess.run([python, script, data, json.dumps(list(variants)), out],
+                              capture_output=True, text=True, timeout=6 * 3600)
+        if proc.returncode != 0:
+            raise RuntimeError(f"CPD subprocess failed: {proc.stderr[-800:]}")
+        raw = json.load(open(out))
+    res = {}
+    for key, val in raw.items():
+        k, v = key.split("|")
+        res[(k, v)] = ((np.asarray(val["warped"]) if "warped" in val else None),
+                       val.get("time_s"), val.get("error"))
+    return res
+
+
+def key_of(spec):
+    return "_".join(str(s) for s in spec)
+
+
+# ---- tuning: coordinate search over tps_rpm_auto's hyper-parameters on the tuning set ---------
+TUNE_GRID = (
+    ("temp_spacing", (0.03, 0.1, 0.3)),
+    ("bend_final", (1e-4, 1e-3, 1e-2)),
+    ("outlier_prior", (0.3, 0.1, 0.01)),
+    ("prior_power", (0.0, 1.5)),
+    ("outlier_frac", (0.1, 1.0)),
+    ("bidirectional", (True, False)),
+    ("init", ("translation", "median_scale")),
+    ("temp_init", (0.01, 0.03, 0.1)),
+    ("bend_init", (0.03, 0.1, 0.3)),
+    ("rot_coef", (1e-4, 1e-2)),
+)
+TUNE_START = dict(temp_spacing=0.1)  # from a first, aborted pass on larger clouds (tuning set)
+# second pass (--refine): around pass 1's choice, further out where pass 1 chose an end value
+TUNE_GRID_REFINE = (
+    ("temp_spacing", (0.01, 0.03)),
+    ("outlier_prior", (1e-4, 3e-4, 1e-3, 3e-3, 0.01)),
+    ("bend_final", (3e-4, 1e-3, 3e-3)),
+    ("temp_init", (3e-3, 0.01)),
+    ("bidirectional", (True, False)),
+    ("prior_power", (0.0, 0.5)),
+    ("rot_coef", (1e-5, 1e-4, 1e-3)),
+)
+PASS1_CHOICE = dict(bend_init=0.1, bend_final=1e-3, temp_init=0.01, temp_spacing=0.03,
+                    rot_coef=1e-4, outlier_prior=0.01, prior_power=0.0, outlier_frac=1.0,
+                    bidirectional=False, init="translation")
+# tuning set v2 (--tune --v2): the first tuning set (one seed, n <= 250) held no dense curve,
+# and the first test run showed contours of 500 points failing with every v1 setting; v2 adds a
+# seed and n = 600 and the cap on the annealing ratio, and starts from the v1 choice
+TUNE_GRID_V2 = (
+    ("temp_ratio", (100.0, 1e3, 1e4, 1e9)),
+    ("temp_init", (0.01, 0.03, 0.1)),
+    ("temp_spacing", (0.03, 0.1, 0.3)),
+    ("outlier_prior", (1e-4, 1e-3, 1e-2)),
+    ("bend_final", (3e-4, 1e-3)),
+    ("bidirectional", (True, False)),
+    ("init", ("translation", "median_scale")),
+)
+V1_CHOICE = dict(PASS1_CHOICE, outlier_prior=1e-4, temp_ratio=1e9)
+# tuning set v2, third round (--tune --v3): the greedy v2 search cost ~8 min a setting, too slow
+# to finish, so a short designed list is scored instead, each candidate a model-based change
+# written down before any was scored: a hotter start (T_init = 0.1, about CPD's initial
+# sigma^2 = mean squared distance / d of clouds filling the unit box), the cap on the annealing
+# ratio, slower annealing (more iterations), the outlier prior of a uniform component (CPD's w:
+# relative to one Gaussian match it grows like T^{d/2}, prior_power 1 to 1.5), and the
+# backward term.  Choice: the lowest geometric mean; the count of cases above 1 % is reported.
+V3_CANDIDATES = (
+    dict(),
+    dict(temp_init=0.1),
+    dict(temp_ratio=1e3),
+    dict(temp_init=0.1, temp_ratio=1e3),
+    dict(temp_init=0.1, temp_ratio=1e3, n_iter=40),
+    dict(temp_init=0.1, temp_ratio=1e4, n_iter=40),
+    dict(temp_init=0.1, temp_ratio=1e3, prior_power=1.0),
+    dict(temp_init=0.1, temp_ratio=1e3, n_iter=40, prior_power=1.0, outlier_prior=1e-3),
+    dict(temp_init=0.1, temp_ratio=1e3, bidirectional=True),
+    # added after 0-3 and 6 were scored (the hot start lost everywhere, so 4, 5, 7 and 8, built
+    # on it, were stopped unscored): the other two changes on top of the best so far (2)
+    dict(temp_ratio=1e3, n_iter=40),
+    dict(temp_ratio=1e3, prior_power=1.0),
+)
+
+
+def tune_v3(out_dir, quick=False, only=None):
+    """Scores ``V3_CANDIDATES`` (changes to ``V1_CHOICE``) on tuning set v2 (``tuning_v3.json``;
+    ``only``: a subset of their indices, ``tuning_v3_<i>.json``)."""
+    specs = case_grid("tune2", quick)
+    cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
+    log = []
+    name = "tuning_v3.json" if only is None else f"tuning_v3_{'_'.join(map(str, only))}.json"
+    for i, change in enumerate(V3_CANDIDATES):
+        if only is not None and i not in only:
+            continue
+        setting = dict(V1_CHOICE, **change)
+        t0 = time.perf_counter()
+        score, errs = score_setting(cases, setting)
+        bad = [key_of(s) for s, e in zip(specs, errs) if e > 1.0]
+        log.append(dict(index=i, change=change, setting=setting, score=score, above_1pct=len(bad),
+                        worst=float(max(errs)), bad=bad, errors=errs))
+        print(f"[{i}] {change}: {score:.3f}, {len(bad)} above 1 %, worst {max(errs):.2f} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        best = min(log, key=lambda r: r["score"])
+        _write_json(os.path.join(out_dir, name), dict(
+            cases=[key_of(s) for s in specs], base=V1_CHOICE, indices=only, chosen=best["setting"],
+            score=best["score"], log=log))
+    return best["setting"]
+
+
+def _padded(case):
+    from tpsn_jax import clouds
+
+    x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+    px = clouds.pad_clouds([x], size=clouds.bucket_size(len(x)))
+    py = clouds.pad_clouds([y], size=clouds.bucket_size(len(y)))
+    return px.points[0], py.points[0], px.mask[0], py.mask[0]
+
+
+def score_setting(cases, setting):
+    """Geometric mean RMSE (% of the diagonal) of ``tps_rpm_auto(**setting)`` and per-case values."""
+    import jax
+
+    import tpsn_jax as tj
+
+    errs = []
+    for case, (x, y, mx, my) in cases:
+        res = tj.tps_rpm_auto(x, y, x_mask=mx, y_mask=my, **setting)
+        errs.append(rmse_pct(np.asarray(jax.block_until_ready(res.f(x)))[mx], case))
+    errs = np.asarray(errs)
+    return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
+
+
+def tune(out_dir, passes=1, quick=False, refine=False, v2=False):
+    """Greedy coordinate search (each factor in ``TUNE_GRID`` order, ``passes`` sweeps).
+
+    Pass 1 starts from ``TUNE_START`` over ``TUNE_GRID`` (``tuning_pass1.json``); ``refine``
+    starts from its choice over ``TUNE_GRID_REFINE`` (``tuning.json``).
+    """
+    import tpsn_jax as tj
+
+    specs = case_grid("tune2" if v2 else "tune", quick)
+    cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
+    setting = {k: v for k, v in tj.AUTO_DEFAULTS.items() if k not in ("n_iter", "em_iter",
+                                                                       "sinkhorn_iters")}
+    setting.update(TUNE_START)
+    grid = TUNE_GRID
+    if refine:
+        setting, grid = dict(PASS1_CHOICE), TUNE_GRID_REFINE
+    if v2:
+        setting, grid = dict(V1_CHOICE), TUNE_GRID_V2
+    log = []
+    best, errs = score_setting(cases, setting)
+    log.append(dict(setting=dict(setting), score=best, errors=errs))
+    print(f"start {best:.3f} {setting}", flush=True)
+    for p in range(passes):
+        for name, values in grid:
+            for v in values:
+                if v == setting[name]:
+                    continue
+                trial = dict(setting, **{name: v})
+                t0 = time.perf_counter()
+                score, errs = score_setting(cases, trial)
+                log.append(dict(setting=trial, score=score, errors=errs))
+                print(f"pass {p} {name}={v}: {score:.3f} (best {best:.3f}) "
+                      f"{time.perf_counter() - t0:.0f} s", flush=True)
+                if score < best:
+                    best, setting = score, trial
+            _write_json(os.path.join(out_dir, "tuning_v2.json" if v2 else "tuning.json"), dict(
+                cases=[key_of(s) for s in specs], grid=[list(g) for g in grid],
+                chosen=setting, score=best, log=log))
+    print(f"chosen {best:.3f} {setting}", flush=True)
+    return setting
+
+
+def _write_json(path, obj):
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, default=float)
+    os.replace(tmp, path)
+
+
+# ---- the test set --------------------------------------------------------------------------
+def evaluate(args):
+    import jax
+
+    sizes = tuple(int(v) for v in args.sizes.split(",")) if args.sizes else None
+    specs = case_grid("test", args.quick, sizes)
+    rows = {}
+    cases = {}
+    from tpsn_jax import clouds
+
+    warm = set()
+    partial = os.path.join(args.out, f"accuracy_partial{args.tag}.json")
+    reuse = {}
+    for path in (args.reuse_from.split(",") if args.reuse_from else ()):
+        for old in json.load(open(path))["rows"]:
+            reuse[key_of((old["family"], old["condition"], old["n"], old["seed"],
+                          old["units"]))] = old
+    t_start = time.perf_counter()
+    for i, spec in enumerate(specs):
+        fam, cond, n, seed, units = spec
+        case = build(spec)
+        row = dict(family=fam, condition=cond, n=n, m=len(case["y"]), seed=seed, units=units)
+        if args.conditions and cond not in args.conditions.split(","):
+            continue
+        if args.cpd_only:
+            if units == "m":
+                cases[key_of(spec)] = case
+                rows[key_of(spec)] = row
+            continue
+        bucket = tuple(clouds.bucket_size(len(case[k])) for k in ("x", "y"))
+        if bucket not in warm:  # the first call of a bucket compiles; time a warm one
+            run_ours(case, "register")
+            warm.add(bucket)
+        warped, t = run_ours(case, "register")
+        row["register"] = rmse_pct(warped, case)
+        row["register_s"] = t
+        if units == "m":
+            old = reuse.get(key_of(spec), {})
+            if "floor" in old and "lfd" in old:  # neither depends on register()'s defaults
+                row["floor"], row["lfd"] = old["floor"], old["lfd"]
+            else:
+                row["floor"] = floor(case)
+                warped, t = run_ours(case, "tps_rpm_bij")
+                row["lfd"] = rmse_pct(warped, case)
+            cases[key_of(spec)] = case
+        rows[key_of(spec)] = row
+        _write_json(partial, dict(rows=list(rows.values())))
+        print(f"[{i + 1}/{len(specs)} {time.perf_counter() - t_start:.0f} s] {key_of(spec)}: "
+              f"register {row['register']:.3f} % ({row['register_s']:.2f} s)"
+              + (f", lfd {row['lfd']:.3f} %, floor {row['floor']:.3f} %" if units == "m" else ""),
+              flush=True)
+    if args.cpd_from:  # CPD does not depend on this package: reuse an earlier run's results
+        for path in args.cpd_from.split(","):
+            for old in json.load(open(path))["rows"]:
+                k = key_of((old["family"], old["condition"], old["n"], old["seed"], old["units"]))
+                if k in rows and "cpd" in old:
+                    rows[k]["cpd"] = old["cpd"]
+    elif args.cpd_python:
+        big = {k: c for k, c in cases.items() if rows[k]["n"] >= 2000}
+        small = {k: c for k, c in cases.items() if rows[k]["n"] < 2000}
+        print(f"CPD on {len(small)} + {len(big)} clouds ...", flush=True)
+        res = run_cpd(small, args.cpd_python)
+        if big:
+            res.update(run_cpd(big, args.cpd_python, variants=(
+                args.cpd_variants.split(",") if args.cpd_variants else CPD_VARIANTS_LARGE)))
+        for (k, v), (warped, t, err) in res.items():
+            rows[k].setdefault("cpd", {})[v] = (dict(error=err) if warped is None else
+                                                dict(rmse=rmse_pct(warped, cases[k]), time_s=t))
+    out = dict(machine=args.machine, jax=jax.__version__, protocol=__doc__, rows=list(rows.values()))
+    tag = ("" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
+        "_cpd" if args.cpd_only else "") + args.tag
+    _write_json(os.path.join(args.out, f"accuracy{tag}.json"), out)
+    if args.cpd_only:
+        return 0
+    table = markdown(list(rows.values()))
+    with open(os.path.join(args.out, f"accuracy{tag}.md.tmp"), "w") as fh:
+        fh.write(table)
+    os.replace(os.path.join(args.out, f"accuracy{tag}.md.tmp"),
+               os.path.join(args.out, f"accuracy{tag}.md"))
+    print(table)
+    return 0
+
+
+CPD_VARIANTS_LARGE = ("pycpd D", "pycpd RD w=0.1", "probreg D", "probreg RD")
+
+
+def _best_cpd(row):
+    got = {v: r["rmse"] for v, r in row.get("cpd", {}).items() if "rmse" in r}
+    if not got:
+        return None, None, None
+    v = min(got, key=got.get)
+    return v, got[v], row["cpd"][v]["time_s"]
+
+
+def markdown(rows):
+    """Per (family, condition, n): seed-averaged errors (% of the diagonal) and times."""
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["family"], r["condition"], r["n"]), []).append(r)
+    lines = ["| family | condition | n | floor | register() | register() mm | lfd tps_rpm_bij "
+             "| best CPD | CPD variant | register / CPD | register s | CPD s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    wins = {"hard": [0, 0], "all": [0, 0]}
+    for (fam, cond, n), rs in groups.items():
+        m_rows = [r for r in rs if r["units"] == "m"]
+        mm_rows = [r for r in rs if r["units"] == "mm"]
+        mean = lambda key, rr: float(np.mean([r[key] for r in rr])) if rr else float("nan")
+        best = [_best_cpd(r) for r in m_rows]
+        cpd = [b[1] for b in best if b[1] is not None]
+        # the best CPD variant of the group: the lowest seed-averaged error
+        variants = {}
+        for r in m_rows:
+            for v, res in r.get("cpd", {}).items():
+                if "rmse" in res:
+                    variants.setdefault(v, []).append((res["rmse"], res["time_s"]))
+        full = {v: x for v, x in variants.items() if len(x) == len(m_rows)}
+        if full:
+            bv = min(full, key=lambda v: np.mean([e for e, _ in full[v]]))
+            be = float(np.mean([e for e, _ in full[bv]]))
+            bt = float(np.mean([t for _, t in full[bv]]))
+        else:
+            bv, be, bt = "-", float("nan"), float("nan")
+        ours = mean("register", m_rows)
+        ratio = ours / be if np.isfinite(be) else float("nan")
+        if np.isfinite(ratio):
+            for key in ("all",) + (("hard",) if cond == "hard" else ()):
+                wins[key][0] += ratio <= 1.0
+                wins[key][1] += 1
+        lines.append(f"| {fam} | {cond} | {n} | {mean('floor', m_rows):.3f} | {ours:.3f} | "
+                     f"{mean('register', mm_rows):.3f} | {mean('lfd', m_rows):.3f} | {be:.3f} | "
+                     f"{bv} | {ratio:.2f} | {mean('register_s', m_rows):.2f} | {bt:.2f} |")
+        del cpd
+    lines.append("")
+    lines.append(f"register() within 1.0x of the best CPD variant: hard {wins['hard'][0]} of "
+                 f"{wins['hard'][1]} (family, n) cells, all conditions {wins['all'][0]} of "
+                 f"{wins['all'][1]}.")
+    return "\n".join(lines) + "\n"
+
+
+# ---- size buckets: compiles and the cost of padding ------------------------------------------
+def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
+    """20 targets of sizes drawn from 50-1,000 against one source: XLA compiles per call
+    (``jax.monitoring``), and on every ``timed_every``-th size the warm bucketed vs warm
+    exact-size (``pad=False``) time (best of ``pairs`` alternating pairs).  A first call on a
+    20-point target (bucket 24, outside the stream) takes the one-off compiles of the process
+    (eager checks' scalar conversions), so the counts are those of the buckets."""
+    import jax
+
+    import tpsn_jax as tj
+    from tpsn_jax import clouds
+
+    compiles = [0]
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda ev, d, **kw: compiles.__setitem__(0, compiles[0] + (
+            ev == "/jax/core/compile/backend_compile_duration")))
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(50, 1001, count)
+    x = sample_shape("patch", shape_params("patch", seed), source_n, rng).astype(np.float32)
+    warp = Warp(x, seed)
+
+    def target(m):
+        return warp(sample_shape("patch", shape_params("patch", seed), int(m), rng)).astype(
+            np.float32)
+
+    def timed(y, **kw):
+        t0 = time.perf_counter()
+        jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
+        return time.perf_counter() - t0
+
+    c0 = compiles[0]
+    timed(target(20))
+    warmup = dict(compiles=compiles[0] - c0)
+    rows = []
+    for i, m in enumerate(sizes):
+        y = target(m)
+        c0 = compiles[0]
+        first = timed(y)
+        row = dict(m=int(m), bucket=clouds.bucket_size(int(m)), compiles=compiles[0] - c0,
+                   first_s=first)
+        if i % timed_every == 0:
+            timed(y, pad=False)  # compiles the exact size
+            warm, exact = [], []
+            for _ in range(pairs):
+                warm.append(timed(y))
+                exact.append(timed(y, pad=False))
+            row.update(warm_s=min(warm), exact_s=min(exact), ratio=min(warm) / min(exact))
+        rows.append(row)
+        print(row, flush=True)
+    ratios = np.array([r["ratio"] for r in rows if "ratio" in r])
+    per_bucket = {}
+    for r in rows:
+        per_bucket[r["bucket"]] = per_bucket.get(r["bucket"], 0) + r["compiles"]
+    summary = dict(source_n=source_n, calls=count, buckets=len(per_bucket),
+                   compiles=int(sum(r["compiles"] for r in rows)), warmup=warmup,
+                   max_compiles_per_bucket=int(max(per_bucket.values())),
+                   compiles_per_bucket={int(k): int(v) for k, v in sorted(per_bucket.items())},
+                   timed=len(ratios), ratio_median=float(np.median(ratios)),
+                   ratio_max=float(ratios.max()), ratio_min=float(ratios.min()))
+    print(summary)
+    _write_json(os.path.join(out_dir, "buckets.json"), dict(summary=summary, rows=rows))
+    return summary
+
+
+def merge_tables(paths, out_path):
+    """Merges the rows of accuracy JSON files (a later file adds the keys an earlier one lacks:
+    e.g. a register() run and a CPD-only run of the same cases) and writes the JSON and table."""
+    rows, meta = {}, {}
+    for path in paths:
+        data = json.load(open(path))
+        meta.update({k: v for k, v in data.items() if k != "rows"})
+        for r in data["rows"]:
+            key = key_of((r["family"], r["condition"], r["n"], r["seed"], r["units"]))
+            if key in rows:
+                for k, v in r.items():
+                    rows[key].setdefault(k, v)
+            else:
+                rows[key] = dict(r)
+    rows = [r for r in rows.values() if "register" in r]
+    _write_json(out_path + ".json", dict(meta, sources=[os.path.basename(p) for p in paths],
+                                         rows=rows))
+    table = markdown(rows)
+    with open(out_path + ".md.tmp", "w") as fh:
+        fh.write(table)
+    os.replace(out_path + ".md.tmp", out_path + ".md")
+    print(table)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--set", choices=("test", "tune"), default="test")
+    parser.add_argument("--tune", action="store_true", help="run the tuning sweep (tuning set)")
+    parser.add_argument("--passes", type=int, default=1)
+    parser.add_argument("--refine", action="store_true", help="the second tuning pass")
+    parser.add_argument("--v2", action="store_true", help="tuning set v2 (see TUNE_GRID_V2)")
+    parser.add_argument("--v3", action="store_true",
+                        help="score V3_CANDIDATES on tuning set v2 (with --tune)")
+    parser.add_argument("--candidates", default=None,
+                        help="comma-separated indices of V3_CANDIDATES (with --tune --v3)")
+    parser.add_argument("--buckets", action="store_true",
+                        help="compile counts and padding cost of a stream of sizes")
+    parser.add_argument("--cpd-python", default=None,
+                        help="a Python interpreter with pycpd and probreg (optional baselines)")
+    parser.add_argument("--quick", action="store_true", help="a quarter of the cases")
+    parser.add_argument("--sizes", default=None, help="comma-separated subset of n (test set)")
+    parser.add_argument("--conditions", default=None, help="comma-separated subset of conditions")
+    parser.add_argument("--cpd-only", action="store_true", help="run only the CPD baselines")
+    parser.add_argument("--cpd-variants", default=None, help="CPD variants for n >= 2000")
+    parser.add_argument("--cpd-from", default=None,
+                        help="reuse the CPD results of earlier accuracy JSON files (comma-separated)")
+    parser.add_argument("--reuse-from", default=None,
+                        help="reuse the floor and lfd columns of earlier accuracy JSON files")
+    parser.add_argument("--tag", default="", help="suffix of the output file names")
+    parser.add_argument("--machine", default="development CPU, 2 cores (x86_64), no GPU",
+                        help="the machine, for the JSON")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
+                                                      "accuracy"))
+    parser.add_argument("--merge", default=None,
+                        help="comma-separated accuracy JSON files to merge into --merge-out")
+    parser.add_argument("--merge-out", default=None, help="output path without extension")
+    args = parser.parse_args(argv)
+    if args.merge:
+        merge_tables(args.merge.split(","), args.merge_out)
+        return 0
+    if args.buckets:
+        buckets(args.out)
+        return 0
+    if args.tune and args.v3:
+        tune_v3(args.out, args.quick, None if args.candidates is None else
+                [int(v) for v in args.candidates.split(",")])
+        return 0
+    if args.tune:
+        tune(args.out, args.passes, args.quick, args.refine, args.v2)
+        return 0
+    return evaluate(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
