@@ -51,7 +51,7 @@ def test_register_then_warp_end_to_end_on_the_shipped_samples(tmp_path):
     run = _cli("register", src, tgt, "--out", "warp.npz", "--plot", "warp.png", "--n-iter", "10",
                cwd=tmp_path)
     assert run.returncode == 0, run.stderr
-    assert "tps-rpm-bij: 42 source -> 42 target points" in run.stdout
+    assert "auto: 42 source -> 42 target points" in run.stdout
     assert (tmp_path / "warp.png").stat().st_size > 10_000
     run = _cli("warp", "warp.npz", path, "--out", "path_warped.xyz", cwd=tmp_path)
     assert run.returncode == 0, run.stderr

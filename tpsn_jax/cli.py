@@ -548,7 +548,7 @@ def add_ux_commands(sub) -> None:
                          "applies to any points.")
     reg.add_argument("source", help="source (demonstration) cloud or mesh")
     reg.add_argument("target", help="target (test) cloud or mesh")
-    reg.add_argument("--method", choices=METHODS, default="tps-rpm-bij",
+    reg.add_argument("--method", choices=METHODS, default="auto",
                      help="registration method (auto: the robust default of tj.register)")
     reg.add_argument("--normals", choices=("auto", "file"), default="auto",
                      help="normals for the normal methods: PCA estimates or the file's own")
