@@ -111,10 +111,45 @@ def test_observations(offsets, pad_shifts=None, task: insertion.Task = insertion
     return (stack("points"), stack("sites"), stack("normals")), hole_offset.astype(np.float32)
 
 
+def _warp_fn(method: str, demo: insertion.Demonstration, fixed: dict):
+    demo_obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
+    poses = jnp.asarray(demo.poses, jnp.float32)
+
+    def warp_one(y, s, v, hp):
+        f = register(method, demo_obs, (y, s, v), **fixed, **hp)
+        return tj.warp_poses(f, poses)
+
+    return warp_one
+
+
+def registration_program(method: str, batch: int, hyper_keys, demo: insertion.Demonstration,
+                         fixed: Optional[dict] = None):
+    """The compiled batched registration + pose warp of :func:`run_episodes` (one device).
+
+    Compiling it ahead (e.g. in a thread, while other episodes run) and passing
+    it as ``run_episodes(..., program=)`` gives the same results.
+
+    Args:
+      method: registration method (:data:`METHODS`).
+      batch: episodes per call (B).
+      hyper_keys: names of the batched hyper-parameters (each a ``(B,)`` array).
+      demo: the demonstration.
+      fixed: shared keyword hyper-parameters, as in :func:`run_episodes`.
+
+    Returns:
+      A compiled function of ``(points, sites, normals, hyper)``, each with leading axis B.
+    """
+    (y1, s1, v1), _ = test_observations([0.0], task=demo.task)
+    spec = lambda a: jax.ShapeDtypeStruct((batch,) + a.shape[1:], jnp.float32)
+    hyper = {k: jax.ShapeDtypeStruct((batch,), jnp.float32) for k in hyper_keys}
+    reg = jax.jit(jax.vmap(_warp_fn(method, demo, dict(fixed or {}))))
+    return reg.lower(spec(y1), spec(s1), spec(v1), hyper).compile()
+
+
 def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=None,
                  demo: Optional[insertion.Demonstration] = None, mesh=None,
                  fixed: Optional[dict] = None, backend: str = "auto",
-                 chunk: Optional[int] = None) -> EpisodeBatch:
+                 chunk: Optional[int] = None, program=None) -> EpisodeBatch:
     """Runs one episode per offset (and per row of batched hyper-parameters).
 
     Args:
@@ -133,6 +168,9 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
       backend: physics backend, ``"auto"`` (MJX on an accelerator, C MuJoCo on
         CPU), ``"mjx"`` or ``"mujoco"`` (:func:`execute_episodes`).
       chunk: episodes per compiled IK / physics call.
+      program: a :func:`registration_program` for this method, batch size and
+        hyper-parameter names (single device only); its compile time is then
+        not counted here.
 
     Returns:
       :class:`EpisodeBatch`.
@@ -144,25 +182,21 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
     hyper = {k: np.broadcast_to(np.asarray(v, np.float32), (b,)) for k, v in (hyper or {}).items()}
     fixed = dict(fixed or {})
     (ys, ss, vs), hole_offsets = test_observations(offsets, pad_shifts, task)
-    demo_obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
-    poses = jnp.asarray(demo.poses, jnp.float32)
-
-    def warp_one(y, s, v, hp):
-        f = register(method, demo_obs, (y, s, v), **fixed, **hp)
-        return tj.warp_poses(f, poses)
-
+    warp_one = _warp_fn(method, demo, fixed)
     backend = resolve_backend(backend, mesh)
-    if mesh is None:
-        reg = jax.jit(jax.vmap(warp_one))
-        reg_lower = lambda *a: (reg.lower(*a), a, b)
-        unpad = lambda out, n: out
-    else:
-        reg_map = sharding.sharded_vmap(warp_one, mesh)
-        reg_lower, unpad = reg_map.lower, reg_map.unpad
     timings = {}
     t0 = time.perf_counter()
-    lowered, placed, _ = reg_lower(ys, ss, vs, hyper)
-    reg_c = lowered.compile()
+    if program is not None:
+        if mesh is not None:
+            raise ValueError("program= is for single-device runs (mesh=None)")
+        reg_c, placed, unpad = program, (ys, ss, vs, hyper), (lambda out, n: out)
+    elif mesh is None:
+        placed, unpad = (ys, ss, vs, hyper), (lambda out, n: out)
+        reg_c = jax.jit(jax.vmap(warp_one)).lower(*placed).compile()
+    else:
+        reg_map = sharding.sharded_vmap(warp_one, mesh)
+        lowered, placed, _ = reg_map.lower(ys, ss, vs, hyper)
+        reg_c, unpad = lowered.compile(), reg_map.unpad
     timings["register_compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     warped = unpad(jax.block_until_ready(reg_c(*placed)), b)
@@ -242,8 +276,9 @@ def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
     warped = np.asarray(warped_bw44, np.float32)
     offsets = np.asarray(hole_offsets_b3, np.float32)
     b, n_way = warped.shape[:2]
-    chunk = int(chunk or (256 if backend == "mujoco" else 512))
-    chunk = min(chunk, max(b, 1))
+    if chunk is None:  # one chunk for a small batch; a given chunk is kept (shared shapes)
+        chunk = min(256 if backend == "mujoco" else 512, max(b, 1))
+    chunk = int(chunk)
     if mesh is not None:
         n_dev = mesh.shape["batch"]
         chunk = -(-chunk // n_dev) * n_dev

@@ -42,6 +42,7 @@ machine (the same number is shown under both protocols).
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import gzip
 import itertools
 import json
@@ -51,6 +52,7 @@ import time
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax.sim import episodes, insertion, mujoco_physics
@@ -103,16 +105,25 @@ def pad_shift(seed: int, offset_index: int) -> np.ndarray:
     return rng.uniform(-0.01, 0.01, size=2)
 
 
-def _time_registration(method, hp, task, fixed, repeat=10):
+def _single_registration(method, hyper_keys, task, fixed):
+    """One compiled single-scene registration (hyper-parameters as arguments)."""
     demo = insertion.demonstration(task)
     (ys, ss, vs), _ = episodes.test_observations([0.1], task=task)
     obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
-    fn = jax.jit(lambda y, s, v: episodes.register(method, obs, (y, s, v), **fixed, **hp).w_nd)
-    jax.block_until_ready(fn(ys[0], ss[0], vs[0]))
+    fn = jax.jit(lambda y, s, v, hp: episodes.register(method, obs, (y, s, v), **fixed,
+                                                       **hp).w_nd)
+    hp = {k: jax.ShapeDtypeStruct((), jnp.float32) for k in hyper_keys}
+    return fn.lower(ys[0], ss[0], vs[0], hp).compile(), (ys[0], ss[0], vs[0])
+
+
+def _time_registration(compiled, hp, repeat=10):
+    fn, scene = compiled
+    hp = {k: np.float32(v) for k, v in hp.items()}
+    jax.block_until_ready(fn(*scene, hp))
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(ys[0], ss[0], vs[0]))
+        jax.block_until_ready(fn(*scene, hp))
         times.append(time.perf_counter() - t0)
     return float(np.mean(times)), float(np.std(times))
 
@@ -128,6 +139,12 @@ def _write_atomic(path: str, text: str):
     with open(tmp, "w") as fh:
         fh.write(text)
     os.replace(tmp, path)
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t0
 
 
 def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TASK,
@@ -165,15 +182,27 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
     most = max(len(grid[m]) for m in methods) * len(offsets) * len(seeds)
     chunk = min(256 if backend == "mujoco" else 512, most)
     records = []
+    rows_of = {m: [(c, o, s) for c in range(len(grid[m])) for o in range(len(offsets))
+                   for s in seeds] for m in methods}
+    # the methods' registration programs compile in threads while earlier methods run
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=2) if mesh is None else None
+    programs = {}
+    if pool is not None:
+        for m in methods:
+            programs[m] = pool.submit(_timed, episodes.registration_program, m, len(rows_of[m]),
+                                      tuple(grid[m][0]), demo, fixed)
     iterator = progress(methods, desc="methods") if progress else methods
     for method in iterator:
         combos = grid[method]
-        rows = [(c, o, s) for c in range(len(combos)) for o in range(len(offsets)) for s in seeds]
+        rows = rows_of[method]
         hyper = {k: np.asarray([combos[c][k] for c, _, _ in rows], np.float32) for k in combos[0]}
+        program, compile_s = programs[method].result() if method in programs else (None, None)
         batch = episodes.run_episodes(method, [offsets[o] for _, o, _ in rows], hyper,
                                       pad_shifts=np.stack([pad_shift(s, o) for _, o, s in rows]),
                                       demo=demo, mesh=mesh, fixed=fixed, backend=backend,
-                                      chunk=chunk)
+                                      chunk=chunk, program=program)
+        if compile_s is not None:  # compiled in a thread, concurrently with other work
+            batch.timings["register_compile"] = compile_s
         out = batch.outcome
         cmd = batch.commanded
         for i, (c, o, s) in enumerate(rows):
@@ -192,6 +221,8 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
                                 cmd_grasp_mm=float(1000 * cmd["grasp"][i])))
         records.append(dict(method=method, timings=batch.timings, episodes=len(rows),
                             physics_steps=batch.physics_steps))
+    if pool is not None:
+        pool.shutdown()
     return dict(mode=mode, backend=backend, task=dict(working_height=task.working_height,
                                      observe_needle=task.observe_needle),
                 rot_prior=rot_prior, offsets=offsets.tolist(), seeds=seeds,
@@ -207,8 +238,17 @@ def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
     across its devices; the results equal the single-device run.  ``task``,
     ``rot_prior`` and ``backend`` as in :func:`run_grid`.
     """
-    data = run_grid(mode, task=task, rot_prior=rot_prior, methods=methods, progress=progress,
-                    mesh=mesh, backend=backend)
+    if rot_prior not in ROT_PRIORS:
+        raise ValueError(f"rot_prior must be one of {sorted(ROT_PRIORS)}, got {rot_prior!r}")
+    fixed = dict(rot_coef=ROT_PRIORS[rot_prior])
+    grid_all = grids(mode)
+    # the single-registration programs timed below compile in a thread while the grid runs
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        singles = {m: pool.submit(_single_registration, m, tuple(grid_all[m][0]), task, fixed)
+                   for m in (list(grid_all) if methods is None else methods)}
+        data = run_grid(mode, task=task, rot_prior=rot_prior, methods=methods,
+                        progress=progress, mesh=mesh, backend=backend)
+        singles = {m: f.result() for m, f in singles.items()}
     os.makedirs(out_dir, exist_ok=True)
     _write_atomic(os.path.join(out_dir, "episodes.json"),
                   json.dumps(data, separators=(",", ":")))
@@ -218,8 +258,7 @@ def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
     held_out = {name: grid[by_name[name]][e["chosen_settings"][0]]
                 for name, e in tables["held-out"]["methods"].items()}
     # one registration time per method, with its held-out setting, used in both tables
-    fixed = dict(rot_coef=ROT_PRIORS[rot_prior])
-    reg_time = {name: _time_registration(by_name[name], hp, task, fixed)
+    reg_time = {name: _time_registration(singles[by_name[name]], hp)
                 for name, hp in held_out.items()}
     for protocol, table in tables.items():
         table["machine"] = machine_name()

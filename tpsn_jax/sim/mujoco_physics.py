@@ -158,6 +158,21 @@ def _rollout_chunks(m, ids, datas, spec, q_bw7, holes, ctrl_all, grasp_step, chu
         grasped.append(between)
 
 
+@functools.lru_cache(maxsize=8)
+def _outcome_fn(task: insertion.Task):
+    """Success margins and failure reason of a batch of final needle poses (one program)."""
+
+    def outcome(pos, rot, holes, peak, grasp_ok, states_finite):
+        margins = jax.vmap(lambda p, r, h: insertion.success_margins(p, r, h, task))(
+            pos, rot, holes)
+        _, depth, top_depth, lateral, angle, yaw, finite = margins
+        finite = finite & states_finite
+        reason = insertion.classify(finite, peak, grasp_ok, depth, top_depth, lateral, angle)
+        return depth, lateral, angle, yaw, finite, reason
+
+    return jax.jit(outcome)
+
+
 def simulate_batch(q_bw7, hole_offsets_b3, grasp_step: int,
                    task: insertion.Task = insertion.DEFAULT_TASK, nthread: Optional[int] = None,
                    chunk: int = 256) -> insertion.Outcome:
@@ -203,15 +218,13 @@ def simulate_batch(q_bw7, hole_offsets_b3, grasp_step: int,
     grasp_ok = np.concatenate(grasped)
     pos = final[:, 1 + 7:1 + 10]
     rot = _quat_to_mat(final[:, 1 + 10:1 + 14])
+    # padded to a power of two, so a grid's batches share a few compiled programs
+    size = max(8, 1 << (b - 1).bit_length())
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], size - b, axis=0)]) if size > b else a
+    args = (pos, rot, holes, peak, grasp_ok, np.all(np.isfinite(final), axis=1))
     with jax.default_device(jax.devices("cpu")[0]):
-        margins = jax.vmap(lambda p, r, h: insertion.success_margins(p, r, h, task))(
-            jnp.asarray(pos), jnp.asarray(rot), jnp.asarray(holes))
-        _, depth, top_depth, lateral, angle, yaw, finite = (np.asarray(a) for a in margins)
-        finite = finite & np.all(np.isfinite(final), axis=1)
-        reason = np.asarray(insertion.classify(jnp.asarray(finite), jnp.asarray(peak),
-                                               jnp.asarray(grasp_ok), jnp.asarray(depth),
-                                               jnp.asarray(top_depth), jnp.asarray(lateral),
-                                               jnp.asarray(angle)))
+        outs = _outcome_fn(task)(*(jnp.asarray(pad(a)) for a in args))
+    depth, lateral, angle, yaw, finite, reason = (np.asarray(a)[:b] for a in outs)
     safe = lambda a: np.where(np.isfinite(a), a, np.zeros_like(a))
     return insertion.Outcome(reason == 0, safe(depth), safe(lateral), safe(angle), finite,
                              grasp_ok, safe(pos), safe(rot), reason, safe(peak), safe(yaw))
