@@ -1,17 +1,48 @@
-"""Trajectory-aware registration experiments (seed 001 §3.4): pick a bottle out of a box
-with a distractor, and fold a towel's edge onto a tape mark.
+"""Trajectory-aware registration experiments (seed 001 §3.4): pick a bottle out of a box with
+a distractor, and fold a towel's edge onto a tape mark.
 
-For every test scene, three methods transfer the K demonstrations:
-``single_demo`` (the demo with the lowest TPS-RPM cost, alone), ``ablated``
-(the joint solve without the variance term) and ``trajectory_aware``.  All
-test scenes of one method run as one ``vmap`` (one compile).
+Protocol (fixed before any run; the scene choices and the seed sentence each comes from are in
+``tpsn_jax/_src/multidemo_scenes.py``):
 
-Metrics: box — horizontal distance from the transferred grasp point to the
-test bottle's axis, success if under 2 cm; towel — distance along the towel
-from the transferred fold end point to the test tape, success if under 2 cm.
+* **Rows.** ``varied``: seed 001's test distribution (``box_pick_varied_task``,
+  ``towel_fold_varied_task``): box and bottle geometry, box pose and a toy hammer that vary
+  between demos and tests, every box test the document's "hammer in a corner and the bottle in
+  the center of the box"; towel size and pose varying, tape marks on the table at a position
+  along the towel that varies across demos; all seen by a head camera (occlusion, 700 points
+  per m^2, 2 mm noise).  ``clean``: the earlier scenes (``box_pick_task``,
+  ``towel_fold_task``: complete noise-free clouds of one box / towel, the tape across the
+  towel), kept as a second, easier row.
+* **Scenes.** K = 5 demonstrations per demo set.  Tuning: demo sets of seeds 1-4 with 4 test
+  scenes each (16 per task and row).  Held out: seeds 100-109 with 5 test scenes each (50 per
+  task and row); every held-out test is scored against the demo set of its own seed.
+* **Methods.** ``single_demo``: the demo with the lowest bidirectional TPS-RPM cost, alone (the
+  document's "single-demonstration baseline that only considers point clouds"); ``ablated``:
+  the joint solve without the variance term ("dropping the sum of variances in Equation 3.3");
+  ``trajectory_aware``: objective (3.3).  The ablation uses the same solver as the
+  trajectory-aware row.
+* **Solver options** (compared on the tuning scenes only): ``gradient`` (the earlier solver:
+  Adam 3e-3 on the soft-chamfer objective from the K independent TPS-RPM registrations,
+  bandwidth 0.05 -> 0.01 m, 200 steps); ``gradient_affine`` (the same objective from
+  TPS-RPM's affine start, bandwidth 0.1 m -> 0.01 m, 0.1 m being TPS-RPM's initial
+  sqrt(temperature), 400 steps, variance term active from the first step);
+  ``joint_rpm`` (TPS-RPM's deterministic annealing, temperature 0.01 -> 1e-4 m^2 and bend
+  0.1 -> 1e-4 in 20 iterations, with the exact joint M-step of (3.3) at every temperature);
+  ``consensus`` (the K independent registrations, every demo refit onto the medoid of their
+  warped trajectories, then 10 joint EM steps over the second half of TPS-RPM's schedule).
+  Each option is run with ``var_coef`` in {0.1, 0.3, 1, 3}.
+* **Choice.** The (option, ``var_coef``) with the highest trajectory-aware success averaged
+  over the four tuning sets (2 tasks x 2 rows); ties go to the lower mean median error.  Only
+  that setting is scored on the held-out scenes, with the earlier solver (``gradient``,
+  ``var_coef = 0.3``) alongside as a reference.
+* **Success.** Box: horizontal distance from the transferred grasp point (step 40) to the test
+  bottle's axis under 2 cm.  Towel: distance along the test towel's axis from the transferred
+  fold end point to the tape line under 2 cm.
+* **Time.** Every test scene of a method runs in one ``vmap`` (one compile); compile and run
+  are timed apart; the machine is named in the JSON.
 
-Usage: ``python benchmarks/multidemo_experiments.py [--tests 50]``; writes
-``benchmarks/results/multidemo_{box,towel}.{png,json}`` and ``multidemo.md``.
+Usage: ``python benchmarks/multidemo_experiments.py --stage tune|heldout|all
+[--out benchmarks/results/multidemo2] [--sets N] [--tests N]`` (``--sets``/``--tests`` shrink
+a stage for a smoke run).  Writes ``tuning.{json,md}``, ``heldout.{json,md}`` and figures.
 """
 
 from __future__ import annotations
@@ -19,6 +50,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import time
 
 import jax
@@ -28,114 +60,326 @@ import tpsn_jax as tj
 from tpsn_jax._src import multidemo_scenes as scenes
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-MODES = ("single_demo", "ablated", "trajectory_aware")
 TOLERANCE = 0.02
+N_DEMOS = 5
+TUNE_SEEDS, TUNE_TESTS = tuple(range(1, 5)), 4
+HELDOUT_SEEDS, HELDOUT_TESTS = tuple(range(100, 110)), 5
+ROWS = ("varied", "clean")
+TASKS = ("box", "towel")
+OPTIONS = {
+    "gradient": dict(solver="gradient"),
+    "gradient_affine": dict(solver="gradient_affine", bandwidth_init=0.1, n_steps=400),
+    "joint_rpm": dict(solver="joint_rpm"),
+    "consensus": dict(solver="consensus"),
+}
+VAR_GRID = (0.1, 0.3, 1.0, 3.0)
+REFERENCE = ("gradient", 0.3)  # the earlier solver and its default
 
 
-def run_mode(task, mode, end_step):
+def _generator(row, task):
+    if row == "varied":
+        return scenes.box_pick_varied_task if task == "box" else scenes.towel_fold_varied_task
+    return scenes.box_pick_task if task == "box" else scenes.towel_fold_task
+
+
+def _repad(a, size):
+    """Pads clouds ``(..., n, 3)`` with their first point, or masks ``(..., n)`` with False, to
+    ``size`` points."""
+    axis = a.ndim - 2 if a.dtype != bool else a.ndim - 1
+    extra = size - a.shape[axis]
+    fill = np.zeros_like(np.take(a, [0], axis=axis)) if a.dtype == bool else np.take(a, [0],
+                                                                                    axis=axis)
+    return np.concatenate([a, np.repeat(fill, extra, axis=axis)], axis=axis)
+
+
+def episodes(row, task, seeds, n_tests):
+    """Test scenes of several demo sets, each paired with its own demos (leading axis S)."""
+    parts = [_generator(row, task)(n_demos=N_DEMOS, n_tests=n_tests, seed=s) for s in seeds]
+    size = max(max(p["demo_clouds"].shape[1], p["test_clouds"].shape[1]) for p in parts)
+    out = dict(demo_clouds=[], demo_masks=[], demo_trajectories=[], test_clouds=[],
+               test_masks=[], target=[], frame=[])
+    for p in parts:
+        s = len(p["test_clouds"])
+        rep = lambda a: np.repeat(a[None], s, axis=0)
+        for key in ("demo_clouds", "demo_masks"):
+            out[key].append(rep(_repad(p[key], size)))
+        out["demo_trajectories"].append(rep(p["demo_trajectories"]))
+        for key in ("test_clouds", "test_masks"):
+            out[key].append(_repad(p[key], size))
+        if task == "box":
+            out["target"].append(p["test_bottles"])
+            out["frame"].append(np.zeros((s, 3)))
+        else:
+            out["target"].append(p["test_tapes"])
+            out["frame"].append(p["test_frames"] if row == "varied" else np.zeros((s, 3)))
+    ep = {k: np.concatenate(v) for k, v in out.items()}
+    ep["grasp_step"] = parts[0].get("grasp_step")
+    ep["row"], ep["task"] = row, task
+    return ep
+
+
+def errors(ep, mean_std):
+    """Per-scene error (m) of transferred trajectories ``(S, T, 3)``."""
+    if ep["task"] == "box":
+        return np.linalg.norm(mean_std[:, ep["grasp_step"], :2] - ep["target"], axis=1)
+    end = mean_std[:, -1]
+    along = np.array([scenes.along_towel(e, f) for e, f in zip(end, ep["frame"])])
+    return np.abs(along - ep["target"])
+
+
+def run_method(ep, mode, option, var_values, figure_data=False):
+    """Runs one method on every scene of ``ep``, once per ``var_coef`` in ``var_values``.
+
+    Returns:
+      list (one per var value) of ``(mean_trajectories (S, T, 3), extra)`` and the timing dict.
+    """
     f32 = lambda a: np.asarray(a, np.float32)
-    demo_clouds, demo_traj = f32(task["demo_clouds"]), f32(task["demo_trajectories"])
+    opts = OPTIONS[option]
 
-    def one(test_cloud, test_mask):
-        res = tj.trajectory_aware_registration(demo_clouds, demo_traj, test_cloud,
-                                               demo_cloud_masks=task["demo_masks"],
-                                               test_mask=test_mask, mode=mode)
-        return res.mean_trajectory, res.warped_trajectories, jax.vmap(lambda f, x: f(x))(
-            res.warps, demo_clouds)
+    def one(dc, dm, dq, tc, tm, var_coef):
+        res = tj.trajectory_aware_registration(dc, dq, tc, demo_cloud_masks=dm, test_mask=tm,
+                                               mode=mode, var_coef=var_coef, **opts)
+        if figure_data:
+            return (res.mean_trajectory, res.warped_trajectories,
+                    jax.vmap(lambda f, x: f(x))(res.warps, dc))
+        return (res.mean_trajectory,)
 
-    fn = jax.jit(jax.vmap(one))
-    args = (f32(task["test_clouds"]), task["test_masks"])
+    fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, None)))
+    args = (f32(ep["demo_clouds"]), ep["demo_masks"], f32(ep["demo_trajectories"]),
+            f32(ep["test_clouds"]), ep["test_masks"])
     t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
+    compiled = fn.lower(*args, np.float32(var_values[0])).compile()
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    mean, warped, warped_clouds = jax.block_until_ready(compiled(*args))
-    run_s = time.perf_counter() - t0
-    return np.asarray(mean), np.asarray(warped), np.asarray(warped_clouds), compile_s, run_s
+    outs, run_s = [], []
+    for v in var_values:
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args, np.float32(v)))
+        run_s.append(time.perf_counter() - t0)
+        outs.append(tuple(np.asarray(o) for o in out))
+    n = len(ep["test_clouds"])
+    return outs, dict(compile_s=compile_s, run_s=run_s,
+                      per_scene_ms=[1e3 * r / n for r in run_s])
 
 
-def evaluate(name, task, end_step, error_fn):
-    rows, outputs = [], {}
-    for mode in MODES:
-        mean, warped, warped_clouds, compile_s, run_s = run_mode(task, mode, end_step)
-        err = error_fn(mean[:, end_step])
-        outputs[mode] = (mean, warped, warped_clouds, err)
-        rows.append(dict(experiment=name, method=mode, tests=len(err),
-                         success_rate=float(np.mean(err < TOLERANCE)),
-                         error_mean=float(err.mean()), error_std=float(err.std()),
-                         error_median=float(np.median(err)), compile_s=compile_s,
-                         run_s=run_s, per_test_ms=1e3 * run_s / len(err)))
-    return rows, outputs
+def summary(err):
+    return dict(scenes=int(len(err)), successes=int(np.sum(err < TOLERANCE)),
+                success_rate=float(np.mean(err < TOLERANCE)), error_mean=float(err.mean()),
+                error_std=float(err.std()), error_median=float(np.median(err)),
+                error_p90=float(np.quantile(err, 0.9)), error_max=float(err.max()))
 
 
-def figure(name, task, outputs, path, view, scene=0):
+def machine():
+    dev = jax.devices()[0]
+    return dict(platform=dev.platform, device_kind=dev.device_kind, cpu=platform.machine(),
+                cpu_count=os.cpu_count(), jax=jax.__version__, demos=N_DEMOS)
+
+
+def _write(path, text):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def _log(msg):
+    print(time.strftime("%H:%M:%S"), msg, flush=True)
+
+
+def tune(out_dir, seeds, n_tests):
+    rows = []
+    for row in ROWS:
+        for task in TASKS:
+            ep = episodes(row, task, seeds, n_tests)
+            outs, timing = run_method(ep, "single_demo", "gradient", [0.0])
+            rows.append(dict(row=row, task=task, option="-", method="single_demo", var_coef=None,
+                             errors=errors(ep, outs[0][0]).tolist(), **summary(
+                                 errors(ep, outs[0][0])), **timing))
+            _log(f"tune {row} {task} single_demo {rows[-1]['success_rate']:.2f}")
+            for option in OPTIONS:
+                outs, timing = run_method(ep, "ablated", option, [0.0])
+                err = errors(ep, outs[0][0])
+                rows.append(dict(row=row, task=task, option=option, method="ablated",
+                                 var_coef=None, errors=err.tolist(), **summary(err), **timing))
+                outs, timing = run_method(ep, "trajectory_aware", option, VAR_GRID)
+                for i, v in enumerate(VAR_GRID):
+                    err = errors(ep, outs[i][0])
+                    rows.append(dict(row=row, task=task, option=option,
+                                     method="trajectory_aware", var_coef=v, errors=err.tolist(),
+                                     **summary(err), compile_s=timing["compile_s"],
+                                     run_s=timing["run_s"][i],
+                                     per_scene_ms=timing["per_scene_ms"][i]))
+                _log(f"tune {row} {task} {option} ablated {rows[-len(VAR_GRID) - 1]['success_rate']:.2f}"
+                     f" aware {[r['success_rate'] for r in rows[-len(VAR_GRID):]]}")
+    # the choice: mean trajectory-aware success over the four (row, task) sets
+    scores = {}
+    for option in OPTIONS:
+        for v in VAR_GRID:
+            sel = [r for r in rows if r["option"] == option and r["var_coef"] == v]
+            scores[(option, v)] = (np.mean([r["success_rate"] for r in sel]),
+                                   -np.mean([r["error_median"] for r in sel]))
+    choice = max(scores, key=lambda k: scores[k])
+    result = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests, rows=rows,
+                  scores=[dict(option=o, var_coef=v, mean_success=s[0], mean_median_error=-s[1])
+                          for (o, v), s in scores.items()],
+                  choice=dict(option=choice[0], var_coef=choice[1]))
+    _write(os.path.join(out_dir, "tuning.json"), json.dumps(result, indent=1))
+    _write(os.path.join(out_dir, "tuning.md"), tuning_table(result))
+    print(tuning_table(result))
+    return result
+
+
+def tuning_table(result):
+    lines = ["| row | task | option | method | var_coef | success | error median (cm) | "
+             "p90 (cm) | ms / scene |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        v = "-" if r["var_coef"] is None else f"{r['var_coef']:g}"
+        lines.append(f"| {r['row']} | {r['task']} | {r['option']} | {r['method']} | {v} | "
+                     f"{r['successes']}/{r['scenes']} | {r['error_median'] * 100:.2f} | "
+                     f"{r['error_p90'] * 100:.2f} | {r['per_scene_ms']:.0f} |")
+    lines += ["", "Mean trajectory-aware success over the four tuning sets:", "",
+              "| option | " + " | ".join(f"var_coef {v:g}" for v in VAR_GRID) + " |",
+              "|---|" + "---|" * len(VAR_GRID)]
+    for option in OPTIONS:
+        cells = [next(s for s in result["scores"] if s["option"] == option and s["var_coef"] == v)
+                 for v in VAR_GRID]
+        lines.append(f"| {option} | " + " | ".join(
+            f"{c['mean_success'] * 100:.0f} % ({c['mean_median_error'] * 100:.1f} cm)"
+            for c in cells) + " |")
+    c = result["choice"]
+    lines += ["", f"Chosen: {c['option']}, var_coef = {c['var_coef']:g}."]
+    return "\n".join(lines) + "\n"
+
+
+def heldout(out_dir, seeds, n_tests, option, var_coef):
+    methods = [("single_demo", "gradient", 0.0), ("ablated", option, 0.0),
+               ("trajectory_aware", option, var_coef)]
+    ref_option, ref_var = REFERENCE
+    if (ref_option, ref_var) != (option, var_coef):
+        methods += [("ablated", ref_option, 0.0), ("trajectory_aware", ref_option, ref_var)]
+    rows, figures = [], {}
+    for row in ROWS:
+        for task in TASKS:
+            ep = episodes(row, task, seeds, n_tests)
+            for mode, opt, v in methods:
+                if mode == "ablated" and opt == ref_option and opt != option:
+                    label = "ablated (earlier solver)"
+                elif mode == "trajectory_aware" and (opt, v) == REFERENCE and opt != option:
+                    label = "trajectory_aware (earlier solver)"
+                else:
+                    label = mode
+                outs, timing = run_method(ep, mode, opt, [v], figure_data=True)
+                mean, warped, warped_clouds = outs[0]
+                err = errors(ep, mean)
+                rows.append(dict(row=row, task=task, method=label, option=opt if mode != "single_demo"
+                                 else "-", var_coef=v if mode == "trajectory_aware" else None,
+                                 errors=err.tolist(), **summary(err),
+                                 compile_s=timing["compile_s"], run_s=timing["run_s"][0],
+                                 per_scene_ms=timing["per_scene_ms"][0]))
+                figures.setdefault((row, task), (ep, {}))[1][label] = (mean, warped,
+                                                                       warped_clouds, err)
+                _log(f"heldout {row} {task} {label}: {rows[-1]['successes']}/{rows[-1]['scenes']}")
+    result = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
+                  choice=dict(option=option, var_coef=var_coef), rows=rows)
+    _write(os.path.join(out_dir, "heldout.json"), json.dumps(result, indent=1))
+    _write(os.path.join(out_dir, "heldout.md"), heldout_table(result))
+    for (row, task), (ep, outputs) in figures.items():
+        scene_figure(ep, outputs, os.path.join(out_dir, f"heldout_{row}_{task}.png"))
+    cdf_figure(rows, os.path.join(out_dir, "heldout_error_cdf.png"))
+    print(heldout_table(result))
+    return result
+
+
+def heldout_table(result):
+    lines = ["| row | task | method | solver | success (< 2 cm) | error mean (cm) | std | median | "
+             "p90 | max | compile s | ms / scene |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['row']} | {r['task']} | {r['method']} | {r['option']} | "
+                     f"{r['successes']}/{r['scenes']} ({r['success_rate'] * 100:.0f} %) | "
+                     f"{r['error_mean'] * 100:.2f} | {r['error_std'] * 100:.2f} | "
+                     f"{r['error_median'] * 100:.2f} | {r['error_p90'] * 100:.2f} | "
+                     f"{r['error_max'] * 100:.1f} | {r['compile_s']:.1f} | "
+                     f"{r['per_scene_ms']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def scene_figure(ep, outputs, path, scene=0):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ax_idx = (0, 1) if view == "top" else (0, 2)
-    labels = ("x [m]", "y [m]") if view == "top" else ("x [m]", "z [m]")
-    fig, axes = plt.subplots(1, 3, figsize=(18, 5.5))
+    view = (0, 1) if ep["task"] == "box" else (0, 2)
+    labels = ("x [m]", "y [m]") if ep["task"] == "box" else ("x [m]", "z [m]")
+    names = [m for m in ("single_demo", "ablated", "trajectory_aware") if m in outputs]
+    fig, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 5.5))
     colors = plt.cm.tab10(np.arange(10))
-    test = task["test_clouds"][scene][task["test_masks"][scene]]
-    for ax, mode in zip(axes, MODES):
-        mean, warped, warped_clouds, err = outputs[mode]
+    test = ep["test_clouds"][scene][ep["test_masks"][scene]]
+    for ax, name in zip(np.atleast_1d(axes), names):
+        mean, warped, warped_clouds, err = outputs[name]
         for k in range(warped.shape[1]):
-            wc = warped_clouds[scene, k][task["demo_masks"][k]]
-            ax.scatter(wc[:, ax_idx[0]], wc[:, ax_idx[1]], s=5, color=colors[k + 1], alpha=0.35)
-            ax.plot(warped[scene, k, :, ax_idx[0]], warped[scene, k, :, ax_idx[1]],
-                    color=colors[k + 1], lw=1)
-        ax.scatter(test[:, ax_idx[0]], test[:, ax_idx[1]], s=9, color="tab:blue", label="test cloud")
-        ax.plot(mean[scene, :, ax_idx[0]], mean[scene, :, ax_idx[1]], color="tab:blue", lw=3,
+            wc = warped_clouds[scene, k][ep["demo_masks"][scene, k]]
+            ax.scatter(wc[:, view[0]], wc[:, view[1]], s=5, color=colors[k + 1], alpha=0.35)
+            ax.plot(warped[scene, k, :, view[0]], warped[scene, k, :, view[1]], color=colors[k + 1],
+                    lw=1)
+        ax.scatter(test[:, view[0]], test[:, view[1]], s=9, color="tab:blue", label="test cloud")
+        ax.plot(mean[scene, :, view[0]], mean[scene, :, view[1]], color="tab:blue", lw=3,
                 label="transferred trajectory")
-        ax.set_title(f"{name}, {mode}: error {err[scene] * 100:.1f} cm "
-                     f"(all tests: success {np.mean(err < TOLERANCE) * 100:.0f} %)")
+        ax.set_title(f"{ep['row']} {ep['task']}, {name}: error {err[scene] * 100:.1f} cm\n"
+                     f"(all held-out scenes: {np.sum(err < TOLERANCE)}/{len(err)} within 2 cm)")
         ax.set_xlabel(labels[0])
         ax.set_ylabel(labels[1])
         ax.set_aspect("equal")
-    axes[0].legend(loc="upper right", fontsize=8)
+    np.atleast_1d(axes)[0].legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def cdf_figure(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4.5), sharey=True)
+    for ax, (row, task) in zip(axes, [(r, t) for r in ROWS for t in TASKS]):
+        for r in rows:
+            if (r["row"], r["task"]) != (row, task):
+                continue
+            e = np.sort(np.asarray(r["errors"])) * 100
+            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", label=r["method"])
+        ax.axvline(TOLERANCE * 100, color="k", ls=":", lw=1)
+        ax.set_xscale("log")
+        ax.set_xlabel("error [cm]")
+        ax.set_title(f"{row} {task}")
+    axes[0].set_ylabel("fraction of held-out scenes")
+    axes[0].legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--tests", type=int, default=50)
-    parser.add_argument("--demos", type=int, default=5)
+    parser.add_argument("--stage", choices=("tune", "heldout", "all"), default="all")
+    parser.add_argument("--out", default=os.path.join(HERE, "results", "multidemo2"))
+    parser.add_argument("--sets", type=int, default=None, help="demo sets per stage (smoke runs)")
+    parser.add_argument("--tests", type=int, default=None, help="tests per demo set (smoke runs)")
+    parser.add_argument("--option", default=None, help="held-out solver option (default: tuning's)")
+    parser.add_argument("--var-coef", type=float, default=None)
     args = parser.parse_args()
-    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-
-    box = scenes.box_pick_task(n_demos=args.demos, n_tests=args.tests, seed=0)
-    box_err = lambda grasp: np.linalg.norm(grasp[:, :2] - box["test_bottles"], axis=1)
-    box_rows, box_out = evaluate("box pick", box, box["grasp_step"], box_err)
-    figure("box pick", box, box_out, os.path.join(HERE, "results", "multidemo_box.png"), "top")
-
-    towel = scenes.towel_fold_task(n_demos=args.demos, n_tests=args.tests, seed=0)
-    towel_err = lambda end: np.abs(end[:, 0] - towel["test_tapes"])
-    towel_rows, towel_out = evaluate("towel fold", towel, -1, towel_err)
-    figure("towel fold", towel, towel_out, os.path.join(HERE, "results", "multidemo_towel.png"),
-           "side")
-
-    rows = box_rows + towel_rows
-    lines = ["| experiment | method | tests | success (< 2 cm) | error mean (cm) | error std (cm) | "
-             "error median (cm) | compile s | run s (all tests) | ms / test |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['experiment']} | {r['method']} | {r['tests']} | "
-                     f"{r['success_rate'] * 100:.0f} % | {r['error_mean'] * 100:.2f} | "
-                     f"{r['error_std'] * 100:.2f} | {r['error_median'] * 100:.2f} | "
-                     f"{r['compile_s']:.1f} | {r['run_s']:.2f} | {r['per_test_ms']:.0f} |")
-    text = "\n".join(lines)
-    dev = jax.devices()[0]
-    print(f"device: {dev.platform} ({dev.device_kind}), jax {jax.__version__}, "
-          f"K = {args.demos} demos\n")
-    print(text)
-    with open(os.path.join(HERE, "results", "multidemo.md"), "w") as fh:
-        fh.write(text + "\n")
-    for name, rr in (("box", box_rows), ("towel", towel_rows)):
-        with open(os.path.join(HERE, "results", f"multidemo_{name}.json"), "w") as fh:
-            json.dump(dict(platform=dev.platform, jax=jax.__version__, rows=rr), fh, indent=2)
+    os.makedirs(args.out, exist_ok=True)
+    _log(f"machine: {machine()}")
+    cut = lambda seeds: seeds if args.sets is None else seeds[:args.sets]
+    if args.stage in ("tune", "all"):
+        tuned = tune(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS)["choice"]
+    else:
+        with open(os.path.join(args.out, "tuning.json")) as fh:
+            tuned = json.load(fh)["choice"]
+    if args.stage in ("heldout", "all"):
+        option = args.option or tuned["option"]
+        var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
+        heldout(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, option, var_coef)
 
 
 if __name__ == "__main__":

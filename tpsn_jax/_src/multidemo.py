@@ -57,9 +57,10 @@ import jax.numpy as jnp
 import optax
 
 from tpsn_jax._src import anneal, dtw, kernels, tps, validate
-from tpsn_jax._src.linalg import homogeneous, loglinspace, mm
+from tpsn_jax._src.linalg import homogeneous, loglinspace, lu_solve_square, mm
 
 MODES = ("trajectory_aware", "ablated", "single_demo")
+SOLVERS = ("gradient", "gradient_affine", "joint_rpm", "consensus")
 
 
 class MultiDemoTrace(NamedTuple):
@@ -231,21 +232,222 @@ def make_objective(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_m
     return terms, weights_of
 
 
+class JointSystems(NamedTuple):
+    """The centre-only parts of the joint EM solvers' fits (built once per call)."""
+
+    centres_kNd: jax.Array  # demo cloud, then the aligned trajectory: (K, n + T, d)
+    sys_f: tps.TPSSystem  # leading axis K
+    sys_g: tps.TPSSystem  # of the test cloud (shared by the K backward fits)
+    traj_weight_kt: jax.Array  # eta * w_t / K, 0 in the ablation
+
+
+def joint_systems(clouds_knd, cloud_masks_kn, aligned_ktd, step_mask_t, w_t, test_md,
+                  test_mask_m, rot_d, var_coef, use_var: bool) -> JointSystems:
+    """Centres ``x^k`` and ``q^k_t`` of each forward warp (the minimiser of (3.3) over all TPS
+    maps has centres at every point the objective evaluates), their systems, and the
+    trajectory rows' weights."""
+    n_demo, t_len = aligned_ktd.shape[:2]
+    dt = clouds_knd.dtype
+    centres = jnp.concatenate([clouds_knd, aligned_ktd], axis=1)
+    masks = jnp.concatenate([cloud_masks_kn, jnp.broadcast_to(step_mask_t, (n_demo, t_len))],
+                            axis=1)
+    sys_f = jax.vmap(tps.prepare_tps_system, in_axes=(0, 0, None))(centres, masks, rot_d)
+    sys_g = tps.prepare_tps_system(test_md, test_mask_m, rot_d)
+    tw_t = var_coef * w_t / n_demo if use_var else jnp.zeros_like(w_t)
+    eps = jnp.finfo(dt).eps
+    tw_t = jnp.where(tw_t > eps * eps * jnp.max(tw_t), tw_t, jnp.zeros_like(tw_t))
+    return JointSystems(centres, sys_f, sys_g, jnp.broadcast_to(tw_t, (n_demo, t_len)))
+
+
+def joint_fit(js: JointSystems, targ_knd, wt_kn, bend, reg_coef, consensus_td=None):
+    r"""The M-step of objective (3.3) for fixed soft correspondences: exact and joint.
+
+    With the correspondences fixed, the registration term of demo ``k`` is TPS-RPM's weighted
+    residual :math:`
+ho \sum_i \omega_{ki} |f^k(x_i) - \hat y_{ki}|^2` and
+    :math:`\operatorname{tr}\operatorname{Cov}_k f^k(q_t) = \min_c rac1K \sum_k
+    |f^k(q^k_t) - c_t|^2`, so (3.3) is a quadratic in ``(f^1 .. f^K, c)``.  For a given ``c``
+    each ``f^k`` is one weighted TPS fit (trajectory rows with weight ``eta w_t / K`` and target
+    ``c_t``), affine in ``c``: ``f^k(q^k) = b_k + M_k c``.  Stationarity in ``c`` is
+    ``c = mean_k f^k(q^k)``, i.e. ``(I - mean_k M_k) c = mean_k b_k``, a ``(T, T)`` system.
+    ``consensus_td`` given: ``c`` is held there instead.
+
+    Returns:
+      ``(w_kNd, aff_kDd, values_kNd, c_td)``; ``values`` are the warps at their centres
+      (cloud rows, then trajectory rows).
+    """
+    n = targ_knd.shape[1]
+    t_len = js.traj_weight_kt.shape[1]
+    d = targ_knd.shape[2]
+    dt = targ_knd.dtype
+    big_n = n + t_len
+
+    def per_demo(s, targ, wt, tw):
+        wt_full = jnp.concatenate([reg_coef * wt, tw])
+        lhs = tps._system_lhs(s, wt_full, bend)
+        big_d = s.p_ND.shape[1]
+        data = jnp.concatenate([reg_coef * wt[:, None] * targ, jnp.zeros((t_len, d), dt)])
+        rhs0 = jnp.concatenate([data + mm(s.zr_ND, s.a0_Dd), -s.delta * s.a0_Dd])
+        rhs1 = jnp.concatenate([jnp.zeros((n, t_len), dt), jnp.diag(tw),
+                                jnp.zeros((big_d, t_len), dt)])
+        sol = lu_solve_square(lhs, jnp.concatenate([rhs0, rhs1], axis=1))
+
+        def traj_values(x):
+            w, aff = tps._unscale(s, x, big_n)
+            return mm(s.k_NN[n:], w) + mm(s.p_raw_ND[n:], aff)
+
+        return sol[:, :d], sol[:, d:], traj_values(sol[:, :d]), traj_values(sol[:, d:])
+
+    x0, x1, b_ktd, m_ktt = jax.vmap(per_demo)(js.sys_f, targ_knd, wt_kn, js.traj_weight_kt)
+    if consensus_td is None:
+        a_tt = jnp.eye(t_len, dtype=dt) - jnp.mean(m_ktt, axis=0)
+        consensus_td = lu_solve_square(a_tt, jnp.mean(b_ktd, axis=0))
+    sol = x0 + jnp.einsum("kNt,td->kNd", x1, consensus_td, precision=jax.lax.Precision.HIGHEST)
+    w, aff = jax.vmap(tps._unscale, in_axes=(0, 0, None))(js.sys_f, sol, big_n)
+    values = jax.vmap(tps.apply_functionals)(js.sys_f, w, aff)
+    return w, aff, values, consensus_td
+
+
+def _e_step(x_nd, x_mask_n, fx_nd, y_md, y_mask_m, gy_md, temp, rpm, sinkhorn_iters):
+    """Bidirectional TPS-RPM E-step (as :func:`~tpsn_jax._src.anneal.tps_rpm_core`)."""
+    dt = x_nd.dtype
+    n_valid = jnp.sum(x_mask_n.astype(dt))
+    m_valid = jnp.sum(y_mask_m.astype(dt))
+    num_nm = (kernels.pairwise_sqdist(fx_nd, y_md) / n_valid
+              + kernels.pairwise_sqdist(x_nd, gy_md) / m_valid)
+    log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
+    sk = anneal._sinkhorn(log_p_nm, rpm, x_mask_n, y_mask_m, sinkhorn_iters)
+    targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, x_mask_n)
+    targ_md, wt_m = anneal.forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
+    return targ_nd, wt_n, targ_md, wt_m
+
+
+def joint_em(js: JointSystems, clouds_knd, cloud_masks_kn, test_md, test_mask_m, rpm,
+             params: "MultiDemoParams", fx_knd, gy_kmd, bends_t, temps_t, *, sinkhorn_iters: int):
+    """Deterministic annealing of objective (3.3): TPS-RPM's bidirectional E-step per demo, then
+    the exact joint M-step (:func:`joint_fit`) with the variance term, at every temperature.
+
+    ``fx_knd``/``gy_kmd``: the forward warps at the demo clouds and the backward warps at the
+    test cloud to start from.
+
+    Returns:
+      ``((w_kNd, aff_kDd, fx_knd, gy_kmd, g_w_kmd, g_aff_kDd, cost_k), trace)``; ``cost_k`` is each
+      demo's registration cost (forward and backward data, bend and rotation terms, the trace
+      of TPS-RPM's ``total_cost``) after the last step.
+    """
+    n_demo, n, d = clouds_knd.shape
+    dt = clouds_knd.dtype
+    t_len = js.traj_weight_kt.shape[1]
+
+    def step(carry, sched):
+        fx, gy = carry[2], carry[3]
+        bend, temp = sched
+        targ, wt, targ_g, wt_g = jax.vmap(
+            _e_step, in_axes=(0, 0, 0, None, None, 0, None, None, None))(
+                clouds_knd, cloud_masks_kn, fx, test_md, test_mask_m, gy, temp, rpm,
+                sinkhorn_iters)
+        w, aff, values, _ = joint_fit(js, targ, wt, bend, params.reg_coef)
+        fx = values[:, :n]
+        warped_traj = values[:, n:]
+        g_w, g_aff = jax.vmap(tps.solve_tps_system, in_axes=(None, 0, 0, None))(
+            js.sys_g, targ_g, wt_g, bend)
+        gy, cost_g = jax.vmap(tps.fit_values_and_terms, in_axes=(None, 0, 0, 0, 0, None, None))(
+            js.sys_g, g_w, g_aff, targ_g, wt_g, bend, rpm.rot_d)
+        res = fx - targ
+        data_k = jnp.sum(wt[..., None] * res * res, axis=(1, 2))
+        kw = jnp.einsum("kNM,kMd->kNd", js.sys_f.k_NN, w, precision=jax.lax.Precision.HIGHEST)
+        bend_k = bend * jnp.sum(w * kw, axis=(1, 2))
+        lin_dev = aff[:, 1:] - jnp.eye(d, dtype=dt)
+        rot_k = jnp.sum(rpm.rot_d[None, :, None] * lin_dev * lin_dev, axis=(1, 2))
+        cost_k = data_k + bend_k + rot_k + jnp.sum(cost_g, axis=-1)
+        dev = warped_traj - jnp.mean(warped_traj, axis=0, keepdims=True)
+        var = jnp.sum(js.traj_weight_kt * jnp.sum(dev * dev, axis=-1))
+        reg_term = params.reg_coef * jnp.sum(data_k)
+        bend_term = jnp.sum(bend_k)
+        row = MultiDemoTrace(jnp.sqrt(temp), reg_term, bend_term, var, reg_term + bend_term + var)
+        return (w, aff, fx, gy, g_w, g_aff, cost_k), row
+
+    big_n = n + t_len
+    init = (jnp.zeros((n_demo, big_n, d), dt), jnp.zeros((n_demo, d + 1, d), dt), fx_knd, gy_kmd,
+            jnp.zeros((n_demo,) + test_md.shape, dt), jnp.zeros((n_demo, d + 1, d), dt),
+            jnp.zeros((n_demo,), dt))
+    return jax.lax.scan(step, init, (bends_t, temps_t))
+
+
+def consensus_trajectory(warped_ktd, w_t):
+    """The medoid of the warped trajectories under the weighted squared distance of (3.3).
+
+    Returns:
+      ``(c_td, h)``: demo ``h``'s warped trajectory, ``h`` minimising
+      ``sum_k sum_t w_t |f^h(q^h_t) - f^k(q^k_t)|^2``.
+    """
+    diff = warped_ktd[:, None] - warped_ktd[None, :]
+    score = jnp.sum(w_t * jnp.sum(diff * diff, axis=-1), axis=(1, 2))
+    h = jnp.argmin(score)
+    return warped_ktd[h], h
+
+
 def multidemo_core(clouds_knd, cloud_masks_kn, traj_ktd, lengths_k, test_md, test_mask_m, rpm,
                    params: MultiDemoParams, optimizer, *, n_steps: int, n_iter: int, mode: str,
-                   registration: str = "soft_chamfer"):
+                   registration: str = "soft_chamfer", solver: str = "gradient",
+                   em_steps: int = 10, sinkhorn_iters: int = 10):
     """Traceable trajectory-aware registration; arguments already validated."""
     n_demo, n, d = clouds_knd.shape
     dt = clouds_knd.dtype
     aligned, step_mask = align_to_first(traj_ktd, lengths_k)
     w_t = variance_weights(aligned, clouds_knd, cloud_masks_kn, step_mask, params.weight_sigma)
+    use_var = mode == "trajectory_aware"
+    if mode == "single_demo" or solver != "joint_rpm":
+        def init_one(x, xm):
+            res = anneal.tps_rpm_core(x, test_md, xm, test_mask_m, rpm, None, n_iter=n_iter,
+                                      em_iter=1, sinkhorn_iters=sinkhorn_iters,
+                                      bidirectional=True)
+            return res.f, res.g, res.corr, res.total_cost
 
-    def init_one(x, xm):
-        res = anneal.tps_rpm_core(x, test_md, xm, test_mask_m, rpm, None, n_iter=n_iter,
-                                  em_iter=1, sinkhorn_iters=10, bidirectional=True)
-        return res.f, res.total_cost
+        f0, g0, corr0, init_cost = jax.vmap(init_one)(clouds_knd, cloud_masks_kn)
+    if mode == "single_demo" or solver in ("gradient", "gradient_affine"):
+        return _gradient_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m,
+                               params, optimizer, f0, init_cost, n_steps=n_steps, mode=mode,
+                               registration=registration, solver=solver)
+    js = joint_systems(clouds_knd, cloud_masks_kn, aligned, step_mask, w_t, test_md, test_mask_m,
+                       rpm.rot_d, params.var_coef, use_var)
+    if solver == "joint_rpm":
+        def affine_start(x, xm):
+            scale_d, trans_d = anneal.median_scale_init(x, test_md, xm, test_mask_m)
+            return x * scale_d + trans_d, (test_md - trans_d) / scale_d
 
-    f0, init_cost = jax.vmap(init_one)(clouds_knd, cloud_masks_kn)
+        fx0, gy0 = jax.vmap(affine_start)(clouds_knd, cloud_masks_kn)
+        bends = loglinspace(rpm.bend_init, rpm.bend_final, n_iter)
+        temps = loglinspace(rpm.temp_init, rpm.temp_final, n_iter)
+    else:  # consensus
+        targ, wt = jax.vmap(anneal.forward_targets, in_axes=(0, None, 0))(corr0, test_md,
+                                                                          cloud_masks_kn)
+        warped0 = jax.vmap(lambda f, q: f(q))(f0, aligned)
+        c0, _ = consensus_trajectory(warped0, w_t)
+        _, _, values0, _ = joint_fit(js, targ, wt, rpm.bend_final, params.reg_coef,
+                                     consensus_td=c0)
+        fx0 = values0[:, :n]
+        gy0 = jax.vmap(lambda g: g(test_md))(g0)
+        # the second half of TPS-RPM's schedule (geometric mid-point to the final values)
+        bends = loglinspace(jnp.sqrt(rpm.bend_init * rpm.bend_final), rpm.bend_final, em_steps)
+        temps = loglinspace(jnp.sqrt(rpm.temp_init * rpm.temp_final), rpm.temp_final, em_steps)
+    (w, aff, _, _, _, _, cost_k), trace = joint_em(
+        js, clouds_knd, cloud_masks_kn, test_md, test_mask_m, rpm, params, fx0, gy0, bends, temps,
+        sinkhorn_iters=sinkhorn_iters)
+    if solver == "joint_rpm":
+        init_cost = cost_k
+    warps = tps.ThinPlateSpline(js.centres_kNd, w, aff)
+    warped_traj = jax.vmap(lambda f, q: f(q))(warps, aligned)
+    chosen = jnp.argmin(init_cost)
+    return MultiDemoResult(warps, warped_traj, jnp.mean(warped_traj, axis=0), w_t, aligned,
+                           init_cost, chosen, trace)
+
+
+def _gradient_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m, params,
+                    optimizer, f0, init_cost, *, n_steps, mode, registration, solver):
+    """The optax solvers (and ``single_demo``), on the cloud-centred parametrisation."""
+    n_demo, n, d = clouds_knd.shape
+    dt = clouds_knd.dtype
     chosen = jnp.argmin(init_cost)
     terms, weights_of = make_objective(clouds_knd, cloud_masks_kn, aligned, w_t, test_md,
                                        test_mask_m, params, mode, registration)
@@ -255,7 +457,14 @@ def multidemo_core(clouds_knd, cloud_masks_kn, traj_ktd, lengths_k, test_md, tes
         reg_term, bend_term, var_term, _ = terms(theta, bandwidth)
         return reg_term + bend_term + var_term
 
-    theta0 = (f0.w_nd, f0.aff_Dd)
+    if solver == "gradient_affine" and mode != "single_demo":
+        def affine_start(x, xm):
+            scale_d, trans_d = anneal.median_scale_init(x, test_md, xm, test_mask_m)
+            return jnp.concatenate([trans_d[None, :], jnp.diag(scale_d)], axis=0)
+
+        theta0 = (jnp.zeros_like(clouds_knd), jax.vmap(affine_start)(clouds_knd, cloud_masks_kn))
+    else:
+        theta0 = (f0.w_nd, f0.aff_Dd)
     if mode == "single_demo":
         theta = theta0
         trace = MultiDemoTrace(*(jnp.zeros((n_steps,), dt) for _ in range(5)))
@@ -291,7 +500,7 @@ REGISTRATION_TERMS = {"gmm_l2": gmm_l2, "soft_chamfer": soft_chamfer}
 _DEFAULT_OPTIMIZER = optax.adam(3e-3)
 
 _multidemo_jit = jax.jit(multidemo_core, static_argnames=("optimizer", "n_steps", "n_iter", "mode",
-                                                         "registration"))
+                                                         "registration", "solver", "em_steps"))
 
 
 def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
@@ -301,7 +510,8 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
                                   bandwidth_init=0.05, bandwidth_final=0.01, weight_sigma=0.1,
                                   init_n_iter=20, init_bend=(0.1, 1e-4), init_temp=(0.01, 1e-4),
                                   init_rot_coef=None,
-                                  registration="soft_chamfer") -> MultiDemoResult:
+                                  registration="soft_chamfer", solver="gradient",
+                                  em_steps=10) -> MultiDemoResult:
     r"""Jointly registers K demonstrations to a test scene so their warped trajectories agree.
 
     See the module docstring for the objective, parametrisation and solver.
@@ -328,17 +538,35 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
       bandwidth_init, bandwidth_final: mixture bandwidth ``s`` (length),
         log-spaced over the steps.
       weight_sigma: ``sigma`` of eq. (3.4) (length).
-      init_n_iter, init_bend, init_temp, init_rot_coef: the initial TPS-RPM
-        registrations (iterations, bend and temperature schedules, rotation
-        coefficients; see :func:`~tpsn_jax.tps_rpm_bij`).
+      init_n_iter, init_bend, init_temp, init_rot_coef: the TPS-RPM schedule
+        (iterations, bend and temperature schedules, rotation coefficients; see
+        :func:`~tpsn_jax.tps_rpm_bij`) of the independent registrations and,
+        with ``solver="joint_rpm"``, of the joint annealing itself.
       registration: ``"soft_chamfer"`` (default) or ``"gmm_l2"`` (see the
-        module docstring).
+        module docstring); the registration term of the optax solvers.
+      solver: how (3.3) is solved (static; see the module docstring):
+        ``"gradient"`` (default, optax from the K independent registrations),
+        ``"gradient_affine"`` (optax from TPS-RPM's affine start, for a coarse
+        ``bandwidth_init``), ``"joint_rpm"`` (deterministic annealing with the
+        exact joint M-step, from the affine start, ``init_n_iter`` iterations)
+        or ``"consensus"`` (every demo refit onto the medoid of the
+        independently warped trajectories, then ``em_steps`` joint EM steps at
+        the final temperature).  The joint solvers use TPS-RPM's energy and
+        bend schedule, not ``registration``, ``bend_coef``, the bandwidths or
+        ``optimizer``; their warps have the demo cloud *and* the aligned
+        trajectory as centres (``(K, n + T, d)``).
+      em_steps: joint EM steps of ``solver="consensus"`` (static).
 
     Returns:
       :class:`MultiDemoResult`.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if registration not in REGISTRATION_TERMS:
+        raise ValueError(f"registration must be one of {tuple(REGISTRATION_TERMS)}, "
+                         f"got {registration!r}")
     clouds = validate._as_array(demo_clouds, "demo_clouds")
     if clouds.ndim != 3 or clouds.shape[-1] not in (2, 3) or clouds.shape[0] < 1:
         raise ValueError(f"demo_clouds must be (K, n, d) with d in (2, 3), got {tuple(clouds.shape)}")
@@ -363,6 +591,7 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
     if lengths.shape != (n_demo,):
         raise ValueError(f"demo_lengths must be ({n_demo},), got {lengths.shape}")
     n_steps = validate.count(n_steps, "n_steps")
+    em_steps = validate.count(em_steps, "em_steps")
     params = MultiDemoParams(
         validate.scalar(reg_coef, "reg_coef", dt, allow_zero=True),
         validate.positive_scalar(bend_coef, "bend_coef", dt),
@@ -372,4 +601,4 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
     optimizer = _DEFAULT_OPTIMIZER if optimizer is None else optimizer
     return _multidemo_jit(clouds, masks, traj, lengths, y_md, test_mask_m, rpm, params, optimizer,
                           n_steps=n_steps, n_iter=counts["n_iter"], mode=mode,
-                          registration=registration)
+                          registration=registration, solver=solver, em_steps=em_steps)
