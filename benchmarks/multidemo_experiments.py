@@ -161,6 +161,11 @@ def run_method(ep, mode, option, var_values, figure_data=False):
                       per_scene_ms=[1e3 * r / n for r in run_s])
 
 
+def _timing(timing, i=0):
+    return dict(compile_s=timing["compile_s"], run_s=timing["run_s"][i],
+                per_scene_ms=timing["per_scene_ms"][i])
+
+
 def summary(err):
     return dict(scenes=int(len(err)), successes=int(np.sum(err < TOLERANCE)),
                 success_rate=float(np.mean(err < TOLERANCE)), error_mean=float(err.mean()),
@@ -191,23 +196,22 @@ def tune(out_dir, seeds, n_tests):
         for task in TASKS:
             ep = episodes(row, task, seeds, n_tests)
             outs, timing = run_method(ep, "single_demo", "gradient", [0.0])
+            err = errors(ep, outs[0][0])
             rows.append(dict(row=row, task=task, option="-", method="single_demo", var_coef=None,
-                             errors=errors(ep, outs[0][0]).tolist(), **summary(
-                                 errors(ep, outs[0][0])), **timing))
+                             errors=err.tolist(), **summary(err), **_timing(timing)))
             _log(f"tune {row} {task} single_demo {rows[-1]['success_rate']:.2f}")
             for option in OPTIONS:
                 outs, timing = run_method(ep, "ablated", option, [0.0])
                 err = errors(ep, outs[0][0])
                 rows.append(dict(row=row, task=task, option=option, method="ablated",
-                                 var_coef=None, errors=err.tolist(), **summary(err), **timing))
+                                 var_coef=None, errors=err.tolist(), **summary(err),
+                                 **_timing(timing)))
                 outs, timing = run_method(ep, "trajectory_aware", option, VAR_GRID)
                 for i, v in enumerate(VAR_GRID):
                     err = errors(ep, outs[i][0])
                     rows.append(dict(row=row, task=task, option=option,
                                      method="trajectory_aware", var_coef=v, errors=err.tolist(),
-                                     **summary(err), compile_s=timing["compile_s"],
-                                     run_s=timing["run_s"][i],
-                                     per_scene_ms=timing["per_scene_ms"][i]))
+                                     **summary(err), **_timing(timing, i)))
                 _log(f"tune {row} {task} {option} ablated {rows[-len(VAR_GRID) - 1]['success_rate']:.2f}"
                      f" aware {[r['success_rate'] for r in rows[-len(VAR_GRID):]]}")
     # the choice: mean trajectory-aware success over the four (row, task) sets
@@ -272,9 +276,7 @@ def heldout(out_dir, seeds, n_tests, option, var_coef):
                 err = errors(ep, mean)
                 rows.append(dict(row=row, task=task, method=label, option=opt if mode != "single_demo"
                                  else "-", var_coef=v if mode == "trajectory_aware" else None,
-                                 errors=err.tolist(), **summary(err),
-                                 compile_s=timing["compile_s"], run_s=timing["run_s"][0],
-                                 per_scene_ms=timing["per_scene_ms"][0]))
+                                 errors=err.tolist(), **summary(err), **_timing(timing)))
                 figures.setdefault((row, task), (ep, {}))[1][label] = (mean, warped,
                                                                        warped_clouds, err)
                 _log(f"heldout {row} {task} {label}: {rows[-1]['successes']}/{rows[-1]['scenes']}")
@@ -373,11 +375,13 @@ def main():
     cut = lambda seeds: seeds if args.sets is None else seeds[:args.sets]
     if args.stage in ("tune", "all"):
         tuned = tune(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS)["choice"]
-    else:
+    elif args.option is None or args.var_coef is None:
         with open(os.path.join(args.out, "tuning.json")) as fh:
             tuned = json.load(fh)["choice"]
+    else:
+        tuned = None
     if args.stage in ("heldout", "all"):
-        option = args.option or tuned["option"]
+        option = args.option if args.option is not None else tuned["option"]
         var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
         heldout(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, option, var_coef)
 

@@ -141,3 +141,152 @@ def test_bad_input():
                                          task["test_clouds"][0])
     with pytest.raises(ValueError, match="bandwidth_init"):
         _run(task, bandwidth_init=0.001, bandwidth_final=0.01)
+
+
+def _joint_reference(centres, masks, targ, wt, tw, bend, rot, reg_coef):
+    """Float64 NumPy minimiser of the joint M-step objective (KKT system, one per coordinate).
+
+    Unknowns per demo: kernel weights ``w`` on the valid centres and the affine ``a``; then the
+    consensus ``c``.  Objective: ``sum_k [reg_coef sum_i wt_ki |f_k(x_i) - targ_ki|^2
+    + bend w_k^T K_k w_k + sum_a rot_a |B_k[a] - e_a|^2 + sum_t tw_t |f_k(q_t) - c_t|^2]`` with
+    ``P_k^T w_k = 0``.
+    """
+    k_demo, big_n, d = centres.shape
+    n = targ.shape[1]
+    t_len = big_n - n
+    blocks, offs = [], []
+    size = 0
+    for k in range(k_demo):
+        idx = np.flatnonzero(masks[k])
+        offs.append((size, idx))
+        size += len(idx) + d + 1
+    c_off = size
+    size += t_len
+    n_con = sum(d + 1 for _ in range(k_demo))
+    out = []
+    for coord in range(d):
+        h = np.zeros((size, size))
+        g = np.zeros(size)
+        cons = np.zeros((n_con, size))
+        for k in range(k_demo):
+            off, idx = offs[k]
+            z = centres[k, idx]
+            kmat = -np.linalg.norm(z[:, None] - z[None, :], axis=-1)  # 3-D TPS kernel -r
+            p = np.hstack([np.ones((len(idx), 1)), z])
+            rows = np.hstack([kmat, p])  # f at every valid centre, in (w, a)
+            nw = len(idx)
+            sl = slice(off, off + nw + d + 1)
+            weights = np.zeros(len(idx))
+            target = np.zeros(len(idx))
+            is_traj = idx >= n
+            cloud_i = idx[~is_traj]
+            weights[~is_traj] = reg_coef * wt[k, cloud_i]
+            target[~is_traj] = targ[k, cloud_i, coord]
+            weights[is_traj] = tw[k, idx[is_traj] - n]
+            h[sl, sl] += rows.T @ (weights[:, None] * rows)
+            g[sl] += rows.T @ (weights * target * (~is_traj))
+            # the trajectory rows pull towards c: + tw (f - c)^2
+            tr = np.flatnonzero(is_traj)
+            for j in tr:
+                t = idx[j] - n
+                h[sl, c_off + t] -= weights[j] * rows[j]
+                h[c_off + t, sl] -= weights[j] * rows[j]
+                h[c_off + t, c_off + t] += weights[j]
+            h[off:off + nw, off:off + nw] += bend * kmat
+            for ax in range(d):  # rotation term on the linear part's row ``ax``
+                col = off + nw + 1 + ax
+                h[col, col] += rot[ax]
+                g[col] += rot[ax] * (1.0 if ax == coord else 0.0)
+            cons[(d + 1) * k:(d + 1) * (k + 1), off:off + nw] = p.T
+        kkt = np.block([[2 * h, cons.T], [cons, np.zeros((n_con, n_con))]])
+        rhs = np.concatenate([2 * g, np.zeros(n_con)])
+        sol = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
+        out.append(sol)
+    out = np.stack(out, -1)
+    w = np.zeros((k_demo, big_n, d))
+    aff = np.zeros((k_demo, d + 1, d))
+    for k, (off, idx) in enumerate(offs):
+        w[k, idx] = out[off:off + len(idx)]
+        aff[k] = out[off + len(idx):off + len(idx) + d + 1]
+    return w, aff, out[c_off:c_off + t_len]
+
+
+def test_joint_fit_is_the_exact_joint_minimiser():
+    rng = np.random.default_rng(0)
+    k_demo, n, t_len, d = 3, 9, 5, 3
+    with jax.enable_x64(True):
+        clouds = rng.uniform(0, 0.3, (k_demo, n, d))
+        masks = np.ones((k_demo, n), bool)
+        masks[1, -2:] = False
+        traj = rng.uniform(0, 0.3, (k_demo, t_len, d))
+        step_mask = np.array([True, True, True, True, False])
+        w_t = rng.uniform(0.2, 1.0, t_len) * step_mask
+        test = rng.uniform(0, 0.3, (7, d))
+        rot = np.array([1e-3, 2e-3, 0.1])
+        js = multidemo.joint_systems(jnp.asarray(clouds), jnp.asarray(masks), jnp.asarray(traj),
+                                     jnp.asarray(step_mask), jnp.asarray(w_t), jnp.asarray(test),
+                                     jnp.ones(7, bool), jnp.asarray(rot), jnp.asarray(2.0), True)
+        targ = clouds + 0.02 * rng.normal(size=clouds.shape)
+        wt = rng.uniform(0.5, 1.0, (k_demo, n)) / n * masks
+        w, aff, values, c = multidemo.joint_fit(js, jnp.asarray(targ), jnp.asarray(wt),
+                                                jnp.asarray(1e-3), jnp.asarray(1.5))
+        centres = np.concatenate([clouds, traj], axis=1)
+        cmask = np.concatenate([masks, np.tile(step_mask, (k_demo, 1))], axis=1)
+        tw = np.tile(2.0 * w_t / k_demo, (k_demo, 1))
+        w_ref, aff_ref, c_ref = _joint_reference(centres, cmask, targ, wt, tw, 1e-3, rot, 1.5)
+        np.testing.assert_allclose(w, w_ref, atol=1e-7)
+        np.testing.assert_allclose(aff, aff_ref, atol=1e-8)
+        np.testing.assert_allclose(np.asarray(c)[step_mask], c_ref[step_mask], atol=1e-9)
+        # the consensus is the mean warped trajectory, and the values are the warps at the centres
+        np.testing.assert_allclose(np.asarray(c)[step_mask],
+                                   np.asarray(values)[:, n:][:, step_mask].mean(0), atol=1e-9)
+        f = tj.ThinPlateSpline(jnp.asarray(centres), w, aff)
+        at_centres = np.asarray(jax.vmap(lambda f, p: f(p))(f, jnp.asarray(centres)))
+        np.testing.assert_allclose(at_centres[cmask], np.asarray(values)[cmask], atol=1e-10)
+
+
+def test_joint_rpm_without_the_variance_term_is_k_independent_tps_rpm_bij():
+    task = _tiny()
+    with jax.enable_x64(True):
+        joint = _run(task, dtype=np.float64, mode="ablated", solver="joint_rpm", init_n_iter=8)
+        n = task["demo_clouds"].shape[1]
+        for k in range(3):
+            alone = tj.tps_rpm_bij(task["demo_clouds"][k], task["test_clouds"][0],
+                                   x_mask=task["demo_masks"][k], y_mask=task["test_masks"][0],
+                                   n_iter=8, bend_init=0.1, bend_final=1e-4, temp_init=0.01,
+                                   temp_final=1e-4)
+            x = task["demo_clouds"][k]
+            f_k = jax.tree.map(lambda a: a[k], joint.warps)
+            np.testing.assert_allclose(f_k(x), alone.f(x), atol=1e-8)
+            np.testing.assert_allclose(np.asarray(f_k.w_nd)[n:], 0.0, atol=1e-10)
+            np.testing.assert_allclose(joint.init_cost[k], alone.total_cost, rtol=1e-8)
+
+
+@pytest.mark.parametrize("solver", ["joint_rpm", "consensus", "gradient_affine"])
+def test_new_solvers_permute_with_the_demos_and_reduce_the_spread(solver):
+    task = _tiny(n_demos=4)
+    perm = np.array([0, 3, 1, 2])
+    shuffled = dict(task, demo_clouds=task["demo_clouds"][perm], demo_masks=task["demo_masks"][perm],
+                    demo_trajectories=task["demo_trajectories"][perm])
+    kw = dict(solver=solver, n_steps=30, init_n_iter=10, em_steps=4)
+    with jax.enable_x64(True):
+        a = _run(task, dtype=np.float64, **kw)
+        b = _run(shuffled, dtype=np.float64, **kw)
+        abl = _run(task, dtype=np.float64, mode="ablated", **kw)
+    np.testing.assert_allclose(b.warped_trajectories, np.asarray(a.warped_trajectories)[perm],
+                               atol=1e-7)
+    np.testing.assert_allclose(b.mean_trajectory, a.mean_trajectory, atol=1e-7)
+    spread = lambda r: float(np.sum(np.asarray(r.weights)[:, None] * np.var(
+        np.asarray(r.warped_trajectories), axis=0)))
+    assert spread(a) < spread(abl)
+    assert np.all(np.isfinite(np.asarray(a.trace.total)))
+
+
+def test_bad_solver_arguments():
+    task = _tiny()
+    with pytest.raises(ValueError, match="solver"):
+        _run(task, solver="newton")
+    with pytest.raises(ValueError, match="em_steps"):
+        _run(task, solver="consensus", em_steps=0)
+    with pytest.raises(ValueError, match="registration"):
+        _run(task, registration="l1")

@@ -243,19 +243,20 @@ class JointSystems(NamedTuple):
 
 def joint_systems(clouds_knd, cloud_masks_kn, aligned_ktd, step_mask_t, w_t, test_md,
                   test_mask_m, rot_d, var_coef, use_var: bool) -> JointSystems:
-    """Centres ``x^k`` and ``q^k_t`` of each forward warp (the minimiser of (3.3) over all TPS
-    maps has centres at every point the objective evaluates), their systems, and the
-    trajectory rows' weights."""
+    """Centres ``x^k`` and ``q^k_t`` of each forward warp (the objective evaluates the warps at
+    both), their systems, and the trajectory rows' weights ``eta w_t / K``."""
     n_demo, t_len = aligned_ktd.shape[:2]
     dt = clouds_knd.dtype
-    centres = jnp.concatenate([clouds_knd, aligned_ktd], axis=1)
-    masks = jnp.concatenate([cloud_masks_kn, jnp.broadcast_to(step_mask_t, (n_demo, t_len))],
-                            axis=1)
-    sys_f = jax.vmap(tps.prepare_tps_system, in_axes=(0, 0, None))(centres, masks, rot_d)
-    sys_g = tps.prepare_tps_system(test_md, test_mask_m, rot_d)
     tw_t = var_coef * w_t / n_demo if use_var else jnp.zeros_like(w_t)
     eps = jnp.finfo(dt).eps
-    tw_t = jnp.where(tw_t > eps * eps * jnp.max(tw_t), tw_t, jnp.zeros_like(tw_t))
+    tw_t = jnp.where(step_mask_t & (tw_t > eps * eps * jnp.max(tw_t)), tw_t, jnp.zeros_like(tw_t))
+    # a trajectory step of zero weight is no centre: with the rotation term, a zero-weight
+    # centre would change the fit (the affine part depends on the centres), and the ablation
+    # is then exactly K independent bidirectional TPS-RPM registrations
+    centres = jnp.concatenate([clouds_knd, aligned_ktd], axis=1)
+    masks = jnp.concatenate([cloud_masks_kn, jnp.broadcast_to(tw_t > 0, (n_demo, t_len))], axis=1)
+    sys_f = jax.vmap(tps.prepare_tps_system, in_axes=(0, 0, None))(centres, masks, rot_d)
+    sys_g = tps.prepare_tps_system(test_md, test_mask_m, rot_d)
     return JointSystems(centres, sys_f, sys_g, jnp.broadcast_to(tw_t, (n_demo, t_len)))
 
 
