@@ -34,17 +34,41 @@ optimised jointly:
   over demos, and ``w_t = (1/K) sum_k exp(-d_kt^2 / sigma^2)`` (eq. 3.4) with
   ``d_kt`` the distance from demo ``k``'s gripper at ``t`` to its own cloud.
 
-**Parametrisation**: each warp is ``f(x) = K(x) w + [1, x] a`` with
+**Parametrisation** (optax solvers): each warp is ``f(x) = K(x) w + [1, x] a`` with
 ``w = m * (I - P (P^T P)^{-1} P^T) g`` (``m`` the cloud mask), the orthogonal
 projection of a free ``g`` onto the side conditions ``P^T w = 0`` with zero
 weight on padded centres, so every iterate is a valid spline.
 
-**Solver**: one fixed-count ``lax.scan`` over the optax updates of all K
-warps at once (any ``optax.GradientTransformation``; L-BFGS's line search
-receives the objective), the bandwidth annealed geometrically inside the
-scan; initialised from K independent bidirectional TPS-RPM registrations
-(batched).  ``mode="ablated"`` drops the variance term;
-``mode="single_demo"`` transfers only the demo with the lowest TPS-RPM cost.
+**Solvers** (``solver=``; all keep every iterate a valid spline):
+
+* ``"gradient"`` (default): one fixed-count ``lax.scan`` over the optax updates
+  of all K warps at once (any ``optax.GradientTransformation``; L-BFGS's line
+  search receives the objective), the bandwidth annealed geometrically inside
+  the scan; initialised from K independent bidirectional TPS-RPM
+  registrations (batched).  The objective is non-convex in the
+  correspondences: a demo whose independent registration lands on the wrong
+  object stays there.
+* ``"gradient_affine"``: the same scan from TPS-RPM's affine start (median
+  alignment, no independent registrations), so that with a coarse
+  ``bandwidth_init`` the variance term acts from the first, smooth step.
+* ``"joint_rpm"``: TPS-RPM's deterministic annealing applied to (3.3) itself,
+  with the registration term ``d`` of TPS-RPM (seed 001: "minimizing pairwise
+  registration costs from 2.3.1").  Each iteration runs the bidirectional
+  soft-assignment E-step of every demo and then the M-step for the fixed
+  correspondences, which is a quadratic in ``(f^1 .. f^K)`` and solved exactly
+  and jointly (:func:`joint_fit`: ``tr Cov = min_c (1/K) sum_k |f^k - c|^2``,
+  each warp affine in ``c``, one ``(T, T)`` system for ``c``).  The variance
+  term is active from the first, coarsest temperature.  The forward warps get
+  the aligned trajectory points as extra centres (the objective evaluates
+  them there); the backward warps are TPS-RPM-bij's.  Without the variance
+  term it is exactly K independent :func:`~tpsn_jax.tps_rpm_bij`.
+* ``"consensus"``: the K independent registrations, then every demo refit
+  (with its last correspondences) onto the medoid of the warped trajectories
+  (:func:`consensus_trajectory`), then ``em_steps`` joint EM iterations over
+  the second half of TPS-RPM's temperature and bend schedule.
+
+``mode="ablated"`` drops the variance term; ``mode="single_demo"`` transfers
+only the demo with the lowest independent TPS-RPM cost.
 """
 
 from __future__ import annotations
@@ -85,15 +109,21 @@ class MultiDemoResult(NamedTuple):
     """Result of :func:`trajectory_aware_registration`.
 
     Attributes:
-      warps: the K :class:`~tpsn_jax.ThinPlateSpline` (leading axis K).
+      warps: the K :class:`~tpsn_jax.ThinPlateSpline` (leading axis K); centres
+        ``(K, n, d)`` (the demo clouds), or ``(K, n + T, d)`` (clouds, then the
+        aligned trajectories) for the joint EM solvers.
       warped_trajectories: ``(K, T, d)`` ``f^k(q^k_t)`` on the common timeline.
       mean_trajectory: ``(T, d)`` eq. (3.5) (or the single demo's, in that mode).
       weights: ``(T,)`` the variance weights ``w_t`` (eq. 3.4).
       aligned_trajectories: ``(K, T, d)`` demo trajectories after DTW to demo 1.
-      init_cost: ``(K,)`` TPS-RPM cost of each demo's initial registration.
+      init_cost: ``(K,)`` TPS-RPM cost of each demo's independent registration;
+        for ``solver="joint_rpm"`` (which runs none) the same cost terms of
+        each demo's final registration.
       chosen: index of the demo used by ``single_demo`` (lowest init cost).
       trace: :class:`MultiDemoTrace` (zeros of length ``n_steps`` for
-        ``single_demo``, which runs no optimisation).
+        ``single_demo``, which runs no optimisation; one row per EM iteration
+        for the joint EM solvers, whose ``registration`` is TPS-RPM's forward
+        data term and ``bandwidth`` the square root of the temperature).
     """
 
     warps: tps.ThinPlateSpline
