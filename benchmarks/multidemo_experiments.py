@@ -97,7 +97,8 @@ def episodes(row, task, seeds, n_tests):
     parts = [_generator(row, task)(n_demos=N_DEMOS, n_tests=n_tests, seed=s) for s in seeds]
     size = max(max(p["demo_clouds"].shape[1], p["test_clouds"].shape[1]) for p in parts)
     out = dict(demo_clouds=[], demo_masks=[], demo_trajectories=[], test_clouds=[],
-               test_masks=[], target=[], frame=[])
+               test_masks=[], target=[], frame=[], demo_target=[], demo_frame=[],
+               demo_length=[], test_length=[])
     for p in parts:
         s = len(p["test_clouds"])
         rep = lambda a: np.repeat(a[None], s, axis=0)
@@ -106,12 +107,24 @@ def episodes(row, task, seeds, n_tests):
         out["demo_trajectories"].append(rep(p["demo_trajectories"]))
         for key in ("test_clouds", "test_masks"):
             out[key].append(_repad(p[key], size))
+        k = len(p["demo_clouds"])
         if task == "box":
             out["target"].append(p["test_bottles"])
             out["frame"].append(np.zeros((s, 3)))
+            out["demo_target"].append(rep(p["demo_bottles"]))
+            out["demo_frame"].append(np.zeros((s, k, 3)))
+            out["demo_length"].append(np.zeros((s, k)))
+            out["test_length"].append(np.zeros(s))
         else:
+            varied = row == "varied"
             out["target"].append(p["test_tapes"])
-            out["frame"].append(p["test_frames"] if row == "varied" else np.zeros((s, 3)))
+            out["frame"].append(p["test_frames"] if varied else np.zeros((s, 3)))
+            out["demo_target"].append(rep(p["demo_tapes"]))
+            out["demo_frame"].append(rep(p["demo_frames"] if varied else np.zeros((k, 3))))
+            out["demo_length"].append(rep(p["demo_towels"][:, 0] if varied
+                                          else np.full(k, scenes.TOWEL[0])))
+            out["test_length"].append(p["test_towels"][:, 0] if varied
+                                      else np.full(s, scenes.TOWEL[0]))
     ep = {k: np.concatenate(v) for k, v in out.items()}
     ep["grasp_step"] = parts[0].get("grasp_step")
     ep["row"], ep["task"] = row, task
@@ -361,9 +374,156 @@ def cdf_figure(rows, path):
     plt.close(fig)
 
 
+def oracle_trajectories(ep, aligned_sktd):
+    """The "right" transfer of every aligned demo trajectory into its test scene, averaged over
+    the demos: box, translated by the bottle's displacement; towel, the demo's along-towel
+    coordinate mapped affinely so that its right edge and tape go to the test towel's, in the
+    test towel's frame.  ``(S, T, 3)``."""
+    if ep["task"] == "box":
+        shift = ep["target"][:, None, :] - ep["demo_target"]
+        moved = aligned_sktd.copy()
+        moved[..., :2] += shift[:, :, None, :]
+        return moved.mean(axis=1)
+
+    def frame_coords(p, frame):
+        x0, y0, yaw = frame
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        dx, dy = p[..., 0] - x0, p[..., 1] - y0
+        return dx * c + dy * s_, -dx * s_ + dy * c
+
+    out = np.zeros(aligned_sktd.shape[:1] + aligned_sktd.shape[2:])
+    for s in range(len(aligned_sktd)):
+        x0, y0, yaw = ep["frame"][s]
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        moved = []
+        for k in range(aligned_sktd.shape[1]):
+            u, v = frame_coords(aligned_sktd[s, k], ep["demo_frame"][s, k])
+            big_l, a = ep["demo_length"][s, k], ep["demo_target"][s, k]
+            big_lt, at = ep["test_length"][s], ep["target"][s]
+            u2 = at + (u - a) * (big_lt - at) / (big_l - a)
+            moved.append(np.stack([x0 + u2 * c - v * s_, y0 + u2 * s_ + v * c,
+                                   aligned_sktd[s, k, :, 2]], -1))
+        out[s] = np.mean(moved, axis=0)
+    return out
+
+
+def diagnose(out_dir, seeds, n_tests, option, var_coef, anchor_coef=10.0, polish_steps=200):
+    """Is the right answer a better minimum of objective (3.3) than the one the solver finds?
+
+    For every scene: A = the chosen solver's trajectory-aware solution; B = the same objective
+    solved with the variance term replaced by ``anchor_coef * sum_t w_t mean_k |f^k(q^k_t) -
+    c*_t|^2`` (``c*`` the oracle trajectory of :func:`oracle_trajectories`), then the anchor
+    released.  Both are then polished for ``polish_steps`` Adam steps on (3.3) at the final
+    bandwidth and compared by their objective value and error.  Only for the optax solvers.
+    """
+    import jax.numpy as jnp
+    import optax
+
+    from tpsn_jax._src import anneal, multidemo
+    from tpsn_jax._src.linalg import loglinspace
+
+    opts = dict(OPTIONS[option])
+    if opts["solver"] not in ("gradient", "gradient_affine"):
+        raise ValueError("the diagnosis needs an optax solver")
+    s_init, s_final = opts.get("bandwidth_init", 0.05), 0.01
+    n_steps = opts.get("n_steps", 200)
+    rows = []
+    for row in ROWS:
+        for task in TASKS:
+            ep = episodes(row, task, seeds, n_tests)
+            f32 = lambda a: np.asarray(a, np.float32)
+
+            def one(dc, dm, dq, tc, tm, c_star):
+                res = tj.trajectory_aware_registration(dc, dq, tc, demo_cloud_masks=dm,
+                                                       test_mask=tm, var_coef=var_coef, **opts)
+                params = multidemo.MultiDemoParams(*(jnp.float32(v) for v in (
+                    1.0, 1e-4, var_coef, s_init, s_final, 0.1)))
+                terms, _ = multidemo.make_objective(dc, dm, res.aligned_trajectories, res.weights,
+                                                    tc, tm, params, "trajectory_aware",
+                                                    "soft_chamfer")
+
+                def objective(theta, s):
+                    reg, bend, var, warped = terms(theta, s)
+                    return reg + bend + var
+
+                def anchored(theta, s):
+                    reg, bend, _, warped = terms(theta, s)
+                    dev = warped - c_star[None]
+                    pull = jnp.sum(res.weights * jnp.mean(jnp.sum(dev * dev, -1), axis=0))
+                    return reg + bend + anchor_coef * pull
+
+                def descend(fn, theta, schedule):
+                    tx = optax.adam(3e-3)
+
+                    def step(carry, s):
+                        th, st = carry
+                        g = jax.grad(fn)(th, s)
+                        up, st = tx.update(g, st, th)
+                        return (optax.apply_updates(th, up), st), None
+
+                    (th, _), _ = jax.lax.scan(step, (theta, tx.init(theta)), schedule)
+                    return th
+
+                theta_a = (res.warps.w_nd, res.warps.aff_Dd)
+                if opts["solver"] == "gradient_affine":
+                    def affine_start(x, xm):
+                        sc, tr = anneal.median_scale_init(x, tc, xm, tm)
+                        return jnp.concatenate([tr[None, :], jnp.diag(sc)], axis=0)
+                    theta0 = (jnp.zeros_like(dc), jax.vmap(affine_start)(dc, dm))
+                else:
+                    theta0 = theta_a  # (the gradient solver's own start is not returned)
+                sched = loglinspace(jnp.float32(s_init), jnp.float32(s_final), n_steps)
+                fine = jnp.full((polish_steps,), s_final, jnp.float32)
+                theta_b = descend(objective, descend(anchored, theta0, sched), fine)
+                theta_a = descend(objective, theta_a, fine)
+                out = []
+                for th in (theta_a, theta_b):
+                    _, _, _, warped = terms(th, s_final)
+                    out += [objective(th, s_final), jnp.mean(warped, axis=0)]
+                return tuple(out)
+
+            probe = jax.jit(jax.vmap(lambda dc, dm, dq, tc, tm: tj.trajectory_aware_registration(
+                dc, dq, tc, demo_cloud_masks=dm, test_mask=tm, mode="single_demo",
+                n_steps=1).aligned_trajectories))
+            aligned = np.asarray(probe(f32(ep["demo_clouds"]), ep["demo_masks"],
+                                       f32(ep["demo_trajectories"]), f32(ep["test_clouds"]),
+                                       ep["test_masks"]))
+            c_star = oracle_trajectories(ep, aligned)
+            t0 = time.perf_counter()
+            j_a, mean_a, j_b, mean_b = (np.asarray(o) for o in jax.jit(jax.vmap(one))(
+                f32(ep["demo_clouds"]), ep["demo_masks"], f32(ep["demo_trajectories"]),
+                f32(ep["test_clouds"]), ep["test_masks"], f32(c_star)))
+            err_a, err_b = errors(ep, mean_a), errors(ep, mean_b)
+            err_star = errors(ep, c_star)
+            rows.append(dict(row=row, task=task, scenes=len(err_a), oracle_error_max=float(
+                err_star.max()), success_a=int(np.sum(err_a < TOLERANCE)),
+                success_b=int(np.sum(err_b < TOLERANCE)),
+                b_lower=int(np.sum(j_b < j_a)),
+                b_lower_among_a_failures=int(np.sum((j_b < j_a) & (err_a >= TOLERANCE))),
+                a_failures=int(np.sum(err_a >= TOLERANCE)),
+                objective_a=j_a.tolist(), objective_b=j_b.tolist(), errors_a=err_a.tolist(),
+                errors_b=err_b.tolist(), seconds=time.perf_counter() - t0))
+            _log(f"diagnose {row} {task}: A {rows[-1]['success_a']}/{len(err_a)}, "
+                 f"B {rows[-1]['success_b']}/{len(err_a)}, J_B < J_A in {rows[-1]['b_lower']}")
+    result = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
+                  choice=dict(option=option, var_coef=var_coef), anchor_coef=anchor_coef,
+                  polish_steps=polish_steps, rows=rows)
+    _write(os.path.join(out_dir, "diagnosis.json"), json.dumps(result, indent=1))
+    lines = ["| row | task | scenes | A (solver) within 2 cm | B (anchored at the right answer, "
+             "then released) within 2 cm | J(B) < J(A) | of A's failures: J(B) < J(A) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['row']} | {r['task']} | {r['scenes']} | {r['success_a']} | "
+                     f"{r['success_b']} | {r['b_lower']} | {r['b_lower_among_a_failures']} of "
+                     f"{r['a_failures']} |")
+    _write(os.path.join(out_dir, "diagnosis.md"), "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--stage", choices=("tune", "heldout", "all"), default="all")
+    parser.add_argument("--stage", choices=("tune", "heldout", "diagnose", "all"), default="all")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "multidemo2"))
     parser.add_argument("--sets", type=int, default=None, help="demo sets per stage (smoke runs)")
     parser.add_argument("--tests", type=int, default=None, help="tests per demo set (smoke runs)")
@@ -384,6 +544,10 @@ def main():
         option = args.option if args.option is not None else tuned["option"]
         var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
         heldout(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, option, var_coef)
+    if args.stage == "diagnose":
+        option = args.option if args.option is not None else tuned["option"]
+        var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
+        diagnose(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, option, var_coef)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,9 @@ from jax.test_util import check_grads
 import tpsn_jax as tj
 from tpsn_jax._src import multidemo, multidemo_scenes
 
+# the solver option fixed on the tuning scenes (benchmarks/results/multidemo2/tuning.md)
+CHOSEN = dict(solver="gradient_affine", kw=dict(bandwidth_init=0.1, n_steps=400))
+
 
 def _tiny(n_demos=3, seed=0, n_tests=4):
     task = multidemo_scenes.towel_fold_task(n_demos=n_demos, n_tests=n_tests, seed=seed, t_len=20)
@@ -290,3 +293,50 @@ def test_bad_solver_arguments():
         _run(task, solver="consensus", em_steps=0)
     with pytest.raises(ValueError, match="registration"):
         _run(task, registration="l1")
+
+
+def _box_2d(bottle, hammer, yaw):
+    """A small 2-D box scene: the box outline, a bottle (ring) and a toy hammer (bar and head)."""
+    lx, ly, sp = 0.5, 0.36, 0.04
+    xs, ys = np.arange(-lx / 2, lx / 2 + 1e-9, sp), np.arange(-ly / 2 + sp, ly / 2 - sp + 1e-9, sp)
+    box = np.concatenate([np.stack([xs, np.full_like(xs, -ly / 2)], 1),
+                          np.stack([xs, np.full_like(xs, ly / 2)], 1),
+                          np.stack([np.full_like(ys, -lx / 2), ys], 1),
+                          np.stack([np.full_like(ys, lx / 2), ys], 1)])
+    ang = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    ring = np.concatenate([bottle + 0.035 * np.stack([np.cos(ang), np.sin(ang)], 1), [bottle]])
+    bar = np.concatenate([np.stack([np.linspace(-0.09, 0.05, 6), np.zeros(6)], 1),
+                          np.stack([np.full(4, 0.07), np.linspace(-0.04, 0.04, 4)], 1)])
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    return np.concatenate([box, ring, bar @ rot.T + hammer])
+
+
+def _pick_2d(bottle, t_len=30):
+    keys = [(0, np.array([0.0, -0.3])), (10, bottle + [0.0, -0.06]), (20, bottle),
+            (t_len - 1, bottle + [0.0, -0.06])]
+    traj = np.zeros((t_len, 2))
+    for (t0, a), (t1, b) in zip(keys, keys[1:]):
+        traj[t0:t1 + 1] = a + np.linspace(0, 1, t1 - t0 + 1)[:, None] * (b - a)
+    return traj
+
+
+def test_the_chosen_solver_leaves_a_wrong_start_that_the_earlier_one_keeps():
+    """Demo 0's bottle lies next to where the test hammer is: its independent registration maps
+    the bottle onto the hammer.  Started from that registration, the earlier solver keeps it;
+    annealing from the affine start with the variance term on from the first step does not."""
+    bottles = np.array([[-0.147, -0.034], [-0.024, 0.103], [0.021, -0.053]])
+    hammers = [((-0.077, 0.078), 0.71), ((-0.113, -0.042), 1.841), ((0.038, 0.092), 1.161)]
+    demos = np.stack([_box_2d(b, np.array(h), y) for b, (h, y) in zip(bottles, hammers)])
+    test = _box_2d(np.zeros(2), np.array([-0.15, -0.1]), 2.643)
+    trajs = np.stack([_pick_2d(b) for b in bottles])
+    f32 = lambda a: np.asarray(a, np.float32)
+    grasp_error = lambda res: np.linalg.norm(np.asarray(res.warped_trajectories)[:, 20], axis=1)
+    start = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test), mode="ablated",
+                                             n_steps=1)
+    earlier = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test))
+    chosen = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test),
+                                              solver=CHOSEN["solver"], **CHOSEN["kw"])
+    assert grasp_error(start)[0] > 0.10  # the wrong start: demo 0's grasp on the hammer
+    assert grasp_error(earlier)[0] > 0.04 and np.linalg.norm(earlier.mean_trajectory[20]) > 0.02
+    assert np.all(grasp_error(chosen) < 0.02), grasp_error(chosen)
+    assert np.linalg.norm(chosen.mean_trajectory[20]) < 0.02

@@ -486,13 +486,16 @@ def towel_fold_varied_task(n_demos=5, n_tests=5, seed=0, t_len=50, capacity=None
       dict with ``demo_clouds``, ``demo_masks``, ``demo_trajectories``, ``test_clouds``,
       ``test_masks``; ``test_tapes (S,)`` the tape line's coordinate along the test towel's
       axis, ``test_frames (S, 3)`` each test towel's ``(x0, y0, yaw)`` (left-edge centre and
-      yaw), ``test_towels (S, 2)`` (length, width) and ``demo_tapes (K,)`` (along each demo
-      towel).
+      yaw), ``test_towels (S, 2)`` (length, width), and the same of the demos:
+      ``demo_tapes (K,)`` (along each demo towel), ``demo_frames (K, 3)``,
+      ``demo_towels (K, 2)``.
     """
     rng = np.random.default_rng(seed)
-    demo_clouds, trajs, demo_tapes = [], [], []
+    demo_clouds, trajs, demo_tapes, demo_frames, demo_towels = [], [], [], [], []
     for _ in range(n_demos):
         length, width, tape_u, shift, yaw, dense, centre = _towel_draw(rng)
+        demo_frames.append((shift[0], shift[1], yaw))
+        demo_towels.append((length, width))
         demo_clouds.append(observe(dense, centre + CAMERA_OFFSET, centre, rng))
         offsets = rng.normal(size=(4, 3)) * np.array([[0.0], [0.02], [0.02], [0.003]])
         local = fold_trajectory(tape_u * length, t_len, start=(length, 0.0, TOWEL_THICKNESS),
@@ -511,7 +514,8 @@ def towel_fold_varied_task(n_demos=5, n_tests=5, seed=0, t_len=50, capacity=None
     return dict(demo_clouds=dc, demo_masks=dm, demo_trajectories=np.asarray(trajs),
                 test_clouds=tc, test_masks=tm, test_tapes=np.asarray(tapes),
                 test_frames=np.asarray(frames), test_towels=np.asarray(towels),
-                demo_tapes=np.asarray(demo_tapes))
+                demo_tapes=np.asarray(demo_tapes), demo_frames=np.asarray(demo_frames),
+                demo_towels=np.asarray(demo_towels))
 
 
 def along_towel(points_nd, frame):
