@@ -474,9 +474,10 @@ def diagnose(out_dir, seeds, n_tests, option, var_coef, anchor_coef=10.0, polish
                     theta0 = theta_a  # (the gradient solver's own start is not returned)
                 sched = loglinspace(jnp.float32(s_init), jnp.float32(s_final), n_steps)
                 fine = jnp.full((polish_steps,), s_final, jnp.float32)
-                theta_b = descend(objective, descend(anchored, theta0, sched), fine)
+                theta_anchor = descend(anchored, theta0, sched)
+                theta_b = descend(objective, theta_anchor, fine)
                 theta_a = descend(objective, theta_a, fine)
-                out = []
+                out = [jnp.mean(terms(theta_anchor, s_final)[3], axis=0)]
                 for th in (theta_a, theta_b):
                     _, _, _, warped = terms(th, s_final)
                     out += [objective(th, s_final), jnp.mean(warped, axis=0)]
@@ -490,32 +491,35 @@ def diagnose(out_dir, seeds, n_tests, option, var_coef, anchor_coef=10.0, polish
                                        ep["test_masks"]))
             c_star = oracle_trajectories(ep, aligned)
             t0 = time.perf_counter()
-            j_a, mean_a, j_b, mean_b = (np.asarray(o) for o in jax.jit(jax.vmap(one))(
+            mean_anchor, j_a, mean_a, j_b, mean_b = (np.asarray(o) for o in jax.jit(jax.vmap(one))(
                 f32(ep["demo_clouds"]), ep["demo_masks"], f32(ep["demo_trajectories"]),
                 f32(ep["test_clouds"]), ep["test_masks"], f32(c_star)))
             err_a, err_b = errors(ep, mean_a), errors(ep, mean_b)
             err_star = errors(ep, c_star)
+            err_anchor = errors(ep, mean_anchor)
             rows.append(dict(row=row, task=task, scenes=len(err_a), oracle_error_max=float(
                 err_star.max()), success_a=int(np.sum(err_a < TOLERANCE)),
                 success_b=int(np.sum(err_b < TOLERANCE)),
+                success_anchored=int(np.sum(err_anchor < TOLERANCE)),
                 b_lower=int(np.sum(j_b < j_a)),
                 b_lower_among_a_failures=int(np.sum((j_b < j_a) & (err_a >= TOLERANCE))),
                 a_failures=int(np.sum(err_a >= TOLERANCE)),
                 objective_a=j_a.tolist(), objective_b=j_b.tolist(), errors_a=err_a.tolist(),
-                errors_b=err_b.tolist(), seconds=time.perf_counter() - t0))
+                errors_b=err_b.tolist(), errors_anchored=err_anchor.tolist(),
+                seconds=time.perf_counter() - t0))
             _log(f"diagnose {row} {task}: A {rows[-1]['success_a']}/{len(err_a)}, "
                  f"B {rows[-1]['success_b']}/{len(err_a)}, J_B < J_A in {rows[-1]['b_lower']}")
     result = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
                   choice=dict(option=option, var_coef=var_coef), anchor_coef=anchor_coef,
                   polish_steps=polish_steps, rows=rows)
     _write(os.path.join(out_dir, "diagnosis.json"), json.dumps(result, indent=1))
-    lines = ["| row | task | scenes | A (solver) within 2 cm | B (anchored at the right answer, "
-             "then released) within 2 cm | J(B) < J(A) | of A's failures: J(B) < J(A) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| row | task | scenes | A (solver) within 2 cm | anchored within 2 cm | B (anchor "
+             "released) within 2 cm | J(B) < J(A) | of A's failures: J(B) < J(A) |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['row']} | {r['task']} | {r['scenes']} | {r['success_a']} | "
-                     f"{r['success_b']} | {r['b_lower']} | {r['b_lower_among_a_failures']} of "
-                     f"{r['a_failures']} |")
+                     f"{r['success_anchored']} | {r['success_b']} | {r['b_lower']} | "
+                     f"{r['b_lower_among_a_failures']} of {r['a_failures']} |")
     _write(os.path.join(out_dir, "diagnosis.md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
     return result
@@ -547,7 +551,8 @@ def main():
     if args.stage == "diagnose":
         option = args.option if args.option is not None else tuned["option"]
         var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
-        diagnose(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, option, var_coef)
+        # an analysis, not a score: on the 16 tuning scenes per task and row (a third of the time)
+        diagnose(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS, option, var_coef)
 
 
 if __name__ == "__main__":

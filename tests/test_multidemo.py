@@ -9,7 +9,7 @@ import tpsn_jax as tj
 from tpsn_jax._src import multidemo, multidemo_scenes
 
 # the solver option fixed on the tuning scenes (benchmarks/results/multidemo2/tuning.md)
-CHOSEN = dict(solver="gradient_affine", kw=dict(bandwidth_init=0.1, n_steps=400))
+CHOSEN = dict(solver="gradient_affine", kw=dict(bandwidth_init=0.1, n_steps=400, var_coef=0.1))
 
 
 def _tiny(n_demos=3, seed=0, n_tests=4):
@@ -331,12 +331,35 @@ def test_the_chosen_solver_leaves_a_wrong_start_that_the_earlier_one_keeps():
     trajs = np.stack([_pick_2d(b) for b in bottles])
     f32 = lambda a: np.asarray(a, np.float32)
     grasp_error = lambda res: np.linalg.norm(np.asarray(res.warped_trajectories)[:, 20], axis=1)
-    start = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test), mode="ablated",
-                                             n_steps=1)
+    start = tj.tps_rpm_bij(f32(demos[0]), f32(test)).f(f32(trajs[0, 20:21]))
     earlier = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test))
     chosen = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test),
                                               solver=CHOSEN["solver"], **CHOSEN["kw"])
-    assert grasp_error(start)[0] > 0.10  # the wrong start: demo 0's grasp on the hammer
+    assert np.linalg.norm(start) > 0.10  # the wrong start: demo 0's grasp on the hammer
     assert grasp_error(earlier)[0] > 0.04 and np.linalg.norm(earlier.mean_trajectory[20]) > 0.02
     assert np.all(grasp_error(chosen) < 0.02), grasp_error(chosen)
     assert np.linalg.norm(chosen.mean_trajectory[20]) < 0.02
+
+
+@pytest.mark.slow
+def test_full_heldout_run_reproduces_the_committed_table(tmp_path):
+    """``python benchmarks/multidemo_experiments.py --stage heldout``, checked against the
+    committed ``benchmarks/results/multidemo2/heldout.json`` (successes within 2 scenes of 50)."""
+    import json
+    import os
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.join(root, "benchmarks"))
+    import multidemo_experiments as me
+
+    with open(os.path.join(root, "benchmarks", "results", "multidemo2", "heldout.json")) as fh:
+        committed = json.load(fh)
+    choice = committed["choice"]
+    got = me.heldout(str(tmp_path), me.HELDOUT_SEEDS, me.HELDOUT_TESTS, choice["option"],
+                     choice["var_coef"])
+    assert len(got["rows"]) == len(committed["rows"])
+    for a, b in zip(got["rows"], committed["rows"]):
+        assert (a["row"], a["task"], a["method"]) == (b["row"], b["task"], b["method"])
+        assert a["scenes"] == b["scenes"] == 50
+        assert abs(a["successes"] - b["successes"]) <= 2, (a["row"], a["task"], a["method"])
