@@ -40,9 +40,12 @@ Protocol (fixed before any run; the scene choices and the seed sentence each com
 * **Time.** Every test scene of a method runs in one ``vmap`` (one compile); compile and run
   are timed apart; the machine is named in the JSON.
 
-Usage: ``python benchmarks/multidemo_experiments.py --stage tune|heldout|all
+Usage: ``python benchmarks/multidemo_experiments.py --stage tune|heldout|diagnose|final|all
 [--out benchmarks/results/multidemo2] [--sets N] [--tests N]`` (``--sets``/``--tests`` shrink
-a stage for a smoke run).  Writes ``tuning.{json,md}``, ``heldout.{json,md}`` and figures.
+a stage for a smoke run; ``--jobs N`` runs each (stage, row, task, held-out method) of
+``heldout``/``diagnose`` as its own process, N at a time, then merges; ``final`` is
+``heldout`` then ``diagnose``).  Writes ``tuning.{json,md}``, ``heldout.{json,md}``,
+``diagnosis.{json,md}`` (their parts under ``parts/``) and figures.
 """
 
 from __future__ import annotations
@@ -267,39 +270,99 @@ def tuning_table(result):
     return "\n".join(lines) + "\n"
 
 
-def heldout(out_dir, seeds, n_tests, option, var_coef):
-    methods = [("single_demo", "gradient", 0.0), ("ablated", option, 0.0),
-               ("trajectory_aware", option, var_coef)]
+def _pairs(only=None):
+    """The (row, task) pairs of a stage, in table order; ``only``: a subset of them."""
+    pairs = [(r, t) for r in ROWS for t in TASKS]
+    if only:
+        bad = [p for p in only if p not in pairs]
+        if bad:
+            raise ValueError(f"only: unknown (row, task) pairs {bad}; expected some of {pairs}")
+        pairs = [p for p in pairs if p in only]
+    return pairs
+
+
+def _part_path(out_dir, stage, row, task, index=None):
+    tail = "" if index is None else f"_{index}"
+    return os.path.join(out_dir, "parts", f"{stage}_{row}_{task}{tail}.json")
+
+
+def heldout_methods(option, var_coef):
+    """``(label, mode, solver option, var_coef)`` of every held-out method, in table order."""
+    methods = [("single_demo", "single_demo", "gradient", 0.0), ("ablated", "ablated", option, 0.0),
+               ("trajectory_aware", "trajectory_aware", option, var_coef)]
     ref_option, ref_var = REFERENCE
     if (ref_option, ref_var) != (option, var_coef):
-        methods += [("ablated", ref_option, 0.0), ("trajectory_aware", ref_option, ref_var)]
-    rows, figures = [], {}
-    for row in ROWS:
-        for task in TASKS:
-            ep = episodes(row, task, seeds, n_tests)
-            for mode, opt, v in methods:
-                if mode == "ablated" and opt == ref_option and opt != option:
-                    label = "ablated (earlier solver)"
-                elif mode == "trajectory_aware" and (opt, v) == REFERENCE and opt != option:
-                    label = "trajectory_aware (earlier solver)"
-                else:
-                    label = mode
-                outs, timing = run_method(ep, mode, opt, [v], figure_data=True)
-                mean, warped, warped_clouds = outs[0]
-                err = errors(ep, mean)
-                rows.append(dict(row=row, task=task, method=label, option=opt if mode != "single_demo"
-                                 else "-", var_coef=v if mode == "trajectory_aware" else None,
-                                 errors=err.tolist(), **summary(err), **_timing(timing)))
-                figures.setdefault((row, task), (ep, {}))[1][label] = (mean, warped,
-                                                                       warped_clouds, err)
-                _log(f"heldout {row} {task} {label}: {rows[-1]['successes']}/{rows[-1]['scenes']}")
-    result = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
-                  choice=dict(option=option, var_coef=var_coef), rows=rows)
+        if ref_option != option:
+            methods.append(("ablated (earlier solver)", "ablated", ref_option, 0.0))
+        methods.append(("trajectory_aware (earlier solver)", "trajectory_aware", ref_option,
+                        ref_var))
+    return methods
+
+
+def heldout(out_dir, seeds, n_tests, option, var_coef, pairs=None, method_indices=None,
+            merge=True):
+    """Scores the methods of :func:`heldout_methods` (those of ``method_indices``, default all)
+    on the held-out scenes of every (row, task) in ``pairs`` (default all), writing one part file
+    per (row, task, method) (``parts/heldout_<row>_<task>_<i>.json``, with the first scene's
+    warps for the figure); ``merge``: then combines every part present into
+    ``heldout.{json,md}`` and the figures."""
+    methods = heldout_methods(option, var_coef)
+    indices = range(len(methods)) if method_indices is None else method_indices
+    os.makedirs(os.path.join(out_dir, "parts"), exist_ok=True)
+    for row, task in (pairs or _pairs()):
+        ep = episodes(row, task, seeds, n_tests)
+        for i in indices:
+            label, mode, opt, v = methods[i]
+            outs, timing = run_method(ep, mode, opt, [v], figure_data=True)
+            mean, warped, warped_clouds = outs[0]
+            err = errors(ep, mean)
+            result = dict(row=row, task=task, method=label, option=opt if mode != "single_demo"
+                          else "-", var_coef=v if mode == "trajectory_aware" else None,
+                          errors=err.tolist(), **summary(err), **_timing(timing))
+            part = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
+                        choice=dict(option=option, var_coef=var_coef), row=result,
+                        figure=dict(mean=mean[0].tolist(), warped=warped[0].tolist(),
+                                    warped_clouds=warped_clouds[0].tolist(),
+                                    demo_masks=ep["demo_masks"][0].tolist(),
+                                    test_cloud=ep["test_clouds"][0].tolist(),
+                                    test_mask=ep["test_masks"][0].tolist()))
+            _write(_part_path(out_dir, "heldout", row, task, i), json.dumps(part))
+            _log(f"heldout {row} {task} {label}: {result['successes']}/{result['scenes']}")
+    return merge_heldout(out_dir) if merge else None
+
+
+def merge_heldout(out_dir, jobs=1):
+    """Combines the part files of :func:`heldout` present in ``out_dir`` (table order) into
+    ``heldout.{json,md}``, a scene figure per (row, task) and the error-distribution figure;
+    ``jobs``: how many stage processes shared the machine while the parts were timed."""
+    parts = {}
+    for row, task in _pairs():
+        for i in range(len(heldout_methods("-", 0.0))):  # (the most methods there can be)
+            path = _part_path(out_dir, "heldout", row, task, i)
+            if os.path.exists(path):
+                with open(path) as fh:
+                    parts.setdefault((row, task), []).append(json.load(fh))
+    if not parts:
+        raise FileNotFoundError(f"no held-out part files under {out_dir}/parts")
+    first = next(iter(parts.values()))[0]
+    result = dict(machine=first["machine"], seeds=first["seeds"],
+                  tests_per_set=first["tests_per_set"], choice=first["choice"],
+                  rows=[p["row"] for ps in parts.values() for p in ps],
+                  machines=sorted({json.dumps(p["machine"], sort_keys=True)
+                                   for ps in parts.values() for p in ps}),
+                  concurrent_jobs=jobs)
     _write(os.path.join(out_dir, "heldout.json"), json.dumps(result, indent=1))
     _write(os.path.join(out_dir, "heldout.md"), heldout_table(result))
-    for (row, task), (ep, outputs) in figures.items():
+    for (row, task), ps in parts.items():
+        fig = ps[0]["figure"]
+        ep = dict(row=row, task=task, demo_masks=np.asarray(fig["demo_masks"])[None],
+                  test_clouds=np.asarray(fig["test_cloud"])[None],
+                  test_masks=np.asarray(fig["test_mask"])[None])
+        outputs = {p["row"]["method"]: tuple(np.asarray(p["figure"][k])[None] for k in (
+            "mean", "warped", "warped_clouds")) + (np.asarray(p["row"]["errors"]),)
+            for p in ps}
         scene_figure(ep, outputs, os.path.join(out_dir, f"heldout_{row}_{task}.png"))
-    cdf_figure(rows, os.path.join(out_dir, "heldout_error_cdf.png"))
+    cdf_figure(result["rows"], os.path.join(out_dir, "heldout_error_cdf.png"))
     print(heldout_table(result))
     return result
 
@@ -407,7 +470,8 @@ def oracle_trajectories(ep, aligned_sktd):
     return out
 
 
-def diagnose(out_dir, seeds, n_tests, option, var_coef, anchor_coef=10.0, polish_steps=200):
+def diagnose(out_dir, seeds, n_tests, option, var_coef, anchor_coef=10.0, polish_steps=200,
+             pairs=None, merge=True):
     """Is the right answer a better minimum of objective (3.3) than the one the solver finds?
 
     For every scene: A = the chosen solver's trajectory-aware solution; B = the same objective
@@ -427,91 +491,108 @@ def diagnose(out_dir, seeds, n_tests, option, var_coef, anchor_coef=10.0, polish
         raise ValueError("the diagnosis needs an optax solver")
     s_init, s_final = opts.get("bandwidth_init", 0.05), 0.01
     n_steps = opts.get("n_steps", 200)
-    rows = []
-    for row in ROWS:
-        for task in TASKS:
-            ep = episodes(row, task, seeds, n_tests)
-            f32 = lambda a: np.asarray(a, np.float32)
+    os.makedirs(os.path.join(out_dir, "parts"), exist_ok=True)
+    for row, task in (pairs or _pairs()):
+        rows = []
+        ep = episodes(row, task, seeds, n_tests)
+        f32 = lambda a: np.asarray(a, np.float32)
 
-            def one(dc, dm, dq, tc, tm, c_star):
-                res = tj.trajectory_aware_registration(dc, dq, tc, demo_cloud_masks=dm,
-                                                       test_mask=tm, var_coef=var_coef, **opts)
-                params = multidemo.MultiDemoParams(*(jnp.float32(v) for v in (
-                    1.0, 1e-4, var_coef, s_init, s_final, 0.1)))
-                terms, _ = multidemo.make_objective(dc, dm, res.aligned_trajectories, res.weights,
-                                                    tc, tm, params, "trajectory_aware",
-                                                    "soft_chamfer")
+        def one(dc, dm, dq, tc, tm, c_star):
+            res = tj.trajectory_aware_registration(dc, dq, tc, demo_cloud_masks=dm,
+                                                   test_mask=tm, var_coef=var_coef, **opts)
+            params = multidemo.MultiDemoParams(*(jnp.float32(v) for v in (
+                1.0, 1e-4, var_coef, s_init, s_final, 0.1)))
+            terms, _ = multidemo.make_objective(dc, dm, res.aligned_trajectories, res.weights,
+                                                tc, tm, params, "trajectory_aware",
+                                                "soft_chamfer")
 
-                def objective(theta, s):
-                    reg, bend, var, warped = terms(theta, s)
-                    return reg + bend + var
+            def objective(theta, s):
+                reg, bend, var, warped = terms(theta, s)
+                return reg + bend + var
 
-                def anchored(theta, s):
-                    reg, bend, _, warped = terms(theta, s)
-                    dev = warped - c_star[None]
-                    pull = jnp.sum(res.weights * jnp.mean(jnp.sum(dev * dev, -1), axis=0))
-                    return reg + bend + anchor_coef * pull
+            def anchored(theta, s):
+                reg, bend, _, warped = terms(theta, s)
+                dev = warped - c_star[None]
+                pull = jnp.sum(res.weights * jnp.mean(jnp.sum(dev * dev, -1), axis=0))
+                return reg + bend + anchor_coef * pull
 
-                def descend(fn, theta, schedule):
-                    tx = optax.adam(3e-3)
+            def descend(fn, theta, schedule):
+                tx = optax.adam(3e-3)
 
-                    def step(carry, s):
-                        th, st = carry
-                        g = jax.grad(fn)(th, s)
-                        up, st = tx.update(g, st, th)
-                        return (optax.apply_updates(th, up), st), None
+                def step(carry, s):
+                    th, st = carry
+                    g = jax.grad(fn)(th, s)
+                    up, st = tx.update(g, st, th)
+                    return (optax.apply_updates(th, up), st), None
 
-                    (th, _), _ = jax.lax.scan(step, (theta, tx.init(theta)), schedule)
-                    return th
+                (th, _), _ = jax.lax.scan(step, (theta, tx.init(theta)), schedule)
+                return th
 
-                theta_a = (res.warps.w_nd, res.warps.aff_Dd)
-                if opts["solver"] == "gradient_affine":
-                    def affine_start(x, xm):
-                        sc, tr = anneal.median_scale_init(x, tc, xm, tm)
-                        return jnp.concatenate([tr[None, :], jnp.diag(sc)], axis=0)
-                    theta0 = (jnp.zeros_like(dc), jax.vmap(affine_start)(dc, dm))
-                else:
-                    theta0 = theta_a  # (the gradient solver's own start is not returned)
-                sched = loglinspace(jnp.float32(s_init), jnp.float32(s_final), n_steps)
-                fine = jnp.full((polish_steps,), s_final, jnp.float32)
-                theta_anchor = descend(anchored, theta0, sched)
-                theta_b = descend(objective, theta_anchor, fine)
-                theta_a = descend(objective, theta_a, fine)
-                out = [jnp.mean(terms(theta_anchor, s_final)[3], axis=0)]
-                for th in (theta_a, theta_b):
-                    _, _, _, warped = terms(th, s_final)
-                    out += [objective(th, s_final), jnp.mean(warped, axis=0)]
-                return tuple(out)
+            theta_a = (res.warps.w_nd, res.warps.aff_Dd)
+            if opts["solver"] == "gradient_affine":
+                def affine_start(x, xm):
+                    sc, tr = anneal.median_scale_init(x, tc, xm, tm)
+                    return jnp.concatenate([tr[None, :], jnp.diag(sc)], axis=0)
+                theta0 = (jnp.zeros_like(dc), jax.vmap(affine_start)(dc, dm))
+            else:
+                theta0 = theta_a  # (the gradient solver's own start is not returned)
+            sched = loglinspace(jnp.float32(s_init), jnp.float32(s_final), n_steps)
+            fine = jnp.full((polish_steps,), s_final, jnp.float32)
+            theta_anchor = descend(anchored, theta0, sched)
+            theta_b = descend(objective, theta_anchor, fine)
+            theta_a = descend(objective, theta_a, fine)
+            out = [jnp.mean(terms(theta_anchor, s_final)[3], axis=0)]
+            for th in (theta_a, theta_b):
+                _, _, _, warped = terms(th, s_final)
+                out += [objective(th, s_final), jnp.mean(warped, axis=0)]
+            return tuple(out)
 
-            probe = jax.jit(jax.vmap(lambda dc, dm, dq, tc, tm: tj.trajectory_aware_registration(
-                dc, dq, tc, demo_cloud_masks=dm, test_mask=tm, mode="single_demo",
-                n_steps=1).aligned_trajectories))
-            aligned = np.asarray(probe(f32(ep["demo_clouds"]), ep["demo_masks"],
-                                       f32(ep["demo_trajectories"]), f32(ep["test_clouds"]),
-                                       ep["test_masks"]))
-            c_star = oracle_trajectories(ep, aligned)
-            t0 = time.perf_counter()
-            mean_anchor, j_a, mean_a, j_b, mean_b = (np.asarray(o) for o in jax.jit(jax.vmap(one))(
-                f32(ep["demo_clouds"]), ep["demo_masks"], f32(ep["demo_trajectories"]),
-                f32(ep["test_clouds"]), ep["test_masks"], f32(c_star)))
-            err_a, err_b = errors(ep, mean_a), errors(ep, mean_b)
-            err_star = errors(ep, c_star)
-            err_anchor = errors(ep, mean_anchor)
-            rows.append(dict(row=row, task=task, scenes=len(err_a), oracle_error_max=float(
-                err_star.max()), success_a=int(np.sum(err_a < TOLERANCE)),
-                success_b=int(np.sum(err_b < TOLERANCE)),
-                success_anchored=int(np.sum(err_anchor < TOLERANCE)),
-                b_lower=int(np.sum(j_b < j_a)),
-                b_lower_among_a_failures=int(np.sum((j_b < j_a) & (err_a >= TOLERANCE))),
-                a_failures=int(np.sum(err_a >= TOLERANCE)),
-                objective_a=j_a.tolist(), objective_b=j_b.tolist(), errors_a=err_a.tolist(),
-                errors_b=err_b.tolist(), errors_anchored=err_anchor.tolist(),
-                seconds=time.perf_counter() - t0))
-            _log(f"diagnose {row} {task}: A {rows[-1]['success_a']}/{len(err_a)}, "
-                 f"B {rows[-1]['success_b']}/{len(err_a)}, J_B < J_A in {rows[-1]['b_lower']}")
-    result = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
-                  choice=dict(option=option, var_coef=var_coef), anchor_coef=anchor_coef,
-                  polish_steps=polish_steps, rows=rows)
+        probe = jax.jit(jax.vmap(lambda dc, dm, dq, tc, tm: tj.trajectory_aware_registration(
+            dc, dq, tc, demo_cloud_masks=dm, test_mask=tm, mode="single_demo",
+            n_steps=1).aligned_trajectories))
+        aligned = np.asarray(probe(f32(ep["demo_clouds"]), ep["demo_masks"],
+                                   f32(ep["demo_trajectories"]), f32(ep["test_clouds"]),
+                                   ep["test_masks"]))
+        c_star = oracle_trajectories(ep, aligned)
+        t0 = time.perf_counter()
+        mean_anchor, j_a, mean_a, j_b, mean_b = (np.asarray(o) for o in jax.jit(jax.vmap(one))(
+            f32(ep["demo_clouds"]), ep["demo_masks"], f32(ep["demo_trajectories"]),
+            f32(ep["test_clouds"]), ep["test_masks"], f32(c_star)))
+        err_a, err_b = errors(ep, mean_a), errors(ep, mean_b)
+        err_star = errors(ep, c_star)
+        err_anchor = errors(ep, mean_anchor)
+        rows.append(dict(row=row, task=task, scenes=len(err_a), oracle_error_max=float(
+            err_star.max()), success_a=int(np.sum(err_a < TOLERANCE)),
+            success_b=int(np.sum(err_b < TOLERANCE)),
+            success_anchored=int(np.sum(err_anchor < TOLERANCE)),
+            b_lower=int(np.sum(j_b < j_a)),
+            b_lower_among_a_failures=int(np.sum((j_b < j_a) & (err_a >= TOLERANCE))),
+            a_failures=int(np.sum(err_a >= TOLERANCE)),
+            objective_a=j_a.tolist(), objective_b=j_b.tolist(), errors_a=err_a.tolist(),
+            errors_b=err_b.tolist(), errors_anchored=err_anchor.tolist(),
+            seconds=time.perf_counter() - t0))
+        _log(f"diagnose {row} {task}: A {rows[-1]['success_a']}/{len(err_a)}, "
+             f"B {rows[-1]['success_b']}/{len(err_a)}, J_B < J_A in {rows[-1]['b_lower']}")
+        part = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
+                    choice=dict(option=option, var_coef=var_coef), anchor_coef=anchor_coef,
+                    polish_steps=polish_steps, rows=rows)
+        _write(_part_path(out_dir, "diagnosis", row, task), json.dumps(part, indent=1))
+    return merge_diagnosis(out_dir) if merge else None
+
+
+def merge_diagnosis(out_dir):
+    """Combines the part files of :func:`diagnose` into ``diagnosis.{json,md}``."""
+    parts = []
+    for row, task in _pairs():
+        path = _part_path(out_dir, "diagnosis", row, task)
+        if os.path.exists(path):
+            with open(path) as fh:
+                parts.append(json.load(fh))
+    if not parts:
+        raise FileNotFoundError(f"no diagnosis part files under {out_dir}/parts")
+    result = dict(parts[0])
+    result["rows"] = [r for p in parts for r in p["rows"]]
+    rows = result["rows"]
     _write(os.path.join(out_dir, "diagnosis.json"), json.dumps(result, indent=1))
     lines = ["| row | task | scenes | A (solver) within 2 cm | anchored within 2 cm | B (anchor "
              "released) within 2 cm | J(B) < J(A) | of A's failures: J(B) < J(A) |",
@@ -525,34 +606,107 @@ def diagnose(out_dir, seeds, n_tests, option, var_coef, anchor_coef=10.0, polish
     return result
 
 
+def _run_parallel(args, stages, option, var_coef):
+    """Runs every (stage, row, task[, held-out method]) of ``stages`` as its own process,
+    ``args.jobs`` at a time (each compiles its own functions, side by side on the machine's
+    cores), logs under ``<out>/logs``, then merges the parts."""
+    import subprocess
+    import sys
+
+    os.makedirs(os.path.join(args.out, "logs"), exist_ok=True)
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # several processes on one GPU
+    env["PYTHONUNBUFFERED"] = "1"
+    todo = []
+    n_methods = len(heldout_methods(option, var_coef))
+    for row, task in _pairs(args.only):  # (the varied box, the slowest, first)
+        for stage in stages:
+            for i in range(n_methods) if stage == "heldout" else [None]:
+                cmd = [sys.executable, os.path.abspath(__file__), "--stage", stage,
+                       "--out", args.out, "--only", f"{row}:{task}", "--no-merge",
+                       "--option", option, "--var-coef", repr(var_coef), "--jobs", "1"]
+                if i is not None:
+                    cmd += ["--method-index", str(i)]
+                if args.sets is not None:
+                    cmd += ["--sets", str(args.sets)]
+                if args.tests is not None:
+                    cmd += ["--tests", str(args.tests)]
+                todo.append((f"{stage}_{row}_{task}" + ("" if i is None else f"_{i}"), cmd))
+    running, failed = [], []
+    while todo or running:
+        while todo and len(running) < args.jobs:
+            name, cmd = todo.pop(0)
+            log = open(os.path.join(args.out, "logs", f"{name}.log"), "w")
+            running.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                   env=env), log))
+            _log(f"started {name}")
+        time.sleep(2.0)
+        for item in list(running):
+            name, proc, log = item
+            if proc.poll() is not None:
+                log.close()
+                running.remove(item)
+                _log(f"finished {name}: rc {proc.returncode}")
+                if proc.returncode:
+                    failed.append(name)
+    if "heldout" in stages:
+        merge_heldout(args.out, jobs=args.jobs)
+    if "diagnose" in stages:
+        merge_diagnosis(args.out)
+    if failed:
+        raise SystemExit(f"failed: {failed} (logs under {args.out}/logs)")
+
+
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--stage", choices=("tune", "heldout", "diagnose", "all"), default="all")
+    parser.add_argument("--stage", choices=("tune", "heldout", "diagnose", "final", "all"),
+                        default="all", help="final: heldout and diagnose")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "multidemo2"))
     parser.add_argument("--sets", type=int, default=None, help="demo sets per stage (smoke runs)")
     parser.add_argument("--tests", type=int, default=None, help="tests per demo set (smoke runs)")
     parser.add_argument("--option", default=None, help="held-out solver option (default: tuning's)")
     parser.add_argument("--var-coef", type=float, default=None)
+    parser.add_argument("--only", action="append", default=None, metavar="ROW:TASK",
+                        help="restrict heldout/diagnose to these (row, task) pairs")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="heldout/diagnose: run each (stage, row, task) as a process, this "
+                             "many at a time, then merge")
+    parser.add_argument("--no-merge", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--method-index", type=int, action="append", default=None,
+                        help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {args.jobs}")
+    if args.only is not None:
+        args.only = [tuple(p.split(":")) for p in args.only]
     os.makedirs(args.out, exist_ok=True)
     _log(f"machine: {machine()}")
     cut = lambda seeds: seeds if args.sets is None else seeds[:args.sets]
     if args.stage in ("tune", "all"):
         tuned = tune(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS)["choice"]
     elif args.option is None or args.var_coef is None:
-        with open(os.path.join(args.out, "tuning.json")) as fh:
+        path = os.path.join(args.out, "tuning.json")
+        if not os.path.exists(path):  # the committed choice
+            path = os.path.join(HERE, "results", "multidemo2", "tuning.json")
+        with open(path) as fh:
             tuned = json.load(fh)["choice"]
     else:
         tuned = None
-    if args.stage in ("heldout", "all"):
-        option = args.option if args.option is not None else tuned["option"]
-        var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
-        heldout(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, option, var_coef)
-    if args.stage == "diagnose":
-        option = args.option if args.option is not None else tuned["option"]
-        var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
+    option = args.option if args.option is not None else tuned["option"]
+    var_coef = args.var_coef if args.var_coef is not None else tuned["var_coef"]
+    stages = dict(heldout=["heldout"], all=["heldout"], diagnose=["diagnose"],
+                  final=["heldout", "diagnose"]).get(args.stage, [])
+    if stages and args.jobs > 1:
+        _run_parallel(args, stages, option, var_coef)
+        return
+    pairs = _pairs(args.only)
+    if "heldout" in stages:
+        heldout(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, option, var_coef,
+                pairs=pairs, method_indices=args.method_index, merge=not args.no_merge)
+    if "diagnose" in stages:
         # an analysis, not a score: on the 16 tuning scenes per task and row (a third of the time)
-        diagnose(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS, option, var_coef)
+        diagnose(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS, option, var_coef,
+                 pairs=pairs, merge=not args.no_merge)
 
 
 if __name__ == "__main__":
