@@ -619,9 +619,10 @@ def _run_parallel(args, stages, option, var_coef):
     env["PYTHONUNBUFFERED"] = "1"
     todo = []
     n_methods = len(heldout_methods(option, var_coef))
+    indices = range(n_methods) if args.method_index is None else args.method_index
     for row, task in _pairs(args.only):  # (the varied box, the slowest, first)
         for stage in stages:
-            for i in range(n_methods) if stage == "heldout" else [None]:
+            for i in indices if stage == "heldout" else [None]:
                 cmd = [sys.executable, os.path.abspath(__file__), "--stage", stage,
                        "--out", args.out, "--only", f"{row}:{task}", "--no-merge",
                        "--option", option, "--var-coef", repr(var_coef), "--jobs", "1"]
@@ -632,6 +633,9 @@ def _run_parallel(args, stages, option, var_coef):
                 if args.tests is not None:
                     cmd += ["--tests", str(args.tests)]
                 todo.append((f"{stage}_{row}_{task}" + ("" if i is None else f"_{i}"), cmd))
+    # the three methods of the issue first, then the diagnosis, then the earlier solver's rows
+    todo.sort(key=lambda item: 1 if "--method-index" not in item[1] else
+              0 if int(item[1][item[1].index("--method-index") + 1]) < 3 else 2)
     running, failed = [], []
     while todo or running:
         while todo and len(running) < args.jobs:
@@ -673,7 +677,7 @@ def main():
                              "many at a time, then merge")
     parser.add_argument("--no-merge", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--method-index", type=int, action="append", default=None,
-                        help=argparse.SUPPRESS)
+                        help="heldout: only these methods (indices into heldout_methods)")
     args = parser.parse_args()
     if args.jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {args.jobs}")
