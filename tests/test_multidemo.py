@@ -358,8 +358,10 @@ def test_full_heldout_run_reproduces_the_committed_table(tmp_path):
     choice = committed["choice"]
     got = me.heldout(str(tmp_path), me.HELDOUT_SEEDS, me.HELDOUT_TESTS, choice["option"],
                      choice["var_coef"])
-    assert len(got["rows"]) == len(committed["rows"])
-    for a, b in zip(got["rows"], committed["rows"]):
-        assert (a["row"], a["task"], a["method"]) == (b["row"], b["task"], b["method"])
+    key = lambda r: (r["row"], r["task"], r["method"])
+    got_rows = {key(r): r for r in got["rows"]}
+    assert committed["rows"]
+    for b in committed["rows"]:  # (the committed table may hold a subset of the methods)
+        a = got_rows[key(b)]
         assert a["scenes"] == b["scenes"] == 50
-        assert abs(a["successes"] - b["successes"]) <= 2, (a["row"], a["task"], a["method"])
+        assert abs(a["successes"] - b["successes"]) <= 2, key(b)
