@@ -352,7 +352,8 @@ def merge_heldout(out_dir, jobs=1):
                                    for ps in parts.values() for p in ps}),
                   concurrent_jobs=jobs)
     _write(os.path.join(out_dir, "heldout.json"), json.dumps(result, indent=1))
-    _write(os.path.join(out_dir, "heldout.md"), heldout_table(result))
+    _write(os.path.join(out_dir, "heldout.md"), heldout_table(result) + "\n" +
+           paired_table(result))
     for (row, task), ps in parts.items():
         fig = ps[0]["figure"]
         ep = dict(row=row, task=task, demo_masks=np.asarray(fig["demo_masks"])[None],
@@ -364,6 +365,7 @@ def merge_heldout(out_dir, jobs=1):
         scene_figure(ep, outputs, os.path.join(out_dir, f"heldout_{row}_{task}.png"))
     cdf_figure(result["rows"], os.path.join(out_dir, "heldout_error_cdf.png"))
     print(heldout_table(result))
+    print(paired_table(result))
     return result
 
 
@@ -377,6 +379,36 @@ def heldout_table(result):
                      f"{r['error_median'] * 100:.2f} | {r['error_p90'] * 100:.2f} | "
                      f"{r['error_max'] * 100:.1f} | {r['compile_s']:.1f} | "
                      f"{r['per_scene_ms']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _mcnemar(b, c):
+    """Exact two-sided McNemar p-value for ``b`` and ``c`` discordant pairs."""
+    from math import comb
+
+    n = b + c
+    if n == 0:
+        return 1.0
+    return min(1.0, 2.0 * sum(comb(n, i) for i in range(min(b, c) + 1)) / 2.0 ** n)
+
+
+def paired_table(result):
+    """Trajectory-aware against each other method on the same scenes: the scenes only one of
+    the two solves, and the exact McNemar p-value."""
+    rows = {(r["row"], r["task"], r["method"]): r for r in result["rows"]}
+    lines = ["| row | task | trajectory-aware vs | only trajectory-aware within 2 cm | only the "
+             "other | McNemar p |", "|---|---|---|---|---|---|"]
+    for row, task in _pairs():
+        ta = rows.get((row, task, "trajectory_aware"))
+        for other in ("single_demo", "ablated"):
+            o = rows.get((row, task, other))
+            if ta is None or o is None:
+                continue
+            a = np.asarray(ta["errors"]) < TOLERANCE
+            b = np.asarray(o["errors"]) < TOLERANCE
+            only_a, only_b = int(np.sum(a & ~b)), int(np.sum(b & ~a))
+            lines.append(f"| {row} | {task} | {other} | {only_a} | {only_b} | "
+                         f"{_mcnemar(only_a, only_b):.2g} |")
     return "\n".join(lines) + "\n"
 
 
