@@ -457,13 +457,18 @@ def cdf_figure(rows, path):
             if (r["row"], r["task"]) != (row, task):
                 continue
             e = np.sort(np.asarray(r["errors"])) * 100
-            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", label=r["method"])
+            color = {"single_demo": "tab:blue", "ablated": "tab:orange",
+                     "trajectory_aware": "tab:green", "ablated (earlier solver)": "tab:red",
+                     "trajectory_aware (earlier solver)": "tab:purple"}.get(r["method"])
+            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", label=r["method"],
+                    color=color)
         ax.axvline(TOLERANCE * 100, color="k", ls=":", lw=1)
         ax.set_xscale("log")
         ax.set_xlabel("error [cm]")
         ax.set_title(f"{row} {task}")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, loc="lower right")
     axes[0].set_ylabel("fraction of held-out scenes")
-    axes[0].legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
