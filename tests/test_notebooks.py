@@ -18,3 +18,13 @@ def test_notebook_runs(path, tmp_path):
                    resources={"metadata": {"path": str(tmp_path)}}).execute()
     errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert not errors
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_markdown_renders(path):
+    """Markdown cells are prose and headings, not shell escapes; the notebook opens with a title."""
+    nb = nbformat.read(path, as_version=4)
+    markdown = [cell.source for cell in nb.cells if cell.cell_type == "markdown"]
+    assert markdown and markdown[0].startswith("# "), path.name
+    for text in markdown:
+        assert text.strip() and not text.lstrip().startswith("!"), (path.name, text[:60])

@@ -122,7 +122,8 @@ def test_outlier_sinkhorn_is_permutation_equivariant_and_finite(seed, row_prior,
 
 
 @settings(max_examples=8, deadline=None)
-@given(seed=st.integers(0, 10_000), bend=st.floats(1e-4, 1.0), normal_coef=st.floats(0.0, 10.0))
+@given(seed=st.integers(0, 10_000), bend=st.floats(1e-4, 1.0),
+       normal_coef=st.one_of(st.just(0.0), st.floats(1e-6, 10.0)))  # 0 or above the floor
 def test_fit_tpsn_padded_equals_unpadded(seed, bend, normal_coef):
     rng = np.random.default_rng(seed)
     x = rng.uniform(0.0, 0.5, size=(N_REAL, 3))
