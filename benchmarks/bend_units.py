@@ -75,6 +75,8 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     names = list(dict.fromkeys(r["scene"] for r in rows))
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4))
     for ax, name in zip(axes, names):
@@ -89,7 +91,7 @@ def main():
         ax.set_title(name, fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "bend_units.png"), dpi=100)
+    save_figure(fig, os.path.join(out, "bend_units.png"), dpi=100)
 
 
 if __name__ == "__main__":

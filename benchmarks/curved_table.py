@@ -321,6 +321,8 @@ def plot_rates(summary, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     fig, axes = plt.subplots(2, len(summary), figsize=(5.5 * len(summary), 7.5), squeeze=False)
     for j, (task, s) in enumerate(summary.items()):
         for m in s["by_amplitude"]:
@@ -342,7 +344,7 @@ def plot_rates(summary, path):
         axes[0, j].legend(fontsize=8)
         axes[1, j].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -354,6 +356,8 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from tpsn_jax.plot import save_figure
 
     tasks = list(results)
     fig = plt.figure(figsize=(6.5 * len(tasks), 8))
@@ -420,7 +424,7 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
                 xlabel="y (m)", ylabel="z (m)")
         ax2.legend(fontsize=6, loc="upper right")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

@@ -171,6 +171,8 @@ def figure(scenes, results, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     labels = list(next(iter(results.values())).keys())
     fig, axes = plt.subplots(len(scenes), 2 + len(labels), figsize=(4.6 * (2 + len(labels)),
                                                                      4.8 * len(scenes)))
@@ -195,7 +197,7 @@ def figure(scenes, results, path):
         for a in ax:
             a.set_aspect("equal")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
 
 
 def main():

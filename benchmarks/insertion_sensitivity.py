@@ -94,6 +94,8 @@ def figure(results: dict, labels: dict, path: str):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     colors = dict(zip(experiment.NAMES.values(), ("tab:blue", "tab:orange", "tab:green",
                                                     "tab:red")))
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
@@ -126,10 +128,8 @@ def figure(results: dict, labels: dict, path: str):
     ax.set_title("Observation and rotation prior")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def main(argv=None):

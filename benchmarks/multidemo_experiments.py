@@ -418,6 +418,8 @@ def scene_figure(ep, outputs, path, scene=0):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     view = (0, 1) if ep["task"] == "box" else (0, 2)
     labels = ("x [m]", "y [m]") if ep["task"] == "box" else ("x [m]", "z [m]")
     names = [m for m in ("single_demo", "ablated", "trajectory_aware") if m in outputs]
@@ -441,7 +443,7 @@ def scene_figure(ep, outputs, path, scene=0):
         ax.set_aspect("equal")
     np.atleast_1d(axes)[0].legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
 
 
@@ -450,6 +452,8 @@ def cdf_figure(rows, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from tpsn_jax.plot import save_figure
 
     fig, axes = plt.subplots(1, 4, figsize=(20, 4.5), sharey=True)
     for ax, (row, task) in zip(axes, [(r, t) for r in ROWS for t in TASKS]):
@@ -470,7 +474,7 @@ def cdf_figure(rows, path):
             ax.legend(fontsize=8, loc="lower right")
     axes[0].set_ylabel("fraction of held-out scenes")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
 
 

@@ -72,3 +72,21 @@ def test_annealing_trace_plot_draws_the_trace():
     with pytest.raises(ValueError, match="trace is None"):
         tp.plot_trace(None)
     matplotlib.pyplot.close("all")
+
+
+def test_save_figure_is_atomic(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tpsn_jax.plot import save_figure
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+    save_figure(fig, tmp_path / "a.png")
+    assert (tmp_path / "a.png").stat().st_size > 0
+    with pytest.raises(ValueError):  # an unknown format: nothing is left behind
+        save_figure(fig, tmp_path / "b.unknownformat")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png"]
+    plt.close(fig)

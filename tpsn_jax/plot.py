@@ -9,3 +9,4 @@ from tpsn_jax._src.plot import plot_registration as plot_registration
 from tpsn_jax._src.plot import plot_success_curves as plot_success_curves
 from tpsn_jax._src.plot import plot_trace as plot_trace
 from tpsn_jax._src.plot import plot_warp_2d as plot_warp_2d
+from tpsn_jax._src.plot import save_figure as save_figure

@@ -2,7 +2,28 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
+
+
+def save_figure(fig, path, dpi: int = 110):
+    """Writes ``fig`` to ``path`` atomically: a temporary file beside it, then a rename.
+
+    A file-like ``path`` is written directly.  The figure stays open.
+    """
+    if not isinstance(path, (str, os.PathLike)):
+        fig.savefig(path, dpi=dpi)
+        return
+    path = os.fspath(path)
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{ext or '.png'}"
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def _warped_grid(warp, lo, hi, z, n_lines=11, n_samples=60):
@@ -60,7 +81,7 @@ def plot_registration(source, target, warp, *, path=None, title="registration"):
     fig.suptitle(title)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=110)
+        save_figure(fig, path, dpi=110)
     return fig
 
 
@@ -213,7 +234,7 @@ def _finish(fig, ax, title, path):
     if title:
         ax.set_title(title)
     if path is not None:
-        fig.savefig(path, dpi=110)
+        save_figure(fig, path, dpi=110)
     return fig
 
 
@@ -253,5 +274,5 @@ def plot_trace(trace, *, title=None, path=None):
         fig.suptitle(title)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=110)
+        save_figure(fig, path, dpi=110)
     return fig

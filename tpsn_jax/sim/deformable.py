@@ -413,6 +413,8 @@ def plot_gains(kp_w233, path, title, segments=(), force_w23=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     kp = np.asarray(kp_w233)
     t = np.arange(kp.shape[0]) * CONTROL_DT
     rows = 2 if force_w23 is not None else 1
@@ -444,7 +446,7 @@ def plot_gains(kp_w233, path, title, segments=(), force_w23=None):
         axes[0, 0].legend(fontsize=7, loc="upper right")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 

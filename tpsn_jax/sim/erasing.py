@@ -795,6 +795,8 @@ def plot(comp: Comparison, demos: Demonstrations, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     t = np.arange(comp.force.shape[1]) * DT
     fig, (ax_f, ax_e) = plt.subplots(2, 1, figsize=(7.5, 6.0), sharex=True)
     for k in range(len(demos.specs)):
@@ -818,7 +820,7 @@ def plot(comp: Comparison, demos: Demonstrations, path):
     ax_f.set_title("Erasing with the eraser held 2-5 cm higher than in the demos (band: min-max)",
                    fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 

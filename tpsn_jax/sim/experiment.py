@@ -450,6 +450,8 @@ def figure(tables: dict, path: str):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
     colors = dict(zip(NAMES.values(), ("tab:blue", "tab:orange", "tab:green", "tab:red")))
     ax = axes[0]
@@ -474,7 +476,5 @@ def figure(tables: dict, path: str):
     ax.set_title("How much of each grid works")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)

@@ -760,6 +760,8 @@ def plot_tension(curves, demos, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     extras = sorted({c[0] for c in curves})
     fig, axes = plt.subplots(1, len(extras), figsize=(3.2 * len(extras), 3.2), sharey=True,
                              squeeze=False)
@@ -779,5 +781,5 @@ def plot_tension(curves, demos, path):
     axes[0, 0].set_ylabel("tension, smaller hand (N)")
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)

@@ -818,6 +818,8 @@ def plot_final(finals, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tpsn_jax.plot import save_figure
+
     fig, axes = plt.subplots(2, 2 * len(finals), figsize=(2.6 * 2 * len(finals), 5.2),
                              squeeze=False)
     col = 0
@@ -839,5 +841,5 @@ def plot_final(finals, path):
                                              else f"{100 * o.fold_error:.1f} cm"), fontsize=7)
             col += 1
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
