@@ -164,3 +164,23 @@ def test_a_stream_of_50_to_1000_points_compiles_once_per_bucket_and_runs_near_ex
         return min(times)
 
     assert best() < 1.5 * best(pad=False)
+
+
+@pytest.mark.parametrize("units", [1.0, 1000.0])  # metres and millimetres
+def test_default_register_is_the_identity_on_itself_and_recovers_a_rigid_motion(units):
+    from tpsn_jax._src import synthetic
+
+    x = synthetic.rope_on_table(n_rope=40, n_table=25, seed=0).astype(np.float32) * units
+    diag = float(np.linalg.norm(x.max(0) - x.min(0)))
+    same = tj.register(x, x)
+    assert np.abs(np.asarray(same.transform(x)) - x).max() < 2e-3 * diag
+    det = np.linalg.det(np.asarray(same.jacobian(x), np.float64))
+    assert det.min() > 0.8 and det.max() < 1.2  # no fold, no shrink
+    angle = np.deg2rad(20.0)
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0],
+                    [0.0, 0.0, 1.0]], np.float32)
+    y = (x - x.mean(0)) @ rot.T + x.mean(0) + np.float32([0.05, -0.03, 0.02]) * units
+    moved = tj.register(x, y)
+    assert np.abs(np.asarray(moved.transform(x)) - y).max() < 5e-3 * diag
+    jac = np.asarray(moved.jacobian(x), np.float64)
+    assert np.abs(jac - rot).max() < 0.1 and np.linalg.det(jac).min() > 0.8
