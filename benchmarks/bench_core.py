@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import tpsn_jax as tj  # noqa: E402
-from tpsn_jax._src import synthetic  # noqa: E402
+from tpsn_jax import datasets as synthetic  # noqa: E402
 
 
 def _median_time(fn, repeat):

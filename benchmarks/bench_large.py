@@ -20,7 +20,7 @@ import numpy as np
 
 import tpsn_jax as tj  # noqa: E402
 import jax  # noqa: E402
-from tpsn_jax._src import synthetic  # noqa: E402
+from tpsn_jax import datasets as synthetic  # noqa: E402
 
 
 def scene(n, seed=0):

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tpsn_jax as tj
-from tpsn_jax._src import synthetic
+from tpsn_jax import datasets as synthetic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -27,7 +27,7 @@ import sys
 import numpy as np
 
 from tpsn_jax.sim import curved_table as ct
-from tpsn_jax._src import curved_scenes as cs
+from tpsn_jax import datasets as cs
 
 TASKS = ("rope", "towel")
 TILTED = 0.0186  # "tilted" scenes: amplitude >= 1.86 cm (at least 10 deg of tilt somewhere)

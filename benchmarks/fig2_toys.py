@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tpsn_jax as tj
-from tpsn_jax._src import toys
+from tpsn_jax import datasets as toys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 UNIT = 0.01  # metres per paper unit

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from tpsn_jax._src import synthetic
+from tpsn_jax import datasets as synthetic
 
 
 def demo_scene():

@@ -60,7 +60,7 @@ import jax
 import numpy as np
 
 import tpsn_jax as tj
-from tpsn_jax._src import multidemo_scenes as scenes
+from tpsn_jax import datasets as scenes
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TOLERANCE = 0.02

@@ -40,7 +40,8 @@ import jax.numpy as jnp
 
 import tpsn_jax as tj
 from tpsn_jax import clouds
-from tpsn_jax._src import anneal, assign, batch, synthetic, tps
+from tpsn_jax import datasets as synthetic
+from tpsn_jax._src import anneal, assign, batch, tps
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -1,6 +1,7 @@
-"""Every notebook runs top to bottom (toy sizes, seeded)."""
+"""Every notebook runs top to bottom (toy sizes, seeded) and uses only public names."""
 
 import pathlib
+import re
 
 import nbformat
 import pytest
@@ -28,3 +29,12 @@ def test_markdown_renders(path):
     assert markdown and markdown[0].startswith("# "), path.name
     for text in markdown:
         assert text.strip() and not text.lstrip().startswith("!"), (path.name, text[:60])
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_uses_public_names_only(path):
+    """Code cells never reach into ``tpsn_jax._src`` (generators come from ``tpsn_jax.datasets``)."""
+    nb = nbformat.read(path, as_version=4)
+    code = "\n".join(cell.source for cell in nb.cells if cell.cell_type == "code")
+    private = [line.strip() for line in code.splitlines() if re.search(r"\b_src\b", line)]
+    assert not private, (path.name, private)

@@ -4,8 +4,6 @@ Every stage is a pure function of arrays and pytrees: ``jit``, ``vmap`` and
 ``grad`` apply.  Public names are re-exported here one by one.
 """
 
-from tpsn_jax import _xla_flags  # noqa: F401  (must run before jax initialises)
-
 from tpsn_jax._src.anneal import RegistrationResult as RegistrationResult
 from tpsn_jax._src.anneal import RPMTrace as RPMTrace
 from tpsn_jax._src.anneal import tps_rpm as tps_rpm
@@ -70,6 +68,7 @@ from tpsn_jax._src.register import Registration as Registration
 from tpsn_jax._src.register import register as register
 from tpsn_jax._src.register import register_batch as register_batch
 from tpsn_jax import clouds as clouds  # noqa: E402
+from tpsn_jax import datasets as datasets  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -14,3 +14,8 @@ episodes on MJX or on MuJoCo's threaded C simulator (``tpsn_jax.sim.mujoco_physi
 with the arm's IK in ``tpsn_jax.sim.kinematics``; ``tpsn_jax.sim.model`` builds the
 scene's MJCF.
 """
+
+# the CPU flag batched MJX needs, while jax has not started a backend (see _xla_flags)
+from tpsn_jax.sim import _xla_flags as _xla_flags  # noqa: E402
+
+_xla_flags.apply()

@@ -187,6 +187,9 @@ def mjx_model():
     """``(mj_model, mjx_model)`` of the shipped erasing scene (built once per process)."""
     from mujoco import mjx
 
+    from tpsn_jax.sim import _xla_flags
+
+    _xla_flags.warn_if_missing()
     m = load_model()
     with jax.ensure_compile_time_eval():
         return m, mjx.put_model(m)

@@ -370,6 +370,9 @@ def commanded_margins(poses_w44, grasp_index: int, hole_centre, task: Task = DEF
 def _mjx_model(needle_half):
     from mujoco import mjx
 
+    from tpsn_jax.sim import _xla_flags
+
+    _xla_flags.warn_if_missing()
     m = scene.load_model(needle_half)
     with jax.ensure_compile_time_eval():  # concrete arrays even when first called under jit
         return m, mjx.put_model(m)
