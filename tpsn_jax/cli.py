@@ -51,6 +51,8 @@ def _demo(args) -> int:
         jax.config.update("jax_enable_x64", True)
     path = args.data or default_demo_path()
     out = _check_out(args.out, "--out", (".png", ".pdf", ".svg", ".jpg")) if args.out else None
+    if out:
+        _require_extra("plot", ", or --out '' to skip the figure")
     with importlib.resources.as_file(path) if not isinstance(path, str) else _nullctx(path) as p:
         if not os.path.isfile(p):
             raise FileNotFoundError(f"no such file: {p}")
@@ -142,6 +144,7 @@ def _enable_compilation_cache():
 
 
 def _insertion(args) -> int:
+    _require_extra("sim")
     import jax
 
     if args.device:
@@ -185,6 +188,7 @@ def _insertion(args) -> int:
 
 
 def _erase(args) -> int:
+    _require_extra("sim")
     from tpsn_jax.sim import erasing
 
     mode = "toy" if args.toy else ("quick" if args.quick else "full")
@@ -212,6 +216,7 @@ def _add_erase_parser(sub) -> None:
 
 
 def _force2(args) -> int:
+    _require_extra("sim")
     from tpsn_jax.sim import rope_pipe, towel
 
     mode = "toy" if args.toy else ("quick" if args.quick else "full")
@@ -247,6 +252,36 @@ class UserError(Exception):
 USER_ERRORS = (UserError, ValueError, TypeError, OSError, KeyError, EOFError, MemoryError)
 # OSError: FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, a full
 # disk.  Anything else is reported as an internal error (exit 1), also without a traceback.
+
+
+# the optional dependency groups (pyproject.toml) and the modules each one provides
+_EXTRAS = {"sim": ("mujoco", "mujoco.mjx", "matplotlib"), "plot": ("matplotlib",)}
+
+
+def _require_extra(extra: str, hint: str = "") -> None:
+    """Checks that an optional dependency group is installed, before any work.
+
+    For ``sim`` it first imports :mod:`tpsn_jax.sim`, which sets the CPU flag MJX
+    needs while jax has not run anything yet.  A missing module becomes a
+    one-line :class:`UserError` naming the ``pip install`` that adds the group.
+    """
+    import importlib
+    import importlib.util
+
+    missing = []
+    for module in _EXTRAS[extra]:
+        try:
+            if extra == "sim" and module == "mujoco":
+                importlib.import_module("tpsn_jax.sim")
+                importlib.import_module("mujoco")
+            elif importlib.util.find_spec(module) is None:
+                missing.append(module)
+        except ImportError as err:
+            missing.append(err.name or module)
+    if missing:
+        raise UserError(f"this needs the optional '{extra}' dependencies (not installed: "
+                        f"{', '.join(dict.fromkeys(missing))}): pip install \"tpsn_jax[{extra}]\" "
+                        f"(in a checkout: pip install -e \".[{extra}]\"){hint}")
 
 
 def _check_out(path, flag: str, suffixes=None) -> str:
@@ -357,6 +392,8 @@ def _register(args) -> int:
                           else args.out + ".npz", "--out", (".npz",))
     plot_path = (_check_out(args.plot, "--plot", (".png", ".pdf", ".svg", ".jpg"))
                  if args.plot is not None else None)
+    if plot_path is not None:
+        _require_extra("plot")
     if plot_path is not None and os.path.abspath(plot_path) == os.path.abspath(out_path):
         raise UserError("--plot and --out name the same file")
     bar = _progress(4, "register")
@@ -490,6 +527,7 @@ def _warp(args) -> int:
 
 
 def _toy2d(args) -> int:
+    _require_extra("plot")
     import tpsn_jax as tj
     import tpsn_jax.plot as tp
     from tpsn_jax._src import toys

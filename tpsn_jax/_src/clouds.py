@@ -549,6 +549,11 @@ def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 
 
     Raises:
       ValueError: ``n`` exceeds the largest explicit bucket.
+
+    >>> [bucket_size(n) for n in (5, 9, 13, 100, 1000)]
+    [8, 12, 16, 128, 1024]
+    >>> bucket_size(100, buckets=(64, 256))
+    256
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")

@@ -211,6 +211,15 @@ def dtw(cost_ab, *, len_a=None, len_b=None, band=None) -> DTWResult:
 
     Returns:
       :class:`DTWResult` with the optimal cost and path.
+
+    >>> import numpy as np
+    >>> a = np.stack([np.linspace(0.0, 0.4, 5), np.zeros(5)], axis=1)  # (5, 2) path (m)
+    >>> b = np.repeat(a, 2, axis=0)                                    # the same path, half speed
+    >>> res = dtw(trajectory_cost_matrix({"position": a}, {"position": b}))
+    >>> float(res.cost), int(res.length)
+    (0.0, 10)
+    >>> np.asarray(res.path_a[:10]).tolist()                           # each of a's steps twice
+    [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
     """
     cost_ab = _check_cost(cost_ab)
     t1, t2 = cost_ab.shape

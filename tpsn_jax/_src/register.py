@@ -784,10 +784,12 @@ def register(source, target, *, method: str = "auto", source_normals=None,
       A :class:`Registration`.
 
     >>> import numpy as np
-    >>> x = np.random.default_rng(0).uniform(size=(30, 3))
-    >>> reg = register(x, x + 0.01, n_iter=5)
-    >>> reg.transform(np.zeros((2, 3))).shape
+    >>> x = np.random.default_rng(0).uniform(size=(30, 3))     # (30, 3) points, any units
+    >>> reg = register(x, x + 0.01, n_iter=5)                  # the target: x shifted by 0.01
+    >>> reg.transform(np.zeros((2, 3))).shape                  # the warp applies to any points
     (2, 3)
+    >>> bool(np.abs(np.asarray(reg.transform(x)) - (x + 0.01)).max() < 0.01)
+    True
     """
     method, x_nd, y_md, xs, xu, ys, yv, opts = _prepare(
         method, source, target, source_normals, target_normals, source_sites, target_sites,

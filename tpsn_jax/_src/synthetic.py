@@ -61,11 +61,28 @@ def perturbed_copy(points, *, warp_seed=1, noise=0.002, outlier_frac=0.1, missin
                    seed=0):
     """A test scene: warp ``points``, add noise, drop some points, add outliers.
 
+    Args:
+      points: ``(n, d)`` source points (metres).
+      warp_seed: seed of the :func:`smooth_warp` (bumps of 3 cm over 15 cm).
+      noise: standard deviation of the Gaussian noise on the kept points (metres).
+      outlier_frac: outliers added, as a fraction of the kept points; drawn
+        uniformly in the warped cloud's bounding box.
+      missing_frac: fraction of the source points dropped.
+      seed: seed of the noise, the dropped points, the outliers and the order.
+
     Returns:
-      ``(target, kept_index, warped)``: the target cloud (kept warped points
-      in a shuffled order, then outliers), the source index of each kept
-      target point (``-1`` for outliers), and the noiseless warp of every
-      source point (the ground truth).
+      ``(target, kept_index, warped)``: the ``(m, d)`` target cloud (kept warped
+      points in a shuffled order, with the outliers), the ``(m,)`` source index
+      of each target point (``-1`` for outliers), and the ``(n, d)`` noiseless
+      warp of every source point (the ground truth).
+
+    >>> source = rope_on_table(n_rope=20, n_table=16, seed=0)    # (36, 3), metres
+    >>> target, index, truth = perturbed_copy(source, outlier_frac=0.1, missing_frac=0.25)
+    >>> target.shape, index.shape, truth.shape, int((index == -1).sum())
+    ((30, 3), (30,), (36, 3), 3)
+    >>> kept = index >= 0
+    >>> bool(abs(target[kept] - truth[index[kept]]).max() < 5 * 0.002)   # noise only
+    True
     """
     rng = np.random.default_rng(seed)
     pts = np.asarray(points, float)
