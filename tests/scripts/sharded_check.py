@@ -8,7 +8,8 @@ import sys
 
 import numpy as np
 
-import tpsn_jax as tj  # noqa: E402  (sets the CPU flags before jax starts)
+import tpsn_jax as tj  # noqa: E402
+import tpsn_jax.sim  # noqa: E402,F401  (sets the CPU flag MJX needs before jax starts)
 import jax  # noqa: E402
 
 
