@@ -1,0 +1,226 @@
+"""What a registration runs (``Config``, static) and with which hyper-parameters (``Params``, a pytree).
+
+Every registration method reads the same two objects: :class:`Config` selects
+the compiled program (method, iteration counts, gradient mode: hashable, a
+``jit`` static argument) and :class:`Params` holds every continuous
+hyper-parameter (arrays: ``vmap`` a sweep over it, differentiate through it).
+Each default is written once, in :data:`DEFAULTS`, per method; a method ignores
+the fields it does not use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+METHODS = ("auto", "tps", "tps-rpm", "tps-rpm-bij", "tpsn", "tpsn-rpm", "tps-rpm-then-tpsn",
+           "tps-rpma")
+NORMAL_METHODS = ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
+KNOWN_CORRESPONDENCE = ("tps", "tpsn")
+GRAD_MODES = ("unroll", "remat", "implicit")
+INITS = ("median_scale", "translation")
+NORMAL_SCALES = ("point_fit", "previous_warp")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The static part of a registration (hashable: one compiled program per value).
+
+    Attributes:
+      method: one of :data:`METHODS` (``"auto"``: unit-free robust TPS-RPM;
+        ``"tps"``/``"tpsn"``: known correspondences; ``"tps-rpm"``,
+        ``"tps-rpm-bij"``, ``"tpsn-rpm"``, ``"tps-rpm-then-tpsn"``,
+        ``"tps-rpma"``: the annealed methods).
+      n_iter: outer annealing iterations (None: 40 for ``"auto"``, else lfd's 20).
+      em_iter: E/M steps per outer iteration.
+      sinkhorn_iters: Sinkhorn sweeps per E-step.
+      normalize: register in the unit box of the two clouds' union (centre
+        and largest side of its bounding box) with every length-valued
+        hyper-parameter in unit-box units, and rewrite the warp exactly in
+        the caller's units.  None: True for ``"auto"`` (which always works in
+        the unit box), False for the others (lfd's metre units).
+      grad_mode: how reverse mode goes through the anneal: ``"unroll"``
+        (store every iteration), ``"remat"`` (recompute each outer iteration:
+        memory ``O(1)`` in ``n_iter``) or ``"implicit"`` (implicit
+        differentiation of the last fixed point; one-sided TPS-RPM only).
+      implicit_iters: adjoint fixed-point sweeps of ``"implicit"``.
+      sign_invariant: normal methods treat ``u`` and ``-u`` as the same normal.
+      uniform_weights: every point weight ``1/n`` in the M-step (the reference
+        GPU path's approximation; bidirectional TPS-RPM).
+      init: the initial affine map, ``"median_scale"`` (lfd) or
+        ``"translation"`` (None: ``"translation"`` for ``"auto"``, else lfd's).
+      normal_scale: TPSN-RPM's target normal length rule, ``"point_fit"`` (the
+        paper's eq. 13) or ``"previous_warp"`` (an ablation).
+    """
+
+    method: str = "auto"
+    n_iter: Optional[int] = None
+    em_iter: int = 1
+    sinkhorn_iters: int = 10
+    normalize: Optional[bool] = None
+    grad_mode: str = "unroll"
+    implicit_iters: int = 30
+    sign_invariant: bool = False
+    uniform_weights: bool = False
+    init: Optional[str] = None
+    normal_scale: str = "point_fit"
+
+    def __post_init__(self):
+        method = str(self.method).replace("_", "-")
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        object.__setattr__(self, "method", method)
+        for name in ("n_iter", "em_iter", "sinkhorn_iters", "implicit_iters"):
+            value = getattr(self, name)
+            if value is None and name == "n_iter":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name, options in (("grad_mode", GRAD_MODES), ("normal_scale", NORMAL_SCALES)):
+            if getattr(self, name) not in options:
+                raise ValueError(f"{name} must be one of {options}, got {getattr(self, name)!r}")
+        if self.init is not None and self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS} or None, got {self.init!r}")
+        if self.grad_mode == "implicit" and method not in ("tps-rpm", "auto"):
+            raise ValueError("grad_mode='implicit' supports the one-sided TPS-RPM methods only "
+                             f"('tps-rpm', 'auto'), got method={method!r}")
+        if self.grad_mode == "remat" and method not in ("tps-rpm", "tps-rpm-bij", "tpsn-rpm"):
+            raise ValueError("grad_mode='remat' supports 'tps-rpm', 'tps-rpm-bij' and "
+                             f"'tpsn-rpm', got method={method!r}")
+        if self.normalize is False and method == "auto":
+            raise ValueError("method='auto' always works in the unit box (normalize=False "
+                             "is not available for it)")
+        if self.uniform_weights and method != "tps-rpm-bij":
+            raise ValueError("uniform_weights=True needs method='tps-rpm-bij'")
+        for name in ("normalize",):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, bool):
+                raise TypeError(f"{name} must be True, False or None, got {value!r}")
+
+    @property
+    def iterations(self) -> int:
+        """``n_iter`` with the method's default filled in."""
+        if self.n_iter is not None:
+            return self.n_iter
+        return 40 if self.method == "auto" else 20
+
+    @property
+    def unit_box(self) -> bool:
+        """``normalize`` with the method's default filled in."""
+        return self.method == "auto" if self.normalize is None else self.normalize
+
+    @property
+    def initial_map(self) -> str:
+        """``init`` with the method's default filled in."""
+        if self.init is not None:
+            return self.init
+        return "translation" if self.method == "auto" else "median_scale"
+
+    def replace(self, **changes) -> "Config":
+        """A copy with ``changes`` (unknown names raise ``TypeError``)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise TypeError(f"Config has no field(s) {sorted(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Continuous hyper-parameters of every method (a pytree of scalars and ``(d,)`` arrays).
+
+    Lengths are in the cloud's units (metres for lfd's defaults), or unit-box
+    units when :attr:`Config.normalize` is on; temperatures in squared
+    lengths; normal temperatures in units of ``|v - u|^2`` (unitless).
+
+    Attributes:
+      bend_init, bend_final: bending coefficient, log-spaced over the
+        iterations (``"tps"``/``"tpsn"``: ``bend_final`` is the coefficient).
+      temp_init, temp_final: temperature schedule (``"auto"``: ``temp_final``
+        is replaced by ``temp_spacing * h^2``, ``h`` the median point spacing,
+        at most ``temp_ratio`` below ``temp_init``).
+      rot_coef: ``(d,)`` rotation coefficients.
+      outlier_prior, outlier_frac: the outlier Sinkhorn's prior and marginal
+        fraction (``"auto"``: ``outlier_frac=1`` lets the balancing estimate it).
+      normal_temp_init, normal_temp_final, beta_init, beta_final,
+        normal_outlier_prior, normal_outlier_frac: TPSN-RPM's normal schedule.
+      beta: ``"tps-rpm-then-tpsn"``'s normal weight.
+      normal_gate: ``"tps-rpm-then-tpsn"``'s cosine gate on normal pairs.
+      eps: ``"tps-rpma"``'s offset of the artificial points along the normals.
+      temp_spacing, temp_ratio, prior_power: ``"auto"``'s temperature rule
+        and outlier-prior exponent.
+      normal_coef: ``"tpsn"``'s weight of the normal terms.
+    """
+
+    bend_init: jax.Array
+    bend_final: jax.Array
+    temp_init: jax.Array
+    temp_final: jax.Array
+    rot_coef: jax.Array
+    outlier_prior: jax.Array
+    outlier_frac: jax.Array
+    normal_temp_init: jax.Array
+    normal_temp_final: jax.Array
+    beta_init: jax.Array
+    beta_final: jax.Array
+    normal_outlier_prior: jax.Array
+    normal_outlier_frac: jax.Array
+    beta: jax.Array
+    normal_gate: jax.Array
+    eps: jax.Array
+    temp_spacing: jax.Array
+    temp_ratio: jax.Array
+    prior_power: jax.Array
+    normal_coef: jax.Array
+
+    @classmethod
+    def default(cls, method: str = "auto", dim: int = 3, dtype=None) -> "Params":
+        """The defaults of ``method`` for ``dim``-dimensional clouds (:data:`DEFAULTS`)."""
+        method = Config(method=method).method
+        if dim not in (2, 3):
+            raise ValueError(f"dim must be 2 or 3, got {dim!r}")
+        dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
+        values = dict(_COMMON, **DEFAULTS[method])
+        rot = values["rot_coef"]
+        if rot == "lfd":
+            rot = (1e-4, 1e-4, 1e-1)[:dim] if dim == 3 else (1e-4, 1e-4)
+        values["rot_coef"] = jnp.broadcast_to(jnp.asarray(rot, dtype), (dim,))
+        return cls(**{k: (v if k == "rot_coef" else jnp.asarray(v, dtype))
+                      for k, v in values.items()})
+
+    def replace(self, **changes) -> "Params":
+        """A copy with ``changes`` (unknown names raise ``TypeError``; ``rot_coef``
+        may be a scalar, broadcast to ``(d,)``)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise TypeError(f"Params has no field(s) {sorted(unknown)}")
+        out = {}
+        for key, value in changes.items():
+            old = getattr(self, key)
+            value = jnp.asarray(value, old.dtype)
+            out[key] = jnp.broadcast_to(value, old.shape) if key == "rot_coef" else value
+        return dataclasses.replace(self, **out)
+
+
+# lfd's TPS-RPM defaults (metre-scale tabletop clouds), shared by the annealed methods
+_COMMON = dict(bend_init=0.1, bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef="lfd",
+               outlier_prior=0.1, outlier_frac=1e-2, normal_temp_init=0.5,
+               normal_temp_final=0.02, beta_init=1e-4, beta_final=1e-2,
+               normal_outlier_prior=0.1, normal_outlier_frac=1e-2, beta=1e-3, normal_gate=0.5,
+               eps=0.01, temp_spacing=0.03, temp_ratio=1e3, prior_power=0.0, normal_coef=1.0)
+
+DEFAULTS = {
+    # chosen on the tuning set of benchmarks/accuracy.py, scored on its separate test set
+    "auto": dict(bend_final=1e-3, rot_coef=1e-4, outlier_prior=1e-4, outlier_frac=1.0),
+    "tps": dict(bend_final=1e-4, rot_coef=0.0),
+    "tpsn": dict(bend_final=1e-4, rot_coef=0.0),
+    "tps-rpm": {},
+    "tps-rpm-bij": {},
+    # a uniform rotation coefficient: lfd's stiff z term resists the tilts normals reveal
+    "tpsn-rpm": dict(rot_coef=1e-4),
+    "tps-rpm-then-tpsn": {},
+    "tps-rpma": {},
+}
