@@ -188,7 +188,7 @@ def test_batched_equals_looped_with_padding(tmp_path):
         assert int(item.source_mask.sum()) == n
     batch.save(tmp_path / "b.npz")
     back = tj.Registration.load(tmp_path / "b.npz")
-    assert back.batch_size == 2
+    assert back.batch_shape == (2,)
     np.testing.assert_array_equal(back.transform(P), got)
 
 

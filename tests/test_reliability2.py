@@ -554,7 +554,7 @@ def batch():
 def test_batch_index_out_of_range(index, batch):
     with pytest.raises(IndexError, match="out of range"):
         batch[index]
-    assert batch[-1].batch_size is None
+    assert batch[-1].batch_shape == ()
 
 
 def test_farthest_point_indices_distinct_on_duplicates():
@@ -716,7 +716,7 @@ LOAD_BAD = {
     "missing ctrl": _del("warp.ctrl_nd"),
     "missing type": _del("warp.type"),
     "missing method": _del("method"),
-    "missing batch_size": _del("batch_size"),
+    "missing batch_shape": _del("batch_shape"),
     "unknown tag": _set("warp.type", np.array("Bogus")),
     "unknown method": _set("method", np.array("magic")),
     "wrong format": _set("format", np.array("other/1")),
@@ -724,7 +724,8 @@ LOAD_BAD = {
     "inf correspondence": lambda d: d["correspondence"].__setitem__((0, 0), np.inf),
     "short weights": lambda d: d.__setitem__("warp.w_nd", d["warp.w_nd"][:3]),
     "2-D inverse": lambda d: d.__setitem__("inverse.ctrl_nd", d["inverse.ctrl_nd"][:, :2]),
-    "batch size lies": _set("batch_size", np.array(4)),
+    "batch shape lies": _set("batch_shape", np.array([4])),
+    "batch shape not a shape": _set("batch_shape", np.array([[2]])),
     "mask mismatch": lambda d: d.__setitem__("source_mask", d["source_mask"][:3]),
     "1-D centres": lambda d: d.__setitem__("warp.ctrl_nd", d["warp.ctrl_nd"][:, 0]),
     "string weights": _set("warp.w_nd", np.array(["a", "b"])),
@@ -776,7 +777,7 @@ def test_registration_save_load_round_trip_and_paths(tmp_path, reg):
 def test_batched_registration_round_trip(tmp_path, batch):
     batch.save(tmp_path / "b.npz")
     back = tj.Registration.load(tmp_path / "b.npz")
-    assert back.batch_size == 2
+    assert back.batch_shape == (2,)
     np.testing.assert_array_equal(np.asarray(back.transform(X)), np.asarray(batch.transform(X)))
 
 

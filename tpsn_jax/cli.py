@@ -444,8 +444,8 @@ def _warp(args) -> int:
         reg = tj.Registration.load(args.warp)
     except (OSError, KeyError) as err:
         raise UserError(f"{args.warp} is not a saved registration ({err})") from err
-    if reg.batch_size is not None:
-        raise UserError(f"{args.warp} holds a batch of {reg.batch_size} registrations; "
+    if reg.batch_shape:
+        raise UserError(f"{args.warp} holds a batch of {reg.batch_shape} registrations; "
                         "save one of them (reg[i].save) to apply it")
     suffix = _os.path.splitext(args.points)[1].lower()
     poses = None

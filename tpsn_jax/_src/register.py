@@ -63,7 +63,7 @@ def _static(**kw):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Registration:
-    """The result of :func:`register` (a pytree; ``method`` and ``batch_size`` are static).
+    """The result of :func:`register` (a pytree; ``method`` and ``batch_shape`` are static).
 
     Attributes:
       warp: the source -> target warp: a :class:`~tpsn_jax.ThinPlateSpline`
@@ -82,8 +82,9 @@ class Registration:
         :class:`~tpsn_jax.TPSNTrace`), None for known correspondences.
       source_mask: ``(n,)`` bool, False on padded source rows.
       method: the method name.
-      batch_size: None, or the leading batch axis of every array
-        (:func:`register_batch`).
+      batch_shape: ``()``, or the leading batch axes of every array (a
+        batched registration: ``(b,)``, or ``(b_sources, b_targets)`` for
+        every source against every target).
       normalized: registered in the unit box (``normalize=True``).
     """
 
@@ -95,7 +96,7 @@ class Registration:
     trace: Any
     source_mask: jax.Array
     method: str = _static(default="tps-rpm-bij")
-    batch_size: Optional[int] = _static(default=None)
+    batch_shape: tuple = _static(default=())
     normalized: bool = _static(default=False)
 
     # ---- applying the warp -------------------------------------------------------------
@@ -116,9 +117,10 @@ class Registration:
         return arr
 
     def _map(self, fn, *args):
-        if self.batch_size is None:
-            return fn(self.warp, *args)
-        return jax.vmap(lambda w: fn(w, *args))(self.warp)
+        apply = lambda w: fn(w, *args)  # noqa: E731
+        for _ in self.batch_shape:
+            apply = jax.vmap(apply)
+        return apply(self.warp)
 
     def transform(self, points) -> jax.Array:
         """Warps any points: ``(..., d) -> (..., d)`` (``(b, ..., d)`` when batched)."""
@@ -150,21 +152,21 @@ class Registration:
                          poses)
 
     def __getitem__(self, index) -> "Registration":
-        """The ``index``-th registration of a batch."""
-        if self.batch_size is None:
-            raise TypeError("only a batched Registration (register_batch) can be indexed")
+        """The ``index``-th registration along the first batch axis."""
+        if not self.batch_shape:
+            raise TypeError("only a batched Registration can be indexed")
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
             raise TypeError(f"index must be an int, got {type(index).__name__}")
-        if not -self.batch_size <= int(index) < self.batch_size:
-            raise IndexError(f"index {int(index)} is out of range for a batch of "
-                             f"{self.batch_size}")
+        size = self.batch_shape[0]
+        if not -size <= int(index) < size:
+            raise IndexError(f"index {int(index)} is out of range for a batch of {size}")
         item = jax.tree.map(lambda a: a[index], self)
-        return dataclasses.replace(item, batch_size=None)
+        return dataclasses.replace(item, batch_shape=self.batch_shape[1:])
 
     def __len__(self) -> int:
-        if self.batch_size is None:
+        if not self.batch_shape:
             raise TypeError("len() of an unbatched Registration")
-        return self.batch_size
+        return self.batch_shape[0]
 
     def __repr__(self) -> str:
         shape = self.correspondence.shape
@@ -176,7 +178,7 @@ class Registration:
                       "[" + ", ".join(f"{c:.3g}" for c in cost[:4]) + (", ...]" if len(cost) > 4 else "]"))
         except Exception:  # a tracer inside the user's transform
             cost_s = "<traced>"
-        batch = "" if self.batch_size is None else f"batch_size={self.batch_size}, "
+        batch = f"batch_shape={self.batch_shape}, " if self.batch_shape else ""
         return (f"Registration(method={self.method!r}, {batch}d={self.dim}, "
                 f"n={shape[-2]} source -> m={shape[-1]} target points, warp={kind}"
                 f"{' (unit-box normalised)' if normalised else ''}, "
@@ -191,7 +193,7 @@ class Registration:
         so a failed save leaves no partial file.
         """
         out = {"format": np.array(_FORMAT), "method": np.array(self.method),
-               "batch_size": np.array(-1 if self.batch_size is None else self.batch_size),
+               "batch_shape": np.array(self.batch_shape, np.int64),
                "normalized": np.array(bool(self.normalized))}
         for name in ("warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
                      "source_mask"):
@@ -232,7 +234,9 @@ class Registration:
         if not isinstance(flat, dict) or flat.get("format") is None or str(flat["format"]) != _FORMAT:
             raise ValueError(f"{path} is not a saved tpsn_jax Registration")
         try:
-            batch = int(flat["batch_size"])
+            batch = tuple(int(b) for b in np.atleast_1d(flat["batch_shape"]))
+            if np.ndim(flat["batch_shape"]) != 1 or any(b < 1 for b in batch):
+                raise ValueError(f"batch_shape {flat['batch_shape'].tolist()} is not a shape")
             method = str(flat["method"])
             fields = {name: _decode(flat, name) for name in (
                 "warp", "inverse", "correspondence", "normal_correspondence", "cost", "trace",
@@ -242,7 +246,7 @@ class Registration:
             raise ValueError(f"{path}: missing entry {err} (a truncated or edited file)") from None
         except (ValueError, TypeError) as err:
             raise ValueError(f"{path}: {err}") from None
-        reg = cls(**fields, method=method, batch_size=None if batch < 0 else batch,
+        reg = cls(**fields, method=method, batch_shape=batch,
                   normalized=normalized)
         _check_loaded(reg, path)
         return reg
@@ -255,14 +259,14 @@ def _check_loaded(reg, path) -> None:
     core = _core_warp(reg.warp)
     if not hasattr(core, "ctrl_nd"):
         raise ValueError(f"{path}: the warp is a {type(core).__name__}, not a spline")
-    lead = () if reg.batch_size is None else (reg.batch_size,)
+    lead = tuple(reg.batch_shape)
     nb = len(lead)
     leaves = jax.tree_util.tree_leaves(reg)
     for leaf in leaves:
         arr = np.asarray(leaf)
         if arr.ndim < nb or arr.shape[:nb] != lead:
             raise ValueError(f"{path}: an array of shape {arr.shape} does not have the batch "
-                             f"size {reg.batch_size}")
+                             f"shape {reg.batch_shape}")
         if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
             raise ValueError(f"{path}: the saved arrays contain NaN or inf")
     ctrl = np.asarray(core.ctrl_nd)
@@ -904,4 +908,4 @@ def register_batch(sources, target, *, method: str = "auto", source_normals=None
         out = _batched(lambda x, mx, y: _call(method, x, y, None, None, None, None,
                                               dict(opts, **{mask_key: mx}), bool(normalize)),
                        mesh)(x_bnd, mask_bn, y_bmd)
-    return dataclasses.replace(out, batch_size=count)
+    return dataclasses.replace(out, batch_shape=(count,))
