@@ -159,3 +159,47 @@ def test_config_rejects_bad_settings():
         Params.default().replace(temperature=1.0)
     assert Config(method="tps_rpm").method == "tps-rpm"
     assert hash(Config()) == hash(Config())
+
+
+# ---- the boundary: register(source, target, config, params, batch=...) ------------------------
+
+from tpsn_jax._src.boundary import register as register_new  # noqa: E402
+
+
+def test_register_overrides_and_unknown_names():
+    x, y = _scene(7)
+    a = register_new(x, y, method="tps-rpm", n_iter=N_ITER, temp_final=3e-4)
+    b = solve(Cloud.create(x), Cloud.create(y), Config(method="tps-rpm", n_iter=N_ITER),
+              Params.default("tps-rpm", 3).replace(temp_final=3e-4))
+    _close(a.warp(x), b.warp(x))
+    with pytest.raises(TypeError, match="unknown argument"):
+        register_new(x, y, temperature=1.0)
+    with pytest.raises(ValueError, match="temp_init must be >= temp_final"):
+        register_new(x, y, method="tps-rpm", temp_final=1.0)
+    with pytest.raises(ValueError, match="needs normals on source"):
+        register_new(x, y, method="tpsn-rpm")
+
+
+def test_register_padded_equals_unpadded_and_batches_equal_loops():
+    xs = [_scene(s)[0][: 17 + 2 * s] for s in range(3)]
+    y = _scene(9)[1][:19]
+    kw = dict(method="tps-rpm-bij", n_iter=N_ITER)
+    loose = register_new(xs[0], y, pad=False, **kw)
+    padded = register_new(xs[0], y, **kw)
+    _close(padded.warp(xs[0]), loose.warp(xs[0]), 1e-4)
+    assert padded.correspondence.shape == (17, 19)
+    many = register_new(xs, y, batch="sources", **kw)
+    assert many.batch_shape == (3,)
+    for i, x in enumerate(xs):
+        _close(many[i].warp(x), register_new(x, y, **kw).warp(x), 1e-3)
+    prod = register_new(xs[:2], [y, y[:15]], batch="product", **kw)
+    assert prod.batch_shape == (2, 2) and prod.transform(xs[0][:3]).shape == (2, 2, 3, 3)
+    _close(prod[1][1].warp(xs[1]), register_new(xs[1], y[:15], **kw).warp(xs[1]), 1e-3)
+
+
+def test_register_normal_method_on_clouds():
+    x, y, u, v = _normal_scene(11)
+    reg = register_new(Cloud.create(x, u), Cloud.create(y, v), method="tpsn-rpm", n_iter=N_ITER)
+    ref = tj.tpsn_rpm(x, y, x, u, y, v, n_iter=N_ITER)
+    _close(reg.warp(x), ref.f(x), 1e-3)
+    assert reg.normal_correspondence.shape == (24, 22)
