@@ -44,7 +44,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from tpsn_jax._src import assign, kernels, tps, validate
+from tpsn_jax._src import annealing, kernels, tps, validate
 from tpsn_jax._src.linalg import loglinspace, masked_extent, masked_median, mm
 
 
@@ -173,15 +173,6 @@ class RPMParams:
     outlier_frac: jax.Array
 
 
-def _sinkhorn(log_p_nm, params: RPMParams, x_mask_n, y_mask_m, sinkhorn_iters, prior=None):
-    n, m = log_p_nm.shape
-    dt = log_p_nm.dtype
-    prior = params.outlier_prior if prior is None else prior
-    return assign.outlier_sinkhorn_full(
-        log_p_nm, jnp.full((n,), prior, dt), jnp.full((m,), prior, dt),
-        params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
-
-
 def translation_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats=None, y_stats=None):
     """Median alignment without the per-axis scale: ``(ones_d, med_y - med_x)``.
 
@@ -265,17 +256,17 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
             return tps.apply_projection(system, proj, targ)
         return tps.solve_tps_system(system, targ, wt, bend)
 
-    def em_step(carry, bend, temp, pf, pg, prior_i):
+    def em_step(carry, row):
+        bend, temp, pf, pg, prior_i = row
         # fx_nd = f(x), gy_md = g(y): the values of the last refit (one Gram product per fit)
         f, g, fx_nd, gy_md = carry[0], carry[1], carry[5], carry[6]
-        fwd_nm = kernels.pairwise_sqdist(fx_nd, y_md)
-        if bidirectional:
-            inv_nm = kernels.pairwise_sqdist(x_nd, gy_md)
-            num_nm = fwd_nm / n_valid + inv_nm / m_valid
-            log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
-        else:
-            log_p_nm = -fwd_nm / (2.0 * temp)
-        sk = _sinkhorn(log_p_nm + prior, params, x_mask_n, y_mask_m, sinkhorn_iters, prior_i)
+        log_p_nm = annealing.point_log_affinity(
+            fx_nd, y_md, temp, x_nd=x_nd, gy_md=gy_md if bidirectional else None,
+            n_valid=n_valid, m_valid=m_valid)
+        sk = annealing.soft_correspondence(
+            log_p_nm + prior, x_mask_n, y_mask_m,
+            params.outlier_prior if prior_i is None else prior_i, params.outlier_frac,
+            sinkhorn_iters)
         if uniform_weights:
             targ_nd, wt_n = uniform_targets(sk.corr_nm, y_md, fx_nd, x_mask_n)
         else:
@@ -296,22 +287,17 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
             cost = jnp.concatenate([cost, cost_g])
         return (f, g, sk.corr_nm, cost, sk.col_error, fx_nd, gy_md)
 
-    def outer(carry, sched):
-        bend, temp, pf, pg, prior_i = sched
-        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, pf, pg, prior_i),
-                                  carry)
-        f, g, corr, cost, err = carry[:5]
-        return carry, RPMTrace(temp, bend, cost, err)
+    def record(carry, row):
+        return RPMTrace(row[1], row[0], carry[3], carry[4])
 
-    if remat:  # hook for tpsn_jax._src.implicit (memory-light reverse mode)
-        outer = jax.checkpoint(outer)
     n_terms = 6 if bidirectional else 3
     fx0_nd = tps.apply_functionals(sys_f, f0.w_nd, f0.aff_Dd)
     gy0_md = tps.apply_functionals(sys_g, g0.w_nd, g0.aff_Dd) if bidirectional else None
     init = (f0, g0 if bidirectional else None, jnp.zeros((n, m), dt), jnp.zeros((n_terms,), dt),
             jnp.zeros((), dt), fx0_nd, gy0_md)
-    (f, g, corr, cost, _, _, _), trace = jax.lax.scan(outer, init,
-                                                      (bends_t, temps_t, proj_f, proj_g, prior_t))
+    (f, g, corr, cost, _, _, _), trace = annealing.anneal(
+        em_step, init, (bends_t, temps_t, proj_f, proj_g, prior_t), em_iter=em_iter,
+        record=record, remat=remat)
     return RegistrationResult(f, g, corr, cost, trace)
 
 

@@ -45,7 +45,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from tpsn_jax._src import anneal, assign, kernels, normal_anneal, tps, validate
+from tpsn_jax._src import anneal, annealing, normal_anneal, tps, validate
 
 GRAD_MODES = ("unroll", "remat", "implicit")
 
@@ -71,12 +71,9 @@ def final_em_step(z, theta, *, sinkhorn_iters: int):
     x_mask_n, y_mask_m = xm_n > 0.5, ym_m > 0.5
     system = tps.prepare_tps_system(x_nd, x_mask_n, params.rot_d)
     fx_nd = tps.apply_functionals(system, w_nd, aff_Dd)
-    log_p_nm = -kernels.pairwise_sqdist(fx_nd, y_md) / (2.0 * params.temp_final)
-    n, m = log_p_nm.shape
-    dt = log_p_nm.dtype
-    sk = assign.outlier_sinkhorn_full(
-        log_p_nm, jnp.full((n,), params.outlier_prior, dt), jnp.full((m,), params.outlier_prior, dt),
-        params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
+    log_p_nm = annealing.point_log_affinity(fx_nd, y_md, params.temp_final)
+    sk = annealing.soft_correspondence(log_p_nm, x_mask_n, y_mask_m, params.outlier_prior,
+                                       params.outlier_frac, sinkhorn_iters)
     targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, x_mask_n)
     return tps.solve_tps_system(system, targ_nd, wt_n, params.bend_final)
 

@@ -29,7 +29,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from tpsn_jax._src import anneal, assign, kernels, tps, validate
+from tpsn_jax._src import anneal, annealing, kernels, tps, validate
 from tpsn_jax._src.linalg import homogeneous, mm
 
 
@@ -107,10 +107,9 @@ def refit_on_full_clouds(f: tps.ThinPlateSpline, x_nd, y_md, *, temp, bend, outl
     n, d = x_nd.shape
     m = y_md.shape[0]
     dt = x_nd.dtype
-    log_p_nm = -kernels.pairwise_sqdist(f(x_nd), y_md) / (2.0 * temp)
-    sk = assign.outlier_sinkhorn_full(log_p_nm, jnp.full((n,), outlier_prior, dt),
-                                      jnp.full((m,), outlier_prior, dt), outlier_frac,
-                                      sinkhorn_iters, jnp.ones(n, bool), jnp.ones(m, bool))
+    log_p_nm = annealing.point_log_affinity(f(x_nd), y_md, temp)
+    sk = annealing.soft_correspondence(log_p_nm, jnp.ones(n, bool), jnp.ones(m, bool),
+                                       outlier_prior, outlier_frac, sinkhorn_iters)
     targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, jnp.ones(n, bool))
     ctrl_sd = f.ctrl_nd
     s = ctrl_sd.shape[0]

@@ -80,7 +80,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tpsn_jax._src import anneal, dtw, kernels, tps, validate
+from tpsn_jax._src import anneal, annealing, dtw, kernels, tps, validate
 from tpsn_jax._src.linalg import homogeneous, loglinspace, lu_solve_square, mm
 
 MODES = ("trajectory_aware", "ablated", "single_demo")
@@ -344,10 +344,10 @@ def _e_step(x_nd, x_mask_n, fx_nd, y_md, y_mask_m, gy_md, temp, rpm, sinkhorn_it
     dt = x_nd.dtype
     n_valid = jnp.sum(x_mask_n.astype(dt))
     m_valid = jnp.sum(y_mask_m.astype(dt))
-    num_nm = (kernels.pairwise_sqdist(fx_nd, y_md) / n_valid
-              + kernels.pairwise_sqdist(x_nd, gy_md) / m_valid)
-    log_p_nm = -num_nm / (2.0 * temp * (1.0 / n_valid + 1.0 / m_valid))
-    sk = anneal._sinkhorn(log_p_nm, rpm, x_mask_n, y_mask_m, sinkhorn_iters)
+    log_p_nm = annealing.point_log_affinity(fx_nd, y_md, temp, x_nd=x_nd, gy_md=gy_md,
+                                            n_valid=n_valid, m_valid=m_valid)
+    sk = annealing.soft_correspondence(log_p_nm, x_mask_n, y_mask_m, rpm.outlier_prior,
+                                       rpm.outlier_frac, sinkhorn_iters)
     targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, x_mask_n)
     targ_md, wt_m = anneal.forward_targets(sk.corr_nm.T, x_nd, y_mask_m)
     return targ_nd, wt_n, targ_md, wt_m

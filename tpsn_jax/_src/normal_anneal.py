@@ -72,7 +72,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from tpsn_jax._src import anneal, assign, kernels, normals, tps, validate
+from tpsn_jax._src import anneal, annealing, kernels, normals, tps, validate
 from tpsn_jax._src.linalg import einsum, loglinspace, mm
 
 
@@ -138,7 +138,6 @@ def normal_targets(f, x_sites_kd, x_dirs_kd, y_sites_ld, y_dirs_ld, temp, normal
       ``(q_kl, target_kd, resultant_k, alpha_k, col_error)``: unit targets
       ``r_k / |r_k|`` and resultant lengths ``|r_k|`` (see the module docstring).
     """
-    k = x_sites_kd.shape[0]
     dt = x_sites_kd.dtype
     tiny = jnp.finfo(dt).tiny
     ju_kd = directional_jacobian(f, x_sites_kd, x_dirs_kd)
@@ -152,11 +151,9 @@ def normal_targets(f, x_sites_kd, x_dirs_kd, y_sites_ld, y_dirs_ld, temp, normal
     if sign_invariant:
         dist_kl = jnp.minimum(dist_kl, kernels.pairwise_sqdist(-uhat_kd, y_dirs_ld))
     logits = log_prior_kl - dist_kl / (2.0 * normal_temp)
-    l = y_sites_ld.shape[0]
-    sk = assign.outlier_sinkhorn_full(
-        logits, jnp.full((k,), nparams.normal_outlier_prior, dt),
-        jnp.full((l,), nparams.normal_outlier_prior, dt), nparams.normal_outlier_frac,
-        sinkhorn_iters, x_nmask_k, y_nmask_l)
+    sk = annealing.soft_correspondence(logits, x_nmask_k, y_nmask_l,
+                                       nparams.normal_outlier_prior,
+                                       nparams.normal_outlier_frac, sinkhorn_iters)
     q_kl = sk.corr_nm
     target_kd, resultant_k = unit_normal_targets(q_kl, uhat_kd, y_dirs_ld, sign_invariant)
     return q_kl, target_kd, resultant_k, alpha_k, sk.col_error
@@ -227,14 +224,14 @@ def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
     f0 = normals.affine_tpsn(x_nd, xs_kd, xu_kd, jnp.diag(scale_d), trans_d)
     system = normals.prepare_tpsn_system(x_nd, x_mask_n, xs_kd, xu_kd, x_nmask_k, params.rot_d)
 
-    def em_step(carry, bend, temp, ntemp, beta):
+    def em_step(carry, row):
+        bend, temp, ntemp, beta = row
         f = carry[0]
         c_Nd = jnp.concatenate([f.w_nd, f.v_kd])
         fx_nd = tps.apply_functionals(system, c_Nd, f.aff_Dd)[:n]
-        log_p = -kernels.pairwise_sqdist(fx_nd, y_md) / (2.0 * temp)
-        sk = assign.outlier_sinkhorn_full(log_p, jnp.full((n,), params.outlier_prior, dt),
-                                          jnp.full((y_md.shape[0],), params.outlier_prior, dt),
-                                          params.outlier_frac, sinkhorn_iters, x_mask_n, y_mask_m)
+        log_p = annealing.point_log_affinity(fx_nd, y_md, temp)
+        sk = annealing.soft_correspondence(log_p, x_mask_n, y_mask_m, params.outlier_prior,
+                                           params.outlier_frac, sinkhorn_iters)
         targ_nd, wt_n = anneal.forward_targets(sk.corr_nm, y_md, x_mask_n)
         alpha_k = None
         if normal_scale == "point_fit":  # eq. 13 with f~ the point-only fit of this step
@@ -254,23 +251,21 @@ def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
         cost = _tpsn_cost(system, f, targ_nd, wt_n, vt_kd, nwt_k, bend, params.rot_d)
         return (f, sk.corr_nm, q_kl, cost, sk.col_error, nerr)
 
-    def outer(carry, sched):
-        bend, temp, ntemp, beta = sched
-        carry = jax.lax.fori_loop(0, em_iter, lambda _, c: em_step(c, bend, temp, ntemp, beta),
-                                  carry)
+    def record(carry, row):
+        bend, temp, ntemp, beta = row
         f = carry[0]
         len_k = safe_norm(tps.apply_functionals(system, jnp.concatenate([f.w_nd, f.v_kd]),
                                                 f.aff_Dd)[n:])
         big = jnp.asarray(jnp.finfo(dt).max, dt)
         lengths = jnp.stack([jnp.min(jnp.where(x_nmask_k, len_k, big)),
                              jnp.max(jnp.where(x_nmask_k, len_k, -big))])
-        return carry, TPSNTrace(temp, bend, ntemp, beta, carry[3], carry[4], carry[5], lengths)
+        return TPSNTrace(temp, bend, ntemp, beta, carry[3], carry[4], carry[5], lengths)
 
-    if remat:  # hook for tpsn_jax._src.implicit (memory-light reverse mode)
-        outer = jax.checkpoint(outer)
     init = (f0, jnp.zeros((n, y_md.shape[0]), dt), jnp.zeros((k, ys_ld.shape[0]), dt),
             jnp.zeros((4,), dt), jnp.zeros((), dt), jnp.zeros((), dt))
-    (f, corr, q, cost, _, _), trace = jax.lax.scan(outer, init, (bends_t, temps_t, ntemps_t, betas_t))
+    (f, corr, q, cost, _, _), trace = annealing.anneal(
+        em_step, init, (bends_t, temps_t, ntemps_t, betas_t), em_iter=em_iter, record=record,
+        remat=remat)
     return anneal.RegistrationResult(f, None, corr, cost, trace, q)
 
 
