@@ -21,7 +21,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from tpsn_jax.sim import erasing  # noqa: E402
+from tpsn_jax.sim import erasing_experiment  # noqa: E402
 
 
 def main(argv=None):
@@ -31,10 +31,10 @@ def main(argv=None):
                                                       "results", "force"))
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
-    summary = erasing.run_experiment("quick" if args.quick else "full", args.out,
+    summary = erasing_experiment.run_experiment("quick" if args.quick else "full", args.out,
                                      progress=lambda s: print("  " + s, flush=True))
     print(f"finished in {time.perf_counter() - t0:.0f} s")
-    print(erasing.table_markdown(summary))
+    print(erasing_experiment.table_markdown(summary))
 
 
 if __name__ == "__main__":

@@ -7,54 +7,61 @@ import jax
 import numpy as np
 import pytest
 
-from tpsn_jax.sim import erasing, model
+from tpsn_jax.sim import erasing_control, erasing_demos, erasing_experiment, erasing_rollout
+from tpsn_jax.sim import erasing_scene, kinematics, model
 
 pytestmark = pytest.mark.timeout(600)
 
 BUCKET = 5
-TOY_SCENES = erasing.EXPERIMENT_SCENES["toy"]
+TOY_SCENES = erasing_experiment.EXPERIMENT_SCENES["toy"]
 
 
 @pytest.fixture(scope="module")
-def demos():
-    return erasing.record_demonstrations(bucket=BUCKET)
+def scene():
+    return erasing_scene.build_model()
 
 
 @pytest.fixture(scope="module")
-def comparison(demos):
-    return erasing.compare(demos, TOY_SCENES, bucket=BUCKET)
+def demos(scene):
+    return erasing_demos.record_demonstrations(bucket=BUCKET, model=scene)
+
+
+@pytest.fixture(scope="module")
+def comparison(demos, scene):
+    return erasing_experiment.compare(demos, TOY_SCENES, bucket=BUCKET, model=scene)
 
 
 def test_shipped_model_matches_the_generator_and_copies_the_insertion_arm():
     from mujoco import mjx
 
-    assert erasing.model_path().read_text() == erasing.build_mjcf()
-    arm = erasing._arm_block()
+    assert erasing_scene.model_path().read_text() == erasing_scene.build_mjcf()
+    arm = erasing_scene._arm_block()
     assert arm in model.build_mjcf()  # the kinematic chain is the insertion model's, verbatim
-    m = erasing.load_model()
+    m = erasing_scene.load_model()
     assert (m.nq, m.nv, m.nu) == (7, 7, 7)
     mjx.put_model(m)
+    assert kinematics.arm_chain(m) == kinematics.pr2_chain()
 
 
 def test_commanded_demos_follow_the_board_and_bad_input_is_rejected():
-    poses, length = erasing.commanded_poses(erasing.DEMO_SPECS[0])
-    assert poses.shape == (erasing.N_WAYPOINTS, 4, 4) and 0 < length <= erasing.N_WAYPOINTS
-    np.testing.assert_allclose(poses[:, :3, :3], np.broadcast_to(erasing.DOWN, (len(poses), 3, 3)))
-    touch = erasing.tool_height_for_contact(erasing.BOARD_TOP)
+    poses, length = erasing_demos.commanded_poses(erasing_demos.DEMO_SPECS[0])
+    assert poses.shape == (erasing_demos.N_WAYPOINTS, 4, 4) and 0 < length <= erasing_demos.N_WAYPOINTS
+    np.testing.assert_allclose(poses[:, :3, :3], np.broadcast_to(erasing_demos.DOWN, (len(poses), 3, 3)))
+    touch = erasing_demos.tool_height_for_contact(erasing_scene.BOARD_TOP)
     lowest = poses[:, 2, 3].min()
-    np.testing.assert_allclose(lowest, touch - erasing.DEMO_SPECS[0].depth, atol=1e-12)
+    np.testing.assert_allclose(lowest, touch - erasing_demos.DEMO_SPECS[0].depth, atol=1e-12)
     with pytest.raises(ValueError, match="n_waypoints"):
-        erasing.commanded_poses(erasing.DEMO_SPECS[1], n_waypoints=40)
+        erasing_demos.commanded_poses(erasing_demos.DEMO_SPECS[1], n_waypoints=40)
     with pytest.raises(ValueError, match="scenes"):
-        erasing.compare(None, [])
+        erasing_experiment.compare(None, [])
     with pytest.raises(ValueError, match=r"scenes\[1\].board_offset"):
-        erasing.compare(None, [(0.03, (0, 0, 0)), (0.03, (0, 0))])
+        erasing_experiment.compare(None, [(0.03, (0, 0, 0)), (0.03, (0, 0))])
     with pytest.raises(ValueError, match=r"scenes\[0\].grasp_height"):
-        erasing.compare(None, [(float("nan"), (0, 0, 0))])
+        erasing_experiment.compare(None, [(float("nan"), (0, 0, 0))])
     with pytest.raises(ValueError, match="mode"):
-        erasing.run_experiment("huge", "unused")
+        erasing_experiment.run_experiment("huge", "unused")
     with pytest.raises(ValueError, match="bucket"):
-        erasing._pad_batch(np.zeros((6, 2)), 5)
+        erasing_rollout.pad_batch(np.zeros((6, 2)), 5)
 
 
 def _metrics_reference(force, pos, rot, marks, threshold):
@@ -64,8 +71,8 @@ def _metrics_reference(force, pos, rot, marks, threshold):
     for f, p, r in zip(force, pos, rot):
         for j, mk in enumerate(marks):
             local = r.T @ (mk - p)
-            if (f > threshold and abs(local[1]) <= erasing.ERASER_HALF[1]
-                    and abs(local[2]) <= erasing.ERASER_HALF[2]):
+            if (f > threshold and abs(local[1]) <= erasing_scene.ERASER_HALF[1]
+                    and abs(local[2]) <= erasing_scene.ERASER_HALF[2]):
                 erased[j] = True
         frac.append(erased.mean())
     return np.array(frac), erased
@@ -73,26 +80,26 @@ def _metrics_reference(force, pos, rot, marks, threshold):
 
 def test_erasing_metrics_match_a_numpy_loop():
     rng = np.random.default_rng(0)
-    steps, marks = 40, erasing.marks()
+    steps, marks = 40, erasing_scene.marks()
     force = rng.uniform(0.0, 8.0, steps)
-    pos = np.stack([np.full(steps, erasing.PATH_X), np.linspace(-0.05, -0.22, steps),
-                    np.full(steps, erasing.BOARD_TOP + 0.015)], axis=1)
+    pos = np.stack([np.full(steps, erasing_scene.PATH_X), np.linspace(-0.05, -0.22, steps),
+                    np.full(steps, erasing_scene.BOARD_TOP + 0.015)], axis=1)
     pos[:, :2] += rng.normal(0.0, 0.02, (steps, 2))
     ang = rng.normal(0.0, 0.3, steps)  # yaw about the vertical
     rot = np.stack([np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-                    @ erasing.DOWN for a in ang])
-    want_t, want = _metrics_reference(force, pos, rot, marks, erasing.FORCE_THRESHOLD)
-    got_t, got = jax.jit(erasing.erasing_metrics)(*(np.asarray(a, np.float32)
+                    @ erasing_demos.DOWN for a in ang])
+    want_t, want = _metrics_reference(force, pos, rot, marks, erasing_rollout.FORCE_THRESHOLD)
+    got_t, got = jax.jit(erasing_rollout.erasing_metrics)(*(np.asarray(a, np.float32)
                                                     for a in (force, pos, rot, marks)))
     np.testing.assert_array_equal(np.asarray(got), want)
     np.testing.assert_allclose(np.asarray(got_t), want_t, atol=1e-6)
     assert 0 < want.mean() < 1  # the case is not trivial
     # batched (vmap) equals one at a time
     batch = [np.stack([a, a[::-1]]).astype(np.float32) for a in (force, pos, rot)]
-    got_bt, got_b = jax.vmap(erasing.erasing_metrics, in_axes=(0, 0, 0, None))(
+    got_bt, got_b = jax.vmap(erasing_rollout.erasing_metrics, in_axes=(0, 0, 0, None))(
         *batch, marks.astype(np.float32))
     rev_t, rev = _metrics_reference(force[::-1], pos[::-1], rot[::-1], marks,
-                                    erasing.FORCE_THRESHOLD)
+                                    erasing_rollout.FORCE_THRESHOLD)
     np.testing.assert_array_equal(np.asarray(got_b), np.stack([want, rev]))
     np.testing.assert_allclose(np.asarray(got_bt), np.stack([want_t, rev_t]), atol=1e-6)
 
@@ -104,8 +111,8 @@ def test_replaying_each_demo_in_its_own_scene_erases_and_forces_are_jt_consisten
         # steady wiping (middle third): the vertical wrench from the joint torques balances the
         # contact normal force the solver reports at the same steps
         steps = np.arange(length // 3, 2 * length // 3)
-        normal = demos.force[k, steps * erasing.STEPS_PER_WAYPOINT]
-        assert normal.min() > erasing.FORCE_THRESHOLD
+        normal = demos.force[k, steps * erasing_scene.STEPS_PER_WAYPOINT]
+        assert normal.min() > erasing_rollout.FORCE_THRESHOLD
         np.testing.assert_allclose(-demos.forces[k, steps, 2], normal, rtol=0.15, atol=1.0)
     # pressing deeper presses harder
     depth = np.array([s.depth for s in demos.specs])
@@ -127,7 +134,7 @@ def test_learned_gains_are_finite_and_non_negative(demos, comparison):
     ff = np.median(comparison.mean_force[0, wipe, 2])
     demo_mean = np.mean([np.median(demos.forces[k, demos.lengths[k] // 3:2 * demos.lengths[k] // 3,
                                                 2]) for k in range(len(demos.specs))])
-    assert ff < -erasing.FORCE_THRESHOLD
+    assert ff < -erasing_rollout.FORCE_THRESHOLD
     np.testing.assert_allclose(ff, demo_mean, rtol=0.2)
 
 
@@ -138,7 +145,7 @@ def test_toy_batched_comparison_baseline_loses_contact_impedance_erases(comparis
     imp = comparison.erased[1::2]
     assert np.all(kin < 0.2), kin
     assert np.all(imp > 0.9), imp
-    assert np.all(comparison.force[0::2].max(axis=1) < erasing.FORCE_THRESHOLD)
+    assert np.all(comparison.force[0::2].max(axis=1) < erasing_rollout.FORCE_THRESHOLD)
     assert comparison.erased_t.shape == comparison.force.shape
     assert np.all(np.diff(comparison.erased_t, axis=1) >= 0)  # erased marks stay erased
 
@@ -157,7 +164,7 @@ def test_cli_erase_toy_writes_the_table_figure_and_json(demos, tmp_path, capsys)
 @pytest.mark.slow
 def test_full_experiment_baseline_fails_and_impedance_erases_when_the_eraser_is_held_higher(
         tmp_path):
-    summary = erasing.run_experiment("full", str(tmp_path))
+    summary = erasing_experiment.run_experiment("full", str(tmp_path))
     rows = summary["episodes"]
     assert all(r["finite"] for r in rows)
     for r in rows:

@@ -16,10 +16,16 @@ def demo():
 
 
 @pytest.fixture(scope="module")
-def rollout(demo):
+def scene():
+    return insertion.build_model()
+
+
+@pytest.fixture(scope="module")
+def rollout(demo, scene):
     """One compiled batch of 3 episodes, reused by every physics test."""
     def run(poses_b, offsets_b):
-        out, _, ik_err = insertion.execute_jit(jnp.asarray(poses_b, jnp.float32),
+        out, _, ik_err = insertion.execute_jit(scene.mjx, scene.chain,
+                                               jnp.asarray(poses_b, jnp.float32),
                                                jnp.asarray(offsets_b, jnp.float32),
                                                grasp_step=demo.grasp_step)
         return jax.tree.map(np.asarray, out), np.asarray(ik_err)
@@ -123,16 +129,19 @@ def test_demo_is_a_rotation_trajectory_with_a_180_degree_roll(demo):
     np.testing.assert_allclose(rot[-1], np.diag([1.0, -1.0, -1.0]), atol=1e-9)
 
 
-def test_ik_reaches_targets_within_limits(demo):
+def test_ik_reaches_targets_within_limits(demo, scene):
+    from tpsn_jax.sim import kinematics
+
     poses = jnp.asarray(demo.poses, jnp.float32)
-    q, perr, rerr = jax.jit(insertion.inverse_kinematics)(poses)
+    ik = jax.jit(insertion.inverse_kinematics, static_argnums=0)
+    q, perr, rerr = ik(scene.chain, poses)
     assert float(jnp.max(perr)) < 1e-3 and float(jnp.max(rerr)) < 1e-2
-    lo, hi = insertion.joint_limits()
+    lo, hi = kinematics.joint_limits(scene.chain)
     q = np.asarray(q)
     assert np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)
     # an unreachable target (2 m away) is approached, never leaves the limits
     far = poses.at[:, 0, 3].add(2.0)
-    q_far, perr_far, _ = jax.jit(insertion.inverse_kinematics)(far)
+    q_far, perr_far, _ = ik(scene.chain, far)
     assert float(jnp.min(perr_far)) > 0.5
     assert np.all(np.asarray(q_far) >= lo - 1e-6) and np.all(np.asarray(q_far) <= hi + 1e-6)
 
@@ -181,16 +190,18 @@ def test_chain_kinematics_equal_mujoco_site_pose_and_jacobian():
     from tpsn_jax.sim import kinematics
 
     m = model.load_model()
+    chain = kinematics.arm_chain(m)
+    assert chain == kinematics.pr2_chain() and hash(chain) == hash(kinematics.pr2_chain())
     d = mujoco.MjData(m)
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
-    lo, hi = kinematics.joint_limits()
+    lo, hi = kinematics.joint_limits(chain)
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
         for _ in range(4):
             q = rng.uniform(np.maximum(lo, -3.0), np.minimum(hi, 3.0))
             d.qpos[:7] = q
             mujoco.mj_forward(m, d)
-            pos, rot, jac = kinematics.tool_pose_and_jacobian(jnp.asarray(q))
+            pos, rot, jac = kinematics.tool_pose_and_jacobian(chain, jnp.asarray(q))
             jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
             mujoco.mj_jacSite(m, d, jp, jr, site)
             np.testing.assert_allclose(pos, d.site_xpos[site], atol=1e-12)
@@ -212,7 +223,7 @@ def test_servo_controls_interpolate_waypoints_with_velocity_feed_forward():
     np.testing.assert_allclose(ctrl[:, -1], q[:, -1], atol=1e-12)  # no feed-forward at the end
 
 
-def test_c_mujoco_backend_agrees_with_mjx_on_the_same_joint_targets(demo, rollout):
+def test_c_mujoco_backend_agrees_with_mjx_on_the_same_joint_targets(demo, rollout, scene):
     """Same scene, controller and checks; contact code differs slightly (C vs MJX)."""
     from tpsn_jax.sim import mujoco_physics
 
@@ -223,8 +234,9 @@ def test_c_mujoco_backend_agrees_with_mjx_on_the_same_joint_targets(demo, rollou
     poses = np.stack([demo.poses, shifted, wrong])
     offsets = np.zeros((3, 3))
     mjx_out, _ = rollout(poses, offsets)
-    q, _, _ = jax.jit(jax.vmap(insertion.inverse_kinematics))(jnp.asarray(poses, jnp.float32))
-    c_out = mujoco_physics.simulate_batch(np.asarray(q), offsets, demo.grasp_step)
+    ik = jax.jit(jax.vmap(lambda p: insertion.inverse_kinematics(scene.chain, p)))
+    q, _, _ = ik(jnp.asarray(poses, jnp.float32))
+    c_out = mujoco_physics.simulate_batch(scene.mj, np.asarray(q), offsets, demo.grasp_step)
     assert c_out.success.tolist() == mjx_out.success.tolist() == [True, False, False]
     assert c_out.reason.tolist() == mjx_out.reason.tolist()
     assert c_out.grasped.tolist() == [True, True, False]
@@ -232,12 +244,40 @@ def test_c_mujoco_backend_agrees_with_mjx_on_the_same_joint_targets(demo, rollou
     np.testing.assert_allclose(c_out.needle_pos[0], mjx_out.needle_pos[0], atol=2e-3)
     assert np.all(c_out.peak_speed < insertion.MAX_SPEED) and np.all(c_out.finite)
     with pytest.raises(ValueError, match="grasp_step"):
-        mujoco_physics.simulate_batch(np.asarray(q), offsets, 10 ** 6)
+        mujoco_physics.simulate_batch(scene.mj, np.asarray(q), offsets, 10 ** 6)
     # a corrupted trajectory and a blow-up (a huge joint target jump) are non-finite episodes,
     # as in MJX, not silently reset by MuJoCo
     bad = np.asarray(q).copy()
     bad[0, 30:, 0] = np.nan
     bad[1, 40:, 1] += 1e6
-    out = mujoco_physics.simulate_batch(bad[:2], offsets[:2], demo.grasp_step)
+    out = mujoco_physics.simulate_batch(scene.mj, bad[:2], offsets[:2], demo.grasp_step)
     assert not out.finite.any() and not out.success.any()
     assert insertion.failure_reason(out) == ["blow-up: non-finite state"] * 2
+
+
+def test_a_batched_model_field_under_vmap_equals_a_loop_of_single_rollouts(demo, scene):
+    """The MJX model is an argument: joint damping batched by ``vmap`` equals one run per value.
+
+    The first second of the demo (grasp, lift: no sliding contact, so no chaos that would
+    amplify the rounding differences between a batched and an unbatched program).
+    """
+    q, _, _ = jax.jit(insertion.inverse_kinematics, static_argnums=0)(
+        scene.chain, jnp.asarray(demo.poses[:20], jnp.float32))
+    dampings = jnp.stack([scene.mjx.dof_damping * s for s in (0.25, 4.0)])
+    offset = jnp.zeros(3, jnp.float32)
+
+    def one(damping):
+        return insertion.simulate(scene.mjx.replace(dof_damping=damping), q, offset,
+                                  demo.grasp_step)
+
+    batched = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(dampings))
+    single = jax.jit(one)
+    looped = [jax.tree.map(np.asarray, single(d)) for d in dampings]
+    for i, out in enumerate(looped):
+        for field in ("grasped", "finite", "reason", "needle_pos", "needle_rot", "peak_speed"):
+            np.testing.assert_allclose(getattr(batched, field)[i], getattr(out, field),
+                                       rtol=1e-5, atol=1e-5, err_msg=field)
+    assert np.all(batched.finite) and np.all(batched.grasped)
+    # the field took effect: the damping changes how fast the arm moves and where the needle is
+    assert abs(batched.peak_speed[0] - batched.peak_speed[1]) > 1e-3
+    assert np.max(np.abs(batched.needle_pos[0] - batched.needle_pos[1])) > 1e-5

@@ -185,15 +185,16 @@ def _insertion(args) -> int:
 
 
 def _erase(args) -> int:
-    from tpsn_jax.sim import erasing
+    from tpsn_jax.sim import erasing_experiment
 
     mode = "toy" if args.toy else ("quick" if args.quick else "full")
     _enable_compilation_cache()
     print(f"tpsn-jax erase: {mode} mode; results in {args.out}")
     t0 = time.perf_counter()
-    summary = erasing.run_experiment(mode, args.out, progress=lambda s: print("  " + s))
+    summary = erasing_experiment.run_experiment(mode, args.out,
+                                                progress=lambda s: print("  " + s))
     print(f"\nfinished in {time.perf_counter() - t0:.0f} s\n")
-    print(erasing.table_markdown(summary))
+    print(erasing_experiment.table_markdown(summary))
     print(f"\noutputs: {', '.join(sorted(os.listdir(args.out)))}")
     return 0
 

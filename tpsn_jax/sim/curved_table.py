@@ -425,13 +425,13 @@ def _pr2_tool(pose_44):
                             pose_44[..., :3, 3:]], axis=-1)
 
 
-@jax.jit
-def _ik_errors(poses_b44, seeds_s7):
+@functools.partial(jax.jit, static_argnums=0)
+def _ik_errors(chain, poses_b44, seeds_s7):
     from tpsn_jax.sim import kinematics
 
     def one(pose, seed):
         target = jnp.concatenate([_pr2_tool(pose), jnp.eye(4, dtype=pose.dtype)[3:]], axis=0)
-        q, perr, rerr = kinematics.inverse_kinematics(target[None], seed, first_iters=300)
+        q, perr, rerr = kinematics.inverse_kinematics(chain, target[None], seed, first_iters=300)
         return perr[0], rerr[0]
 
     perr, rerr = jax.vmap(lambda p: jax.vmap(lambda s: one(p, s))(seeds_s7))(poses_b44)
@@ -440,14 +440,21 @@ def _ik_errors(poses_b44, seeds_s7):
     return take(perr), take(rerr)
 
 
-def pr2_reach(grasp_b44) -> dict:
+def pr2_reach(grasp_b44, chain=None) -> dict:
     """Whether the PR2 right arm reaches each grasp pose (best of :data:`IK_SEEDS`).
+
+    ``chain`` is the arm's :class:`~tpsn_jax.sim.kinematics.Chain` (default:
+    :func:`~tpsn_jax.sim.kinematics.pr2_chain`).
 
     Returns:
       dict of ``(B,)`` arrays: ``reach_pos_m``, ``reach_rot_deg``, ``reachable``.
     """
     poses = jnp.asarray(np.asarray(grasp_b44, np.float32))
-    perr, rerr = _ik_errors(poses, jnp.asarray(IK_SEEDS, jnp.float32))
+    if chain is None:
+        from tpsn_jax.sim import kinematics
+
+        chain = kinematics.pr2_chain()
+    perr, rerr = _ik_errors(chain, poses, jnp.asarray(IK_SEEDS, jnp.float32))
     perr, rdeg = np.asarray(perr), np.degrees(np.asarray(rerr))
     return dict(reach_pos_m=perr, reach_rot_deg=rdeg,
                 reachable=(perr <= IK_POS_TOL) & (rdeg <= IK_ROT_TOL_DEG))
@@ -550,9 +557,8 @@ def build_mjcf(task: str, table: cs.Table) -> str:
 """
 
 
-@functools.lru_cache(maxsize=64)
-def model(task: str, table: cs.Table):
-    """The compiled ``mujoco.MjModel`` of :func:`build_mjcf` (cached per table)."""
+def build_model(task: str, table: cs.Table):
+    """The compiled ``mujoco.MjModel`` of :func:`build_mjcf` for one table."""
     import mujoco
 
     return mujoco.MjModel.from_xml_string(build_mjcf(task, table))
@@ -670,10 +676,14 @@ def simulate(scenes, poses_bw44, close_index: int, *, nthread: Optional[int] = N
     t_start = time.perf_counter()
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(lambda msg: None)
+    built = {}  # one model per distinct table of this batch
     try:
         for lo in range(0, b, chunk):
             idx = list(range(lo, min(lo + chunk, b)))
-            models = [model(task, scenes[i].table) for i in idx]
+            for i in idx:
+                if scenes[i].table not in built:
+                    built[scenes[i].table] = build_model(task, scenes[i].table)
+            models = [built[scenes[i].table] for i in idx]
             datas = [mujoco.MjData(models[0]) for _ in range(nthread)]
             init = np.stack([initial_state(models[j], scenes[i], poses_bw44[i, 0])
                              for j, i in enumerate(idx)])

@@ -88,17 +88,18 @@ class EpisodeBatch(NamedTuple):
     backend: str = "mjx"
 
 
-def _execute_one(poses_w44, hole_offset_3, grasp_step, task):
+def _execute_one(mx, poses_w44, hole_offset_3, chain, grasp_step, task):
     """:func:`~tpsn_jax.sim.insertion.execute` for one episode (un-batched)."""
-    out = insertion.execute(poses_w44[None], hole_offset_3[None], grasp_step, task)
+    out = insertion.execute(mx, chain, poses_w44[None], hole_offset_3[None], grasp_step, task)
     return jax.tree.map(lambda a: a[0], out)
 
 
 @functools.lru_cache(maxsize=8)
-def _sharded_execute(mesh, grasp_step: int, task: insertion.Task):
-    """One sharded episode program per (mesh, grasp step, task), reused by every method."""
-    return sharding.sharded_vmap(functools.partial(_execute_one, grasp_step=grasp_step,
-                                                   task=task), mesh)
+def _sharded_execute(mesh, chain, grasp_step: int, task: insertion.Task):
+    """One sharded episode program per (mesh, chain, grasp step, task) (the model replicated)."""
+    return sharding.sharded_vmap(functools.partial(_execute_one, chain=chain,
+                                                   grasp_step=grasp_step, task=task), mesh,
+                                 in_axes=(None, 0, 0))
 
 
 def test_observations(offsets, pad_shifts=None, task: insertion.Task = insertion.DEFAULT_TASK):
@@ -149,7 +150,8 @@ def registration_program(method: str, batch: int, hyper_keys, demo: insertion.De
 def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=None,
                  demo: Optional[insertion.Demonstration] = None, mesh=None,
                  fixed: Optional[dict] = None, backend: str = "auto",
-                 chunk: Optional[int] = None, program=None) -> EpisodeBatch:
+                 chunk: Optional[int] = None, program=None,
+                 model: Optional[insertion.SceneModel] = None) -> EpisodeBatch:
     """Runs one episode per offset (and per row of batched hyper-parameters).
 
     Args:
@@ -171,12 +173,15 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
       program: a :func:`registration_program` for this method, batch size and
         hyper-parameter names (single device only); its compile time is then
         not counted here.
+      model: the scene's :class:`~tpsn_jax.sim.insertion.SceneModel` for
+        ``demo.task`` (default: ``insertion.build_model(demo.task)``).
 
     Returns:
       :class:`EpisodeBatch`.
     """
     demo = insertion.demonstration() if demo is None else demo
     task = demo.task
+    model = insertion.build_model(task) if model is None else model
     offsets = np.asarray(offsets, float)
     b = len(offsets)
     hyper = {k: np.broadcast_to(np.asarray(v, np.float32), (b,)) for k, v in (hyper or {}).items()}
@@ -201,8 +206,9 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
     t0 = time.perf_counter()
     warped = unpad(jax.block_until_ready(reg_c(*placed)), b)
     timings["register_run"] = time.perf_counter() - t0
-    outcome, ik_err, exe_t = execute_episodes(np.asarray(warped), hole_offsets, demo.grasp_step,
-                                              task, backend=backend, mesh=mesh, chunk=chunk)
+    outcome, ik_err, exe_t = execute_episodes(model, np.asarray(warped), hole_offsets,
+                                              demo.grasp_step, task, backend=backend, mesh=mesh,
+                                              chunk=chunk)
     timings.update(exe_t)
     steps = demo.poses.shape[0] * insertion.STEPS_PER_WAYPOINT
     holes = np.asarray(scene_model.RIGHT_PAD_CENTRE, float) + hole_offsets
@@ -235,22 +241,37 @@ def _pad_rows(a, size):
     return np.concatenate([a, np.repeat(a[-1:], size - a.shape[0], axis=0)]) if size > len(a) else a
 
 
-_ik_batch = jax.jit(jax.vmap(insertion.inverse_kinematics))
+_PROGRAMS: dict = {}  # compiled IK / episode programs by chunk shape and static model structure
 
 
-@functools.lru_cache(maxsize=16)
-def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh):
-    """One compiled IK (+ MJX physics) program per chunk shape, shared by every method."""
+def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh, chain, mx):
+    """One compiled IK (+ MJX physics) program per chunk and model shape, shared by every method.
+
+    Returns ``(program, compiled_now)``; the key holds the ``mjx.Model``'s tree
+    structure (its static fields included), not its arrays, which are an
+    argument of the MJX program.
+    """
+    key = (kind, chunk, n_way, grasp_step, task, mesh, chain,
+           jax.tree.structure(mx) if kind == "mjx" else None)
+    if key in _PROGRAMS:
+        return _PROGRAMS[key], False
     poses = jax.ShapeDtypeStruct((chunk, n_way, 4, 4), jnp.float32)
     offs = jax.ShapeDtypeStruct((chunk, 3), jnp.float32)
     if kind == "ik":
-        return _ik_batch.lower(poses).compile()
-    if mesh is None:
-        return insertion.execute_jit.lower(poses, offs, grasp_step=grasp_step, task=task).compile()
-    return _sharded_execute(mesh, grasp_step, task)
+        ik = jax.jit(jax.vmap(functools.partial(insertion.inverse_kinematics, chain)))
+        program = ik.lower(poses).compile()
+    elif mesh is None:
+        program = insertion.execute_jit.lower(mx, chain, poses, offs, grasp_step=grasp_step,
+                                              task=task).compile()
+    else:
+        program = _sharded_execute(mesh, chain, grasp_step, task)
+    if len(_PROGRAMS) >= 16:
+        _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    _PROGRAMS[key] = program
+    return program, True
 
 
-def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
+def execute_episodes(model: insertion.SceneModel, warped_bw44, hole_offsets_b3, grasp_step: int,
                      task: insertion.Task = insertion.DEFAULT_TASK, *, backend: str = "auto",
                      mesh=None, chunk: Optional[int] = None):
     """IK and physics for a batch of warped tool trajectories, in fixed-size chunks.
@@ -259,6 +280,8 @@ def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
     episode), so one compiled program serves every batch and method.
 
     Args:
+      model: the scene's :class:`~tpsn_jax.sim.insertion.SceneModel`
+        (:func:`~tpsn_jax.sim.insertion.build_model` of ``task``).
       warped_bw44: ``(B, W, 4, 4)`` warped tool poses.
       hole_offsets_b3: ``(B, 3)`` right-pad displacements (m).
       grasp_step: physics step of the grasp.
@@ -284,10 +307,9 @@ def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
         chunk = -(-chunk // n_dev) * n_dev
     timings = {"execute_compile": 0.0, "execute_run": 0.0}
     t0 = time.perf_counter()
-    key = ("ik" if backend == "mujoco" else "mjx", chunk, n_way, grasp_step, task, mesh)
-    hit = _compiled.cache_info().hits
-    program = _compiled(*key)
-    if _compiled.cache_info().hits == hit:
+    program, compiled = _compiled("ik" if backend == "mujoco" else "mjx", chunk, n_way,
+                                  grasp_step, task, mesh, model.chain, model.mjx)
+    if compiled:
         timings["execute_compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     outs, errs = [], []
@@ -297,10 +319,12 @@ def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
         o = _pad_rows(offsets[lo:lo + n], chunk)
         if backend == "mujoco":
             q, perr, _ = jax.block_until_ready(program(jnp.asarray(p)))
-            out = mujoco_physics.simulate_batch(np.asarray(q)[:n], o[:n], grasp_step, task)
+            out = mujoco_physics.simulate_batch(model.mj, np.asarray(q)[:n], o[:n], grasp_step,
+                                                task)
             errs.append(np.asarray(perr)[:n].max(axis=1))
         else:
-            out, _, perr = jax.block_until_ready(program(jnp.asarray(p), jnp.asarray(o)))
+            out, _, perr = jax.block_until_ready(program(model.mjx, jnp.asarray(p),
+                                                         jnp.asarray(o)))
             out = jax.tree.map(lambda a: np.asarray(a)[:n], out)
             errs.append(np.asarray(perr)[:n].max(axis=1))
         outs.append(out)

@@ -8,6 +8,8 @@ r"""The simulated PR2 needle-insertion task (seed 000 §V-B, Fig. 3-5).
   from the side on the left pad, roll it upside down while carrying it right,
   insert it into the hole; tool-frame waypoints interpolated at the 20 Hz
   control rate (positions linear, orientations slerp).
+* :func:`build_model` — the scene's MuJoCo / MJX models and the arm's chain,
+  passed to the rollouts and the IK below.
 * :func:`inverse_kinematics` — damped-least-squares IK on the arm's chain
   (:mod:`tpsn_jax.sim.kinematics`), joint limits enforced.
 * :func:`simulate` — MJX rollouts: position servos track the joint targets
@@ -71,7 +73,6 @@ tilted.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple
 
 import jax
@@ -366,41 +367,50 @@ def commanded_margins(poses_w44, grasp_index: int, hole_centre, task: Task = DEF
 # ---- MJX --------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=4)
-def _mjx_model(needle_half):
+class SceneModel(NamedTuple):
+    """The task's simulator models, built by :func:`build_model` and passed to every rollout.
+
+    Attributes:
+      mj: the ``mujoco.MjModel`` (C MuJoCo, :mod:`tpsn_jax.sim.mujoco_physics`).
+      mjx: the same model on the device (``mujoco.mjx.Model``, a pytree: a
+        rollout's model fields can be batched with ``vmap``).
+      chain: the arm's :class:`~tpsn_jax.sim.kinematics.Chain` (IK).
+    """
+
+    mj: object
+    mjx: object
+    chain: kinematics.Chain
+
+
+def build_model(task: Task = DEFAULT_TASK) -> SceneModel:
+    """The task's scene as a :class:`SceneModel` (the shipped file, or generated for its needle)."""
     from mujoco import mjx
 
-    m = scene.load_model(needle_half)
+    m = scene.load_model(task.needle_half)
     with jax.ensure_compile_time_eval():  # concrete arrays even when first called under jit
-        return m, mjx.put_model(m)
+        mx = mjx.put_model(m)
+    return SceneModel(m, mx, kinematics.arm_chain(m))
 
 
-def mjx_model(task: Task = DEFAULT_TASK):
-    """``(mj_model, mjx_model)`` of the task's scene (built once per process and needle)."""
-    return _mjx_model(task.needle_half)
-
-
-def _ids(task: Task = DEFAULT_TASK):
+def _ids(m):
+    """Ids of the tool site, palm and needle bodies in an ``MjModel`` or ``mjx.Model``."""
     import mujoco
+    from mujoco import mjx
 
-    m, _ = mjx_model(task)
-    return dict(tool=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool"),
-                palm=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "r_gripper_palm_link"),
-                needle=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "needle"))
-
-
-# the arm's kinematics (shared with every physics backend and the erasing task)
-joint_limits = kinematics.joint_limits
-tool_pose_and_jacobian = kinematics.tool_pose_and_jacobian
-_ik_solve = kinematics._ik_solve
+    return dict(tool=mjx.name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool"),
+                palm=mjx.name2id(m, mujoco.mjtObj.mjOBJ_BODY, "r_gripper_palm_link"),
+                needle=mjx.name2id(m, mujoco.mjtObj.mjOBJ_BODY, "needle"))
 
 
-def inverse_kinematics(poses_w44, q_seed=None, first_iters=150, iters=12):
+def inverse_kinematics(chain: kinematics.Chain, poses_w44, q_seed=None, first_iters=150,
+                       iters=12):
     """Joint targets for a tool-pose trajectory (:func:`tpsn_jax.sim.kinematics.inverse_kinematics`).
 
-    ``q_seed`` defaults to ``IK_SEED``.  Returns ``(q_w7, pos_err_w, rot_err_w)``.
+    ``chain`` is ``build_model(task).chain`` (static under ``jit``); ``q_seed``
+    defaults to ``IK_SEED``.  Returns ``(q_w7, pos_err_w, rot_err_w)``.
     """
-    return kinematics.inverse_kinematics(poses_w44, IK_SEED if q_seed is None else q_seed,
+    return kinematics.inverse_kinematics(chain, poses_w44,
+                                         IK_SEED if q_seed is None else q_seed,
                                          first_iters, iters)
 
 
@@ -502,10 +512,12 @@ def _quat_conj(q):
     return q * jnp.asarray([1.0, -1.0, -1.0, -1.0], q.dtype)
 
 
-def simulate(q_w7, hole_offset, grasp_step, task: Task = DEFAULT_TASK):
+def simulate(mx, q_w7, hole_offset, grasp_step, task: Task = DEFAULT_TASK):
     """One MJX episode: track joint waypoints, weld the needle at ``grasp_step``.
 
     Args:
+      mx: the task's ``mjx.Model`` (``build_model(task).mjx``); any of its
+        array fields may be batched by ``vmap``.
       q_w7: ``(W, 7)`` joint targets at the 20 Hz control rate (the episode
         lasts ``W * 10`` physics steps of 5 ms).
       hole_offset: ``(3,)`` displacement of the right pad from its demo pose.
@@ -517,8 +529,7 @@ def simulate(q_w7, hole_offset, grasp_step, task: Task = DEFAULT_TASK):
     """
     from mujoco import mjx
 
-    m, mx = mjx_model(task)
-    ids = _ids(task)
+    ids = _ids(mx)
     n_way = q_w7.shape[0]
     dt = q_w7.dtype
     kp = jnp.asarray([g[0] for g in scene.JOINT_GAINS.values()], dt)
@@ -526,10 +537,10 @@ def simulate(q_w7, hole_offset, grasp_step, task: Task = DEFAULT_TASK):
     qd_w7 = jnp.concatenate([jnp.diff(q_w7, axis=0), jnp.zeros((1, 7), dt)]) / CONTROL_DT
     hole = jnp.asarray(scene.RIGHT_PAD_CENTRE, dt) + hole_offset
 
-    d0 = mjx.make_data(m)
-    qpos0 = jnp.asarray(m.qpos0, dt).at[:7].set(q_w7[0])
+    d0 = mjx.make_data(mx)
+    qpos0 = jnp.asarray(mx.qpos0, dt).at[:7].set(q_w7[0])
     d0 = d0.replace(qpos=qpos0, mocap_pos=d0.mocap_pos.at[0].set(hole))
-    eq0 = jnp.asarray(m.eq_data, dt)
+    eq0 = jnp.asarray(mx.eq_data, dt)
 
     def step(carry, k):
         d, eq_data, grasped, peak = carry
@@ -573,17 +584,23 @@ def simulate(q_w7, hole_offset, grasp_step, task: Task = DEFAULT_TASK):
                    safe(pos), safe(rot), reason, safe(peak), safe(yaw))
 
 
-def execute(poses_bw44, hole_offsets_b3, grasp_step, task: Task = DEFAULT_TASK):
+def execute(mx, chain: kinematics.Chain, poses_bw44, hole_offsets_b3, grasp_step,
+            task: Task = DEFAULT_TASK):
     """IK then physics for a batch of warped tool trajectories (traceable; vmap inside).
+
+    Args:
+      mx, chain: ``build_model(task).mjx`` and ``.chain`` (``chain`` static).
+      poses_bw44: ``(B, W, 4, 4)`` tool poses; hole_offsets_b3: ``(B, 3)`` (m).
+      grasp_step, task: as in :func:`simulate` (static).
 
     Returns:
       ``(outcome, q_bw7, ik_pos_err_bw)``.
     """
     def one(poses, offset):
-        q_w, perr, _ = inverse_kinematics(poses)
-        return simulate(q_w, offset, grasp_step, task), q_w, perr
+        q_w, perr, _ = inverse_kinematics(chain, poses)
+        return simulate(mx, q_w, offset, grasp_step, task), q_w, perr
 
     return jax.vmap(one)(poses_bw44, hole_offsets_b3)
 
 
-execute_jit = jax.jit(execute, static_argnames=("grasp_step", "task"))
+execute_jit = jax.jit(execute, static_argnames=("chain", "grasp_step", "task"))

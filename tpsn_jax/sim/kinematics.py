@@ -1,7 +1,9 @@
 """Forward kinematics, Jacobian and damped-least-squares IK of the PR2 right arm, in JAX.
 
-The chain is read once from the shipped MuJoCo scene (generated from the PR2
-facts by :func:`tpsn_jax.sim.model.build_mjcf`): seven hinge joints whose body
+The chain (:class:`Chain`, :func:`arm_chain`) is read from a MuJoCo model of
+a scene with the arm (generated from the PR2 facts by
+:func:`tpsn_jax.sim.model.build_mjcf`) and passed to every function here:
+seven hinge joints whose body
 frames carry no rotation at zero angle, so the tool pose is a product of
 translations and axis rotations.  The Jacobian is the
 geometric one (``a_j x (p_tool - p_j)`` and ``a_j`` per hinge), the same
@@ -12,7 +14,7 @@ identical joint targets.
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -25,17 +27,49 @@ ARM_JOINTS = ("r_shoulder_pan_joint", "r_shoulder_lift_joint", "r_upper_arm_roll
               "r_wrist_roll_joint")
 
 
-@functools.lru_cache(maxsize=1)
-def chain():
-    """``(root (3,), offsets (7, 3), axes (7, 3), tool (3,), lower (7,), upper (7,))``, numpy.
+@dataclasses.dataclass(frozen=True)
+class Chain:
+    """The arm's kinematic chain (hashable: a static argument of compiled programs).
 
-    Read from the shipped MuJoCo model (the simulator's own numbers):
-    offsets are each joint body's origin in its parent frame, limits +-inf
-    for the continuous rolls.
+    Attributes (metres, unit axes; tuples of floats):
+      root: ``(3,)`` the first joint body's parent origin in the world.
+      offsets: ``(7, 3)`` each joint body's origin in its parent frame.
+      axes: ``(7, 3)`` joint axes in the joint bodies' frames.
+      tool: ``(3,)`` the tool site in the last body's frame.
+      lower, upper: ``(7,)`` joint limits (rad), +-inf for the continuous rolls.
+    """
+
+    root: tuple
+    offsets: tuple
+    axes: tuple
+    tool: tuple
+    lower: tuple
+    upper: tuple
+
+    def arrays(self):
+        """``(root, offsets, axes, tool, lower, upper)`` as float64 numpy arrays."""
+        return tuple(np.asarray(a, float) for a in (self.root, self.offsets, self.axes,
+                                                    self.tool, self.lower, self.upper))
+
+
+def _tuples(a):
+    a = np.asarray(a, float)
+    return tuple(float(v) for v in a) if a.ndim == 1 else tuple(_tuples(r) for r in a)
+
+
+def arm_chain(m) -> Chain:
+    """The right arm's :class:`Chain` read from a ``mujoco.MjModel`` holding it.
+
+    Works for every scene built on :func:`tpsn_jax.sim.model.build_mjcf`'s arm
+    (insertion, erasing): the simulator's own numbers, with the joints of
+    :data:`ARM_JOINTS` and the ``tool`` site.
+
+    Raises:
+      ValueError: if the arm is not a serial chain of unrotated hinge bodies
+        under an unrotated child of the world.
     """
     import mujoco
 
-    m = scene.load_model()
     bodies = [int(m.jnt_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)])
               for n in ARM_JOINTS]
     for i, b in enumerate(bodies):
@@ -50,8 +84,14 @@ def chain():
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
     lower = np.where(m.jnt_limited[joints], m.jnt_range[joints, 0], -np.inf)
     upper = np.where(m.jnt_limited[joints], m.jnt_range[joints, 1], np.inf)
-    return (np.array(m.body_pos[root_body]), np.array(m.body_pos[bodies]),
-            np.array(m.jnt_axis[joints]), np.array(m.site_pos[site]), lower, upper)
+    return Chain(_tuples(m.body_pos[root_body]), _tuples(m.body_pos[bodies]),
+                 _tuples(m.jnt_axis[joints]), _tuples(m.site_pos[site]), _tuples(lower),
+                 _tuples(upper))
+
+
+def pr2_chain() -> Chain:
+    """The :class:`Chain` of the shipped insertion scene (:func:`tpsn_jax.sim.model.load_model`)."""
+    return arm_chain(scene.load_model())
 
 
 def _axis_rotation(axis, angle):
@@ -62,13 +102,15 @@ def _axis_rotation(axis, angle):
     return eye + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
-def tool_pose_and_jacobian(q7):
+def tool_pose_and_jacobian(chain: Chain, q7):
     """Tool position ``(3,)``, rotation ``(3, 3)`` and ``(6, 7)`` geometric Jacobian at ``q7``.
+
+    ``chain`` is the arm (:func:`arm_chain`), ``q7`` the ``(7,)`` joint angles (rad).
 
     Rows 0-2 of the Jacobian are the tool point's linear velocity, rows 3-5
     the angular velocity (world frame), per unit joint velocity.
     """
-    root, offsets, axes, tool, _, _ = chain()
+    root, offsets, axes, tool, _, _ = chain.arrays()
     dt = q7.dtype
     rot = jnp.eye(3, dtype=dt)
     pos = jnp.asarray(root, dt)
@@ -85,9 +127,9 @@ def tool_pose_and_jacobian(q7):
     return tip, rot, jnp.concatenate([jp.T, a_j3.T], axis=0)
 
 
-def joint_limits():
-    """``(lower (7,), upper (7,))`` with +-inf for the continuous rolls."""
-    _, _, _, _, lo, hi = chain()
+def joint_limits(chain: Chain):
+    """``(lower (7,), upper (7,))`` of ``chain`` (rad), +-inf for the continuous rolls."""
+    _, _, _, _, lo, hi = chain.arrays()
     return lo, hi
 
 
@@ -97,11 +139,16 @@ def rotation_error(r, r_target):
                   + jnp.cross(r[:, 2], r_target[:, 2]))
 
 
-def _ik_solve(q0, target, n_iter, damping=0.03, max_step=0.25, rot_weight=0.3):
-    lo, hi = (jnp.asarray(a, q0.dtype) for a in joint_limits())
+def ik_solve(chain: Chain, q0, target, n_iter, damping=0.03, max_step=0.25, rot_weight=0.3):
+    """``n_iter`` damped-least-squares steps from ``q0`` towards a ``(4, 4)`` tool pose.
+
+    Steps are clipped to ``max_step`` rad and the joints to the limits; the
+    rotation error is weighted by ``rot_weight`` (m per rad).  Returns ``(7,)``.
+    """
+    lo, hi = (jnp.asarray(a, q0.dtype) for a in joint_limits(chain))
 
     def body(_, q):
-        pos, rot, jac = tool_pose_and_jacobian(q)
+        pos, rot, jac = tool_pose_and_jacobian(chain, q)
         err = jnp.concatenate([target[:3, 3] - pos,
                                rot_weight * rotation_error(rot, target[:3, :3])])
         jw = jac.at[3:].multiply(rot_weight)
@@ -112,10 +159,11 @@ def _ik_solve(q0, target, n_iter, damping=0.03, max_step=0.25, rot_weight=0.3):
     return jax.lax.fori_loop(0, n_iter, body, q0)
 
 
-def inverse_kinematics(poses_w44, q_seed, first_iters=150, iters=12):
+def inverse_kinematics(chain: Chain, poses_w44, q_seed, first_iters=150, iters=12):
     """Joint targets for a tool-pose trajectory (DLS, warm-started along the waypoints).
 
     Args:
+      chain: the arm (:func:`arm_chain`; static under ``jit``).
       poses_w44: ``(W, 4, 4)`` tool poses (robot frame, m).
       q_seed: ``(7,)`` start of the first solve.
       first_iters, iters: DLS iterations for the first / every later waypoint.
@@ -126,11 +174,11 @@ def inverse_kinematics(poses_w44, q_seed, first_iters=150, iters=12):
     """
     poses_w44 = jnp.asarray(poses_w44)
     q0 = jnp.asarray(q_seed, poses_w44.dtype)
-    q_first = _ik_solve(q0, poses_w44[0], first_iters)
+    q_first = ik_solve(chain, q0, poses_w44[0], first_iters)
 
     def step(q, target):
-        q = _ik_solve(q, target, iters)
-        pos, rot, _ = tool_pose_and_jacobian(q)
+        q = ik_solve(chain, q, target, iters)
+        pos, rot, _ = tool_pose_and_jacobian(chain, q)
         perr = jnp.linalg.norm(target[:3, 3] - pos)
         rerr = jnp.linalg.norm(rotation_error(rot, target[:3, :3]))
         return q, (q, perr, rerr)

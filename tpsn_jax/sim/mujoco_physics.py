@@ -46,18 +46,6 @@ def cpu_cores() -> int:
         return os.cpu_count() or 1
 
 
-
-@functools.lru_cache(maxsize=4)
-def _model(needle_half):
-    import mujoco
-
-    m = scene.load_model(needle_half)
-    ids = dict(tool=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool"),
-               palm=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "r_gripper_palm_link"),
-               needle=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "needle"))
-    return m, ids
-
-
 def servo_controls(q_bw7):
     """``(B, W * STEPS_PER_WAYPOINT, 7)`` servo targets of every physics step (numpy).
 
@@ -173,12 +161,13 @@ def _outcome_fn(task: insertion.Task):
     return jax.jit(outcome)
 
 
-def simulate_batch(q_bw7, hole_offsets_b3, grasp_step: int,
+def simulate_batch(m, q_bw7, hole_offsets_b3, grasp_step: int,
                    task: insertion.Task = insertion.DEFAULT_TASK, nthread: Optional[int] = None,
                    chunk: int = 256) -> insertion.Outcome:
     """C MuJoCo episodes for a batch of joint trajectories (numpy in, numpy out).
 
     Args:
+      m: the task's ``mujoco.MjModel`` (``insertion.build_model(task).mj``; not modified).
       q_bw7: ``(B, W, 7)`` joint targets at the 20 Hz control rate.
       hole_offsets_b3: ``(B, 3)`` displacements of the right pad (m).
       grasp_step: physics step of the grasp.
@@ -191,7 +180,7 @@ def simulate_batch(q_bw7, hole_offsets_b3, grasp_step: int,
     """
     import mujoco
 
-    m, ids = _model(task.needle_half)
+    ids = insertion._ids(m)
     q_bw7 = np.asarray(q_bw7, float)
     offsets = np.asarray(hole_offsets_b3, float)
     b = q_bw7.shape[0]

@@ -265,14 +265,17 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
 
 
 def evaluate(method: str, hyper: dict, offsets, pad_shifts=None, theta=None,
-             demo: Optional[insertion.Demonstration] = None, backend: str = "auto"):
+             demo: Optional[insertion.Demonstration] = None, backend: str = "auto",
+             model: Optional[insertion.SceneModel] = None):
     """Simulated rollouts of a setting: ``(success_b, outcome, timings)``.
 
     The same pipeline as :func:`tpsn_jax.sim.episodes.run_episodes` (register,
     warp the demo's poses, IK, physics on ``backend``), with optional learned
-    normal weights.
+    normal weights; ``model`` is the scene's
+    :class:`~tpsn_jax.sim.insertion.SceneModel` (default: built for ``demo.task``).
     """
     demo = insertion.demonstration() if demo is None else demo
+    model = insertion.build_model(demo.task) if model is None else model
     (ys, ss, vs), hole_offsets = episodes.test_observations(offsets, pad_shifts, demo.task)
     obs = tuple(jnp.asarray(a, jnp.float32) for a in (demo.points, demo.sites, demo.normals))
     poses = jnp.asarray(demo.poses, jnp.float32)
@@ -286,7 +289,7 @@ def evaluate(method: str, hyper: dict, offsets, pad_shifts=None, theta=None,
     t0 = time.perf_counter()
     warped = jax.block_until_ready(reg(ys, ss, vs))
     t1 = time.perf_counter()
-    outcome, _, _ = episodes.execute_episodes(np.asarray(warped), hole_offsets, demo.grasp_step,
-                                              demo.task, backend=backend)
+    outcome, _, _ = episodes.execute_episodes(model, np.asarray(warped), hole_offsets,
+                                              demo.grasp_step, demo.task, backend=backend)
     t2 = time.perf_counter()
     return outcome.success, outcome, dict(register_s=t1 - t0, execute_s=t2 - t1)
