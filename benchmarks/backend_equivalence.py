@@ -30,7 +30,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def run(mode: str):
-    grid_mode, methods = ("quick", None) if mode == "quick" else ("full", ["tps_rpm"])
+    grid_mode, methods = ("quick", None) if mode == "quick" else ("full", ["tps-rpm"])
     out = {}
     for backend in ("mujoco", "mjx"):
         t0 = time.perf_counter()

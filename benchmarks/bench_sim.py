@@ -35,7 +35,7 @@ def main():
         for b in (int(v) for v in args.batches.split(",")):
             offsets = np.linspace(0.0, 0.2, b)
             for call in ("first", "warm"):
-                res = episodes.run_episodes("tps_rpm", offsets, hp, fixed=dict(rot_coef=0.0),
+                res = episodes.run_episodes("tps-rpm", offsets, hp, fixed=dict(rot_coef=0.0),
                                             backend=backend, chunk=b)
                 t = res.timings
                 rows.append(dict(backend=res.backend, batch=b, call=call, **t,

@@ -27,6 +27,7 @@ import sys
 import numpy as np
 
 from tpsn_jax.sim import curved_table as ct
+from tpsn_jax.sim import methods as method_table
 from tpsn_jax._src import curved_scenes as cs
 
 TASKS = ("rope", "towel")
@@ -64,7 +65,7 @@ def save_episodes(result, out):
 
 def load_episodes(out, task):
     with gzip.open(os.path.join(out, f"episodes_{task}.json.gz")) as fh:
-        return json.loads(fh.read())
+        return method_table.canonical_names(json.loads(fh.read()))
 
 
 # ---- summaries -----------------------------------------------------------------------------------
@@ -96,7 +97,7 @@ def _rate(rows, key):
 
 
 def _methods(result):
-    return result.get("methods", list(ct.METHODS))
+    return result.get("methods", list(method_table.METHODS))
 
 
 def headline_summary(result):
@@ -253,7 +254,7 @@ def markdown(summary):
         for m in s["headline"]:
             h = s["headline"][m]
             lines.append(
-                f"| {ct.LABELS[m]} | {_f(h['angle_normal_tilted_deg'])} (max "
+                f"| {method_table.LABELS[m]} | {_f(h['angle_normal_tilted_deg'])} (max "
                 f"{_f(h['angle_normal_tilted_max_deg'])}) | {_f(h['angle_vertical_tilted_deg'])} | "
                 f"{_f(h['angle_normal_paper_deg'])} | {_f(h['angle_vertical_paper_deg'])} | "
                 f"{_f(h['table_tilt_tilted_deg'])} | {_f(h['grasp_error_median_cm'])} | "
@@ -264,10 +265,10 @@ def markdown(summary):
                 f"{_f(h['register_batched_ms'])} |")
         lines += ["", "Physics penetration (deepest finger corner below the table during the "
                   "approach, mm): " + ", ".join(
-                      f"{ct.LABELS[m]} mean {_f(s['headline'][m]['penetration_mean_mm'], 2)} / max "
+                      f"{method_table.LABELS[m]} mean {_f(s['headline'][m]['penetration_mean_mm'], 2)} / max "
                       f"{_f(s['headline'][m]['penetration_max_mm'], 2)}" for m in s["headline"])
                   + "; tool-point shortfall on the tilted scenes (mm): " + ", ".join(
-                      f"{ct.LABELS[m]} {_f(s['headline'][m]['shortfall_tilted_mm'])}"
+                      f"{method_table.LABELS[m]} {_f(s['headline'][m]['shortfall_tilted_mm'])}"
                       for m in s["headline"]) + ".", ""]
         amps = list(next(iter(s["by_amplitude"].values())).keys())
         lines += ["By amplitude (all half periods; success / mean approach angle to the normal "
@@ -277,7 +278,7 @@ def markdown(summary):
         for m in s["by_amplitude"]:
             cells = [f"{_pct(v['success'])} / {_f(v['angle_normal_deg'])} / "
                      f"{_f(v['table_tilt_deg'])}" for v in s["by_amplitude"][m].values()]
-            lines.append(f"| {ct.LABELS[m]} | " + " | ".join(cells) + " |")
+            lines.append(f"| {method_table.LABELS[m]} | " + " | ".join(cells) + " |")
         pers = list(next(iter(s["by_half_period"].values())).keys())
         lines += ["", "By half period at A = 2.86 cm (success / approach vs normal / vs vertical, "
                   "deg):", "", "| method | " + " | ".join(f"P = {p} cm" for p in pers) + " |",
@@ -285,7 +286,7 @@ def markdown(summary):
         for m in s["by_half_period"]:
             cells = [f"{_pct(v['success'])} / {_f(v['angle_normal_deg'])} / "
                      f"{_f(v['angle_vertical_deg'])}" for v in s["by_half_period"][m].values()]
-            lines.append(f"| {ct.LABELS[m]} | " + " | ".join(cells) + " |")
+            lines.append(f"| {method_table.LABELS[m]} | " + " | ".join(cells) + " |")
         lines += ["", "Grid (kinematics, tilted scenes): settings whose mean approach is within "
                   "3 deg of the table normal (perpendicular) / of the vertical:", "",
                   "| method | settings | perpendicular | vertical | angle to normal, range (deg) | "
@@ -294,7 +295,7 @@ def markdown(summary):
             g = s["grid"][m]
             an = [x["angle_normal_deg"] for x in g["settings"]]
             ge = [x["grasp_error_cm"] for x in g["settings"]]
-            lines.append(f"| {ct.LABELS[m]} | {g['count']} | {g['perpendicular']} | "
+            lines.append(f"| {method_table.LABELS[m]} | {g['count']} | {g['perpendicular']} | "
                          f"{g['vertical']} | {_f(min(an))}-{_f(max(an))} | "
                          f"{_f(min(ge))}-{_f(max(ge))} |")
         if s["variants"]:
@@ -303,7 +304,7 @@ def markdown(summary):
                       "commanded penetration (mm) |", "|---|---|---|---|---|---|"]
             for key, v in s["variants"].items():
                 variant, m = key.split("/")
-                lines.append(f"| {variant} | {ct.LABELS[m]} | {_f(v['angle_normal_deg'])} | "
+                lines.append(f"| {variant} | {method_table.LABELS[m]} | {_f(v['angle_normal_deg'])} | "
                              f"{_f(v['angle_vertical_deg'])} | {_f(v['grasp_error_cm'])} | "
                              f"{_f(v['commanded_penetration_mm'])} |")
         lines.append("")
@@ -311,8 +312,8 @@ def markdown(summary):
 
 
 # ---- figures -------------------------------------------------------------------------------------
-COLORS = {"tps_rpm": "tab:red", "tps_rpm_then_tpsn": "tab:orange", "tps_rpma": "tab:purple",
-          "tpsn_rpm": "tab:blue"}
+COLORS = {"tps-rpm": "tab:red", "tps-rpm-then-tpsn": "tab:orange", "tps-rpma": "tab:purple",
+          "tpsn-rpm": "tab:blue"}
 
 
 def plot_rates(summary, path):
@@ -329,10 +330,10 @@ def plot_rates(summary, path):
             amps = [float(a) for a in s["by_amplitude"][m]]
             vals = list(s["by_amplitude"][m].values())
             axes[0, j].plot(amps, [100 * v["success"] for v in vals], "o-", color=COLORS[m],
-                            label=ct.LABELS[m])
+                            label=method_table.LABELS[m])
             axes[0, j].plot(amps, [100 * v["reached"] for v in vals], ":", color=COLORS[m])
             axes[1, j].plot(amps, [v["angle_normal_deg"] for v in vals], "o-", color=COLORS[m],
-                            label=ct.LABELS[m])
+                            label=method_table.LABELS[m])
         tilt = [v["table_tilt_deg"] for v in next(iter(s["by_amplitude"].values())).values()]
         axes[1, j].plot(amps, tilt, "k--", label="table tilt at the grasp")
         axes[0, j].set(title=f"{task}: success (solid), reached the grasp pose (dotted)",
@@ -363,7 +364,7 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
     fig = plt.figure(figsize=(6.5 * len(tasks), 8))
     for j, task in enumerate(tasks):
         res = results[task]
-        shown = [m for m in ("tps_rpm", "tpsn_rpm") if m in _methods(res)]
+        shown = [m for m in ("tps-rpm", "tpsn-rpm") if m in _methods(res)]
         heads = {m: {r["scene"]: r for r in _rows(res, method=m)} for m in shown}
         on_table = [i for i, e in enumerate(res["scenes"])
                     if np.isclose(e["amplitude"], amplitude) and np.isclose(e["half_period"],
@@ -389,7 +390,7 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
             approach = pose[:3, 2]
             start = pose[:3, 3] - 0.12 * approach
             ax.quiver(*start, *(0.12 * approach), color=COLORS[m], lw=2.5,
-                      arrow_length_ratio=0.15, label=f"{ct.LABELS[m]} approach")
+                      arrow_length_ratio=0.15, label=f"{method_table.LABELS[m]} approach")
             corners = ct._finger_corners(pose)
             ax.scatter(*corners.T, s=4, color=COLORS[m])
         ax.set(title=f"{task}: A = {100 * table.amplitude:.2f} cm, P = "
@@ -414,7 +415,7 @@ def plot_fig6(results, path, amplitude=ct.PAPER_AMPLITUDE, half_period=ct.PAPER_
                 ax2.plot([y0, y0 + 0.5 * length * table.normal(y0)[1]],
                          [table.height(y0), table.height(y0) + 0.5 * length * table.normal(y0)[2]],
                          color="tab:green", lw=0.8)
-            ax2.plot([], [], color=COLORS[m], label=f"{ct.LABELS[m]} approach")
+            ax2.plot([], [], color=COLORS[m], label=f"{method_table.LABELS[m]} approach")
         ax2.plot([], [], color="tab:green", lw=0.8, label="table normal under the grasp")
         ax2.set_xlim(ys[0], ys[-1])
         ax2.set_ylim(table.top - table.amplitude - 0.01, table.top + table.amplitude + length + 0.02)

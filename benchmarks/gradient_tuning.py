@@ -85,11 +85,11 @@ def main(argv=None):
     grid_time = {r["method"]: sum(r["timings"].values()) for r in grid_records}
 
     variants = [(m, False) for m in args.methods]
-    if "tpsn_rpm" in args.methods:
-        variants.append(("tpsn_rpm", True))
+    if "tpsn-rpm" in args.methods:
+        variants.append(("tpsn-rpm", True))
     rows = []
     for method, learn in variants:
-        name = experiment.NAMES[method] + (" + learned normal weights" if learn else "")
+        name = method + (" + learned normal weights" if learn else "")
         res = tuning.tune(method, problem, n_steps=args.steps, learning_rate=args.lr,
                           learn_normal_weights=learn, fixed=fixed)
         t_pred = tuning.surrogate_terms(method, {k: np.log(np.float32(res.hyper[k]))
@@ -114,7 +114,7 @@ def main(argv=None):
               f"surrogate {res.history[0]:.3f} -> {res.history[res.best_step]:.3f}", flush=True)
         if learn:
             continue
-        gname = experiment.NAMES[method]
+        gname = method
         hp = dict(grid_chosen[gname], rot_coef=fixed["rot_coef"])
         gsucc, _, _ = tuning.evaluate(method, hp, h_offs, h_shifts)
         g = grid_table["methods"][gname]

@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from tpsn_jax.sim import experiment, insertion
+from tpsn_jax.sim import experiment, insertion, methods
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OFFSETS = (0.0, 0.05, 0.10, 0.15, 0.20)
@@ -96,8 +96,7 @@ def figure(results: dict, labels: dict, path: str):
 
     from tpsn_jax.plot import save_figure
 
-    colors = dict(zip(experiment.NAMES.values(), ("tab:blue", "tab:orange", "tab:green",
-                                                    "tab:red")))
+    colors = dict(zip(methods.METHODS, ("tab:blue", "tab:orange", "tab:green", "tab:red")))
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     heights = [h for h in HEIGHTS_CM if f"height_{h}cm" in results]
     if heights:

@@ -197,7 +197,7 @@ def _tilted(obs, angle, centre):
                           move(obs.dense_points)), rot
 
 
-@pytest.mark.parametrize("method", ["tpsn_rpm", "tps_rpm"])
+@pytest.mark.parametrize("method", ["tpsn-rpm", "tps-rpm"])
 def test_a_rigidly_tilted_scene(method):
     """Tilt a flat rope scene rigidly by 15 degrees (table normals included).  TPSN-RPM recovers
     the rotation: its approach turns with the table.  The rope points lie in a plane, so TPS-RPM
@@ -214,7 +214,7 @@ def test_a_rigidly_tilted_scene(method):
     want = rot @ demo.poses[demo.grasp_index, :3, 2]
     angle = np.degrees(np.arccos(np.clip(g[:3, 2] @ want, -1, 1)))
     expect_pos = rot @ (demo.poses[demo.grasp_index, :3, 3] - centre) + centre
-    if method == "tpsn_rpm":
+    if method == "tpsn-rpm":
         assert angle < 1.5
         assert np.linalg.norm(g[:3, 3] - expect_pos) < 0.003
     else:
@@ -226,7 +226,7 @@ def test_a_rigidly_tilted_scene(method):
 def test_toy_run_and_benchmark_outputs(tmp_path):
     import curved_table as bench
 
-    res = ct.run("towel", "toy", methods=("tps_rpm",), variants=False, time_single=False)
+    res = ct.run("towel", "toy", methods=("tps-rpm",), variants=False, time_single=False)
     assert res["ambiguous_normals"] == 0
     assert len([r for r in res["records"] if r["variant"] == "protocol"]) == 2
     assert all("success" in r for r in res["records"])
@@ -253,10 +253,10 @@ def test_bad_arguments_raise_naming_them():
     with pytest.raises(ValueError, match="method"):
         ct.transfer("icp", pad.take([0]), pad.take([0]), demo.poses[None], {})
     with pytest.raises(ValueError, match="rot_prior"):
-        ct.transfer("tps_rpm", pad.take([0]), pad.take([0]), demo.poses[None],
+        ct.transfer("tps-rpm", pad.take([0]), pad.take([0]), demo.poses[None],
                     {"bend_final": np.array([1e-3])}, rot_prior="none")
     with pytest.raises(ValueError, match="batch size"):
-        ct.transfer("tps_rpm", pad.take([0]), pad.take([0]), np.stack([demo.poses] * 2),
+        ct.transfer("tps-rpm", pad.take([0]), pad.take([0]), np.stack([demo.poses] * 2),
                     {"bend_final": np.array([1e-3])})
     with pytest.raises(ValueError, match="poses_bw44"):
         ct.simulate([demo.scene], demo.poses, demo.close_index)

@@ -60,7 +60,9 @@ def test_full_run_reproduces_the_committed_results(tmp_path):
     import curved_table as bench
 
     committed = ROOT / "benchmarks" / "results" / "curved_table" / "summary.json"
-    want = json.loads(committed.read_text())
+    from tpsn_jax.sim import methods
+
+    want = methods.canonical_names(json.loads(committed.read_text()))  # written with old names
     assert bench.main(["--out", str(tmp_path)]) == 0
     got = json.loads((tmp_path / "summary.json").read_text())
     _close(got, want)

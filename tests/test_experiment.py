@@ -45,7 +45,7 @@ def test_toy_grid_runs_through_the_cli_and_tables_come_from_the_records(tmp_path
         held = json.loads((out / "table1_held-out.json").read_text())["methods"][name]
         assert per["success_rate"] >= held["success_rate"]
     # an independent count straight from the records
-    tps = [r for r in episodes if r["method"] == "tps_rpm"]
+    tps = [r for r in episodes if r["method"] == "tps-rpm"]
     best = max(np.mean([r["success"] for r in tps if r["setting"] == s]) for s in (0, 1))
     held = json.loads((out / "table1_held-out.json").read_text())["methods"]["tps-rpm"]
     assert held["success_rate"] == pytest.approx(best)

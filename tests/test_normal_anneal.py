@@ -136,7 +136,7 @@ def _insertion_scene():
 
 def _grid_self_registration(method):
     """Max point error (m) and det J range of every full-grid setting of ``method`` (self)."""
-    from tpsn_jax.sim import episodes, experiment
+    from tpsn_jax.sim import experiment, methods
 
     obs = _insertion_scene()
     x = obs[0]
@@ -144,7 +144,9 @@ def _grid_self_registration(method):
     hyper = {k: jnp.asarray([c[k] for c in combos], jnp.float32) for k in combos[0]}
 
     def one(hp):
-        f = episodes.register(method, obs, obs, rot_coef=0.0, **hp)
+        _, xs, xu = obs
+        f = methods.register(method, x, x, xs, xu, xs, xu,
+                             **dict(methods.DEFAULTS[method], rot_coef=0.0, **hp))
         return f(x), f.jacobian(x)
 
     fx, jac = jax.jit(jax.vmap(one))(hyper)
@@ -160,9 +162,9 @@ def test_insertion_scene_onto_itself_is_the_identity_wherever_tps_rpm_is():
     apart) are too hot to resolve the scene for every method; at 1e-5 every
     TPS-RPM and every TPSN-RPM setting returns the identity.
     """
-    rpm, err_r, lo_r, hi_r = _grid_self_registration("tps_rpm")
+    rpm, err_r, lo_r, hi_r = _grid_self_registration("tps-rpm")
     ok_r = (err_r <= 1e-3) & (lo_r >= 0.9) & (hi_r <= 1.1)
-    tpsn, err_n, lo_n, hi_n = _grid_self_registration("tpsn_rpm")
+    tpsn, err_n, lo_n, hi_n = _grid_self_registration("tpsn-rpm")
     ok_n = (err_n <= 1e-3) & (lo_n >= 0.9) & (hi_n <= 1.1)
     point_keys = ("temp_init", "temp_final", "bend_init", "bend_final", "outlier_prior")
     rpm_ok = {tuple(c[k] for k in point_keys): bool(o) for c, o in zip(rpm, ok_r)}

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tpsn_jax.sim import episodes, insertion, model
+from tpsn_jax.sim import episodes, insertion, methods, model
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -175,13 +175,17 @@ def test_batched_equals_looped_and_divergence_is_a_failure(demo, rollout):
 def test_registration_transfers_the_demo_to_a_moved_pad(demo):
     (ys, ss, vs), holes = episodes.test_observations([0.1])
     obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
-    f = episodes.register("tps_rpm", obs, (ys[0], ss[0], vs[0]))
+    f = methods.register("tps-rpm", obs[0], ys[0], **methods.DEFAULTS["tps-rpm"])
     hole = np.asarray(model.RIGHT_PAD_CENTRE, np.float32)
     np.testing.assert_allclose(np.asarray(f(hole[None]))[0], hole + holes[0], atol=5e-3)
     needle = np.asarray(model.NEEDLE_START, np.float32)
     np.testing.assert_allclose(np.asarray(f(needle[None]))[0], needle, atol=5e-3)
     with pytest.raises(ValueError, match="method"):
-        episodes.register("icp", obs, obs)
+        methods.register("icp", obs[0], obs[0])
+    with pytest.raises(ValueError, match="method"):
+        episodes.run_episodes("tps_rpm", [0.0])  # the old underscored names are gone
+    with pytest.raises(ValueError, match="y_normals"):
+        methods.register("tpsn-rpm", obs[0], ys[0])
 
 
 def test_chain_kinematics_equal_mujoco_site_pose_and_jacobian():

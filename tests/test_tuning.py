@@ -74,12 +74,12 @@ def test_surrogate_gradient_is_finite_and_matches_finite_differences(demo):
 
 def test_five_step_optax_loop_decreases_the_surrogate_on_a_toy_scene():
     problem = tuning.tuning_problem([0.12])
-    res = tuning.tune("tps_rpm", problem, n_steps=5, learning_rate=0.1,
+    res = tuning.tune("tps-rpm", problem, n_steps=5, learning_rate=0.1,
                       init=dict(bend_final=1e-2, temp_init=0.02), fixed=dict(n_iter=4))
     assert len(res.history) == 6 and np.all(np.isfinite(res.history))
     assert res.history[-1] < 0.9 * res.history[0]
     assert res.best_step > 0 and res.registrations == 6
-    for k, (lo, hi) in tuning.BOUNDS["tps_rpm"].items():
+    for k, (lo, hi) in tuning.BOUNDS["tps-rpm"].items():
         assert lo * (1 - 1e-5) <= res.hyper[k] <= hi * (1 + 1e-5)
     assert res.hyper["n_iter"] == 4
 
@@ -107,7 +107,7 @@ def test_normal_weighting_gets_a_gradient_through_tpsn_rpm():
               dict(temp_init=0.01, bend_init=0.1, bend_final=1e-3, outlier_prior=0.1,
                    beta_final=1e-2, normal_temp_init=0.5).items()}
     grad = jax.jit(jax.grad(lambda th: tuning.surrogate_loss(
-        "tpsn_rpm", log_hp, problem, th, dict(n_iter=4))))(jnp.zeros(tuning.N_FEATURES))
+        "tpsn-rpm", log_hp, problem, th, dict(n_iter=4))))(jnp.zeros(tuning.N_FEATURES))
     assert np.all(np.isfinite(np.asarray(grad))) and float(jnp.max(jnp.abs(grad))) > 0
 
 
@@ -116,6 +116,6 @@ def test_tune_rejects_bad_arguments():
     with pytest.raises(ValueError, match="method"):
         tuning.tune("icp", problem)
     with pytest.raises(ValueError, match="learn_normal_weights"):
-        tuning.tune("tps_rpm", problem, learn_normal_weights=True)
+        tuning.tune("tps-rpm", problem, learn_normal_weights=True)
     with pytest.raises(ValueError, match="n_steps"):
-        tuning.tune("tps_rpm", problem, n_steps=-1)
+        tuning.tune("tps-rpm", problem, n_steps=-1)

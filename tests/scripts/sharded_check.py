@@ -75,8 +75,8 @@ def main():
         from tpsn_jax.sim import episodes
 
         offsets = [0.0, 0.1, 0.2]
-        a = episodes.run_episodes("tps_rpm", offsets, backend="mjx")
-        c = episodes.run_episodes("tps_rpm", offsets, mesh=tj.batch_mesh(2))
+        a = episodes.run_episodes("tps-rpm", offsets, backend="mjx")
+        c = episodes.run_episodes("tps-rpm", offsets, mesh=tj.batch_mesh(2))
         checks["sim_success"] = [np.asarray(a.outcome.success).tolist(),
                                  np.asarray(c.outcome.success).tolist()]
         checks["sim_max_abs"] = float(np.max(np.abs(a.outcome.needle_pos - c.outcome.needle_pos)))

@@ -141,11 +141,9 @@ import numpy as np
 
 import tpsn_jax as tj
 from tpsn_jax._src import curved_scenes as cs
+from tpsn_jax.sim import methods as method_table
 from tpsn_jax.sim import mujoco_physics
 
-METHODS = ("tps_rpm", "tps_rpm_then_tpsn", "tps_rpma", "tpsn_rpm")
-LABELS = {"tps_rpm": "TPS-RPM", "tps_rpm_then_tpsn": "TPS-RPM then TPSN",
-          "tps_rpma": "TPS-RPMA", "tpsn_rpm": "TPSN-RPM"}
 PAPER_AMPLITUDE = 0.0286
 PAPER_HALF_PERIOD = 0.3144
 AMPLITUDES = (0.0, 0.0086, 0.0186, 0.0286, 0.0386, 0.0486, 0.0586)
@@ -173,10 +171,10 @@ def grids(mode: str = "full") -> dict:
     betas = BETAS if mode == "full" else (1e-2,)
     epss = EPSS if mode == "full" else (0.01,)
     return {
-        "tps_rpm": [dict(bend_final=b) for b in bends],
-        "tps_rpm_then_tpsn": [dict(bend_final=b, beta=x) for b in bends for x in betas],
-        "tps_rpma": [dict(bend_final=b, eps=e) for b in bends for e in epss],
-        "tpsn_rpm": [dict(bend_final=b, beta_final=x, beta_init=x / 100) for b in bends
+        "tps-rpm": [dict(bend_final=b) for b in bends],
+        "tps-rpm-then-tpsn": [dict(bend_final=b, beta=x) for b in bends for x in betas],
+        "tps-rpma": [dict(bend_final=b, eps=e) for b in bends for e in epss],
+        "tpsn-rpm": [dict(bend_final=b, beta_final=x, beta_init=x / 100) for b in bends
                      for x in betas],
     }
 
@@ -290,16 +288,13 @@ def select_demos(demo_obs, test_obs, rot_coef=ROT_PRIORS["isotropic"], bend_fina
 # ---- transfer ------------------------------------------------------------------------------------
 def _warp(method, fixed, x, xm, xs, xu, xsm, y, ym, ys, yv, ysm, poses, hp):
     kw = dict(POINT, **fixed, **hp)
-    if method == "tps_rpm":
-        f = tj.tps_rpm(x, y, x_mask=xm, y_mask=ym, **kw).f
+    if method == "tps-rpm":
+        f = method_table.register(method, x, y, x_mask=xm, y_mask=ym, **kw)
     else:
         nk = dict(x_mask=xm, y_mask=ym, x_normal_mask=xsm, y_normal_mask=ysm, **kw)
-        if method == "tps_rpm_then_tpsn":
-            f = tj.tps_rpm_then_tpsn(x, y, xs, xu, ys, yv, **nk).f
-        elif method == "tps_rpma":
-            f = tj.tps_rpma(x, y, xs, xu, ys, yv, **nk).f
-        else:
-            f = tj.tpsn_rpm(x, y, xs, xu, ys, yv, **dict(NORMAL, **nk)).f
+        if method == "tpsn-rpm":
+            nk = dict(NORMAL, **nk)
+        f = method_table.register(method, x, y, xs, xu, ys, yv, **nk)
     return tj.warp_poses(f, poses)
 
 
@@ -314,7 +309,7 @@ def transfer(method: str, demo: tuple, test: tuple, poses, hyper: dict, *, rot_p
     """Transfers demonstration trajectories to test scenes with ``method``, in chunks.
 
     Args:
-      method: one of :data:`METHODS`.
+      method: one of :data:`tpsn_jax.sim.methods.METHODS`.
       demo, test: ``(x, mask, sites, normals, site_mask)`` batched arrays ``(B, ...)``
         (:meth:`Padded.take`).
       poses: ``(B, W, 4, 4)`` demonstrated tool poses.
@@ -328,8 +323,7 @@ def transfer(method: str, demo: tuple, test: tuple, poses, hyper: dict, *, rot_p
       less a compiled chunk's time), ``run`` (the compiled chunks) and
       ``per_registration`` (``run`` over the valid registrations it covers).
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    method_table.check(method)
     if rot_prior not in ROT_PRIORS:
         raise ValueError(f"rot_prior must be one of {sorted(ROT_PRIORS)}, got {rot_prior!r}")
     if len(demo) != 5 or len(test) != 5:
@@ -338,7 +332,7 @@ def transfer(method: str, demo: tuple, test: tuple, poses, hyper: dict, *, rot_p
     if any(len(a) != b for a in demo + test) or any(len(v) != b for v in hyper.values()):
         raise ValueError(f"every demo, test and hyper entry needs the batch size of poses ({b})")
     fixed = dict(rot_coef=ROT_PRIORS[rot_prior])
-    if sign_invariant and method in ("tpsn_rpm", "tps_rpm_then_tpsn"):
+    if sign_invariant and method in ("tpsn-rpm", "tps-rpm-then-tpsn"):
         fixed["sign_invariant"] = True
     fixed = tuple(sorted((k, v if not isinstance(v, tuple) else tuple(v)) for k, v in fixed.items()))
     prog = _warp_program(method, fixed)
@@ -798,7 +792,8 @@ def time_registration(method: str, demo: tuple, test: tuple, hp: dict, repeat: i
 
 def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, seed: int = 1,
         physics: bool = True, variants: bool = True, progress: bool = False,
-        nthread: Optional[int] = None, methods=METHODS, time_single: bool = True) -> dict:
+        nthread: Optional[int] = None, methods=method_table.METHODS,
+        time_single: bool = True) -> dict:
     """Runs the curved-table experiment for one task and returns every record.
 
     Args:
@@ -812,7 +807,7 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
         methods; TPSN-RPM with ``sign_invariant=True``), kinematics only.
       progress: print progress lines.
       nthread: MuJoCo threads.
-      methods: a subset of :data:`METHODS` (tests).
+      methods: a subset of :data:`tpsn_jax.sim.methods.METHODS` (tests).
       time_single: time one un-batched registration per method (:func:`time_registration`).
 
     Returns:
@@ -851,14 +846,15 @@ def run(task: str, mode: str = "full", *, library_size: Optional[int] = None, se
     close_index = demos[0].close_index
     records, timing = [], {}
     methods = tuple(methods)
-    if not methods or any(m not in METHODS for m in methods):
-        raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {methods!r}")
+    if not methods or any(m not in method_table.METHODS for m in methods):
+        raise ValueError(f"methods must be a non-empty subset of {method_table.METHODS}, got "
+                         f"{methods!r}")
     runs = [("protocol", m, "isotropic", False, list(range(len(grid[m])))) for m in methods]
     if variants:
         runs += [("lfd-rot-prior", m, "lfd", False, [headline(m, grid[m])]) for m in methods]
-        if "tpsn_rpm" in methods:
-            runs += [("sign-invariant", "tpsn_rpm", "isotropic", True,
-                      [headline("tpsn_rpm", grid["tpsn_rpm"])])]
+        if "tpsn-rpm" in methods:
+            runs += [("sign-invariant", "tpsn-rpm", "isotropic", True,
+                      [headline("tpsn-rpm", grid["tpsn-rpm"])])]
     for variant, method, rot, sign_inv, which in runs:
         b = len(scenes)
         rows = [(c, i) for c in which for i in range(b)]

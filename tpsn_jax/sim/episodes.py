@@ -21,47 +21,8 @@ import numpy as np
 
 import tpsn_jax as tj
 from tpsn_jax._src import sharding
-from tpsn_jax.sim import insertion, mujoco_physics
+from tpsn_jax.sim import insertion, methods, mujoco_physics
 from tpsn_jax.sim import model as scene_model
-
-METHODS = ("tps_rpm", "tps_rpm_then_tpsn", "tps_rpma", "tpsn_rpm")
-
-# default hyper-parameters per method (metre-scale scene; temperatures in m^2)
-DEFAULTS = {
-    "tps_rpm": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4),
-    "tps_rpm_then_tpsn": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4,
-                              beta=1e-2),
-    "tps_rpma": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4, eps=0.01),
-    "tpsn_rpm": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4,
-                     normal_temp_init=0.5, normal_temp_final=0.05, beta_init=1e-4,
-                     beta_final=1e-2),
-}
-
-
-def register(method: str, demo_obs, test_obs, **hp):
-    """Registers the demo scene's observation onto a test scene's with ``method``.
-
-    Args:
-      method: one of :data:`METHODS`.
-      demo_obs, test_obs: ``(points, sites, normals)`` tuples (arrays).
-      **hp: the method's keyword hyper-parameters (defaults: :data:`DEFAULTS`).
-
-    Returns:
-      The forward warp (a spline).
-    """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    kw = dict(DEFAULTS[method], **hp)
-    x, xs, xu = demo_obs
-    y, ys, yv = test_obs
-    if method == "tps_rpm":
-        return tj.tps_rpm(x, y, **kw).f
-    if method == "tps_rpm_then_tpsn":
-        return tj.tps_rpm_then_tpsn(x, y, xs, xu, ys, yv, **kw).f
-    if method == "tps_rpma":
-        return tj.tps_rpma(x, y, xs, xu, ys, yv, **kw).f
-    return tj.tpsn_rpm(x, y, xs, xu, ys, yv, **kw).f
-
 
 class EpisodeBatch(NamedTuple):
     """Outcomes of a batch of episodes and where the time went.
@@ -116,8 +77,12 @@ def _warp_fn(method: str, demo: insertion.Demonstration, fixed: dict):
     demo_obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
     poses = jnp.asarray(demo.poses, jnp.float32)
 
+    methods.check(method)
+    x, xs, xu = demo_obs
+
     def warp_one(y, s, v, hp):
-        f = register(method, demo_obs, (y, s, v), **fixed, **hp)
+        f = methods.register(method, x, y, xs, xu, s, v,
+                             **dict(methods.DEFAULTS[method], **fixed, **hp))
         return tj.warp_poses(f, poses)
 
     return warp_one
@@ -131,7 +96,7 @@ def registration_program(method: str, batch: int, hyper_keys, demo: insertion.De
     it as ``run_episodes(..., program=)`` gives the same results.
 
     Args:
-      method: registration method (:data:`METHODS`).
+      method: registration method (:data:`tpsn_jax.sim.methods.METHODS`).
       batch: episodes per call (B).
       hyper_keys: names of the batched hyper-parameters (each a ``(B,)`` array).
       demo: the demonstration.
@@ -155,7 +120,7 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
     """Runs one episode per offset (and per row of batched hyper-parameters).
 
     Args:
-      method: registration method (:data:`METHODS`).
+      method: registration method (:data:`tpsn_jax.sim.methods.METHODS`).
       offsets: ``(B,)`` right-pad displacements towards the robot (m).
       hyper: dict of hyper-parameters, each a scalar or a ``(B,)`` array.
       pad_shifts: optional ``(B, 2)`` extra pad perturbations (m).

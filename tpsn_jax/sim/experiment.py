@@ -56,11 +56,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax.sim import episodes, insertion, mujoco_physics
+from tpsn_jax.sim import methods as method_table
 
 PAPER = {"tps-rpm": (0.508, 0.040), "tps-rpm-then-tpsn": (0.658, 0.046),
          "tps-rpma": (0.60, 0.522), "tpsn-rpm": (1.00, 0.743)}
-NAMES = {"tps_rpm": "tps-rpm", "tps_rpm_then_tpsn": "tps-rpm-then-tpsn", "tps_rpma": "tps-rpma",
-         "tpsn_rpm": "tpsn-rpm"}
 ROT_PRIORS = {"none": 0.0, "lfd": (1e-4, 1e-4, 1e-1)}
 
 
@@ -68,7 +67,7 @@ def grids(mode: str) -> dict:
     """Hyper-parameter grids per method: ``"full"``, ``"quick"`` or ``"toy"``."""
     if mode == "toy":
         base = [dict(bend_final=1e-4, temp_final=1e-5), dict(bend_final=1e-2, temp_final=1e-5)]
-        return {"tps_rpm": base, "tpsn_rpm": [dict(g, beta_final=1e-2, beta_init=1e-4)
+        return {"tps-rpm": base, "tpsn-rpm": [dict(g, beta_final=1e-2, beta_init=1e-4)
                                              for g in base]}
     if mode == "quick":
         temps, temps_f, bend_i, bend_f = (1e-2,), (1e-5,), (0.1,), (1e-4, 1e-2)
@@ -80,10 +79,10 @@ def grids(mode: str) -> dict:
     point = [dict(temp_init=t, temp_final=tf, bend_init=bi, bend_final=bf, outlier_prior=0.1)
              for t, tf, bi, bf in itertools.product(temps, temps_f, bend_i, bend_f)]
     return {
-        "tps_rpm": point,
-        "tps_rpm_then_tpsn": [dict(g, beta=b) for g in point for b in betas],
-        "tps_rpma": [dict(g, eps=e) for g in point for e in epss],
-        "tpsn_rpm": [dict(g, beta_final=b, beta_init=b / 100, normal_temp_init=nt)
+        "tps-rpm": point,
+        "tps-rpm-then-tpsn": [dict(g, beta=b) for g in point for b in betas],
+        "tps-rpma": [dict(g, eps=e) for g in point for e in epss],
+        "tpsn-rpm": [dict(g, beta_final=b, beta_init=b / 100, normal_temp_init=nt)
                      for g in point for b in betas for nt in ntemps],
     }
 
@@ -110,8 +109,9 @@ def _single_registration(method, hyper_keys, task, fixed):
     demo = insertion.demonstration(task)
     (ys, ss, vs), _ = episodes.test_observations([0.1], task=task)
     obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
-    fn = jax.jit(lambda y, s, v, hp: episodes.register(method, obs, (y, s, v), **fixed,
-                                                       **hp).w_nd)
+    x, xs, xu = obs
+    fn = jax.jit(lambda y, s, v, hp: method_table.register(
+        method, x, y, xs, xu, s, v, **dict(method_table.DEFAULTS[method], **fixed, **hp)).w_nd)
     hp = {k: jax.ShapeDtypeStruct((), jnp.float32) for k in hyper_keys}
     return fn.lower(ys[0], ss[0], vs[0], hp).compile(), (ys[0], ss[0], vs[0])
 
@@ -254,12 +254,10 @@ def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
                   json.dumps(data, separators=(",", ":")))
     grid = data["grids"]
     tables = tables_from_records(data)
-    by_name = {NAMES[m]: m for m in grid}
-    held_out = {name: grid[by_name[name]][e["chosen_settings"][0]]
+    held_out = {name: grid[name][e["chosen_settings"][0]]
                 for name, e in tables["held-out"]["methods"].items()}
     # one registration time per method, with its held-out setting, used in both tables
-    reg_time = {name: _time_registration(singles[by_name[name]], hp)
-                for name, hp in held_out.items()}
+    reg_time = {name: _time_registration(singles[name], hp) for name, hp in held_out.items()}
     for protocol, table in tables.items():
         table["machine"] = machine_name()
         for name, entry in table["methods"].items():
@@ -268,7 +266,7 @@ def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
         _write_atomic(os.path.join(out_dir, f"table1_{protocol}.json"), json.dumps(table, indent=2))
         _write_atomic(os.path.join(out_dir, f"table1_{protocol}.md"),
                       table_markdown(table) + "\n")
-    per_offset = {name: [grid[by_name[name]][c] for c in e["chosen_settings"]]
+    per_offset = {name: [grid[name][c] for c in e["chosen_settings"]]
                   for name, e in tables["per-offset"]["methods"].items()}
     _write_atomic(os.path.join(out_dir, "chosen_hyperparameters.json"),
                   json.dumps(dict(held_out=held_out, per_offset=per_offset), indent=2))
@@ -289,13 +287,18 @@ def _success_array(data, method):
 
 
 def load_records(data) -> dict:
-    """The ``episodes.json`` content from a dict or a path (``.json`` or ``.json.gz``)."""
+    """The ``episodes.json`` content from a dict or a path (``.json`` or ``.json.gz``).
+
+    Method names are the core's (:data:`tpsn_jax.sim.methods.METHODS`); files
+    written with the old underscored names are converted
+    (:func:`tpsn_jax.sim.methods.canonical_names`).
+    """
     if isinstance(data, (str, os.PathLike)):
         path = os.fspath(data)
         opener = gzip.open if path.endswith(".gz") else open
         with opener(path, "rt") as fh:
             data = json.load(fh)
-    return data
+    return method_table.canonical_names(data)
 
 
 def tables_from_records(data) -> dict:
@@ -327,7 +330,7 @@ def tables_from_records(data) -> dict:
                 by_offset = succ[best][:, h_idx].mean(axis=1)
                 chosen = [best]
                 n_eps = len(offsets) * len(h_idx)
-            table["methods"][NAMES[method]] = {
+            table["methods"][method] = {
                 "success_rate": float(np.mean(by_offset)),
                 "success_by_offset": by_offset.tolist(), "episodes": int(n_eps),
                 "grid_episodes": int(succ.size), "chosen_settings": chosen,
@@ -368,7 +371,7 @@ def grid_summary(data) -> dict:
                 cmd_entry_mm_median=float(np.median([r.get("cmd_entry_mm", np.nan)
                                                      for r in rs])),
                 reasons=dict(collections.Counter(r["reason"] for r in rs))))
-        chosen = held[NAMES[method]]["chosen_settings"][0]
+        chosen = held[method]["chosen_settings"][0]
         setting = []
         for o in offsets:
             rs = [r for r in mine if abs(r["offset"] - o) < 1e-9 and r["setting"] == chosen]
@@ -379,7 +382,7 @@ def grid_summary(data) -> dict:
                                 cmd_entry_mm=med("cmd_entry_mm"), cmd_grasp_mm=med("cmd_grasp_mm"),
                                 angle_deg=med("angle_deg"),
                                 reasons=dict(collections.Counter(r["reason"] for r in rs))))
-        out[NAMES[method]] = dict(settings=int(succ.shape[0]), episodes=len(mine),
+        out[method] = dict(settings=int(succ.shape[0]), episodes=len(mine),
                                   reasons=dict(reasons), by_offset=by_off,
                                   held_out_setting=dict(index=chosen, by_offset=setting))
     return out
@@ -453,7 +456,7 @@ def figure(tables: dict, path: str):
     from tpsn_jax.plot import save_figure
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    colors = dict(zip(NAMES.values(), ("tab:blue", "tab:orange", "tab:green", "tab:red")))
+    colors = dict(zip(method_table.METHODS, ("tab:blue", "tab:orange", "tab:green", "tab:red")))
     ax = axes[0]
     for protocol, style in (("per-offset", "-"), ("held-out", "--")):
         t = tables[protocol]

@@ -32,17 +32,16 @@ import numpy as np
 import optax
 
 import tpsn_jax as tj
-from tpsn_jax._src import implicit
-from tpsn_jax.sim import episodes, insertion, surrogate
+from tpsn_jax.sim import episodes, insertion, methods, surrogate
 
 # log-space boxes of the tuned hyper-parameters (the grid's keys), per method
 BOUNDS = {
-    "tps_rpm": dict(temp_init=(1e-3, 1e-1), bend_init=(1e-2, 3.0), bend_final=(1e-5, 3e-2),
+    "tps-rpm": dict(temp_init=(1e-3, 1e-1), bend_init=(1e-2, 3.0), bend_final=(1e-5, 3e-2),
                     outlier_prior=(1e-3, 1.0)),
 }
-BOUNDS["tps_rpm_then_tpsn"] = dict(BOUNDS["tps_rpm"], beta=(1e-4, 1.0))
-BOUNDS["tps_rpma"] = dict(BOUNDS["tps_rpm"], eps=(1e-3, 5e-2))
-BOUNDS["tpsn_rpm"] = dict(BOUNDS["tps_rpm"], beta_final=(1e-4, 1.0), normal_temp_init=(0.1, 4.0))
+BOUNDS["tps-rpm-then-tpsn"] = dict(BOUNDS["tps-rpm"], beta=(1e-4, 1.0))
+BOUNDS["tps-rpma"] = dict(BOUNDS["tps-rpm"], eps=(1e-3, 5e-2))
+BOUNDS["tpsn-rpm"] = dict(BOUNDS["tps-rpm"], beta_final=(1e-4, 1.0), normal_temp_init=(0.1, 4.0))
 N_FEATURES = 8
 
 
@@ -108,24 +107,19 @@ def normal_weights(theta_f, feat_kf):
 
 def full_hyper(method: str, log_hp: dict, fixed: Optional[dict] = None) -> dict:
     """The method's keyword hyper-parameters from tuned log values (others: ``fixed``, defaults)."""
-    hp = dict(episodes.DEFAULTS[method], **(fixed or {}))
+    hp = dict(methods.DEFAULTS[method], **(fixed or {}))
     hp.update({k: jnp.exp(v) for k, v in log_hp.items()})
-    if method == "tpsn_rpm" and "beta_final" in log_hp:
+    if method == "tpsn-rpm" and "beta_final" in log_hp:
         hp["beta_init"] = hp["beta_final"] / 100.0  # as the grid of experiment.grids
     return hp
 
 
-def register(method: str, demo_obs, test_obs, hp: dict, weights_k=None):
+def _warp(method: str, demo_obs, test_obs, hp: dict, weights_k=None):
     """Forward warp of one episode, differentiable in ``hp`` (remat through the anneal)."""
     x, xs, xu = demo_obs
     y, ys, yv = test_obs
-    hp = dict(episodes.DEFAULTS[method], **hp)
-    if method == "tps_rpm":
-        return implicit.tps_rpm_grad(x, y, grad_mode="remat", **hp).f
-    if method == "tpsn_rpm":
-        return implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, grad_mode="remat",
-                                      normal_weights=weights_k, **hp).f
-    return episodes.register(method, demo_obs, test_obs, **hp)
+    return methods.register(method, x, y, xs, xu, ys, yv, grad_mode="remat",
+                            normal_weights=weights_k, **dict(methods.DEFAULTS[method], **hp))
 
 
 def surrogate_terms(method: str, log_hp: dict, problem: TuningProblem, theta_f=None,
@@ -140,7 +134,7 @@ def surrogate_terms(method: str, log_hp: dict, problem: TuningProblem, theta_f=N
         wk = normal_weights(theta_f, problem.features)
 
     def one(y, s, v):
-        f = register(method, problem.demo_obs, (y, s, v), hp, wk)
+        f = _warp(method, problem.demo_obs, (y, s, v), hp, wk)
         return surrogate.insertion_surrogate(tj.warp_poses(f, problem.poses), y,
                                              grasp_index=problem.grasp_index,
                                              insert_index=problem.insert_index,
@@ -191,13 +185,13 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
     """Tunes ``method``'s hyper-parameters by Adam on the surrogate (log space, projected).
 
     Args:
-      method: one of :data:`tpsn_jax.sim.episodes.METHODS`.
+      method: one of :data:`tpsn_jax.sim.methods.METHODS`.
       problem: the tuning episodes (:func:`tuning_problem`).
       n_steps: optimiser steps; ``n_steps + 1`` iterates are evaluated.
       learning_rate: Adam step in log units.
-      init: starting hyper-parameters (default: :data:`episodes.DEFAULTS`,
+      init: starting hyper-parameters (default: :data:`methods.DEFAULTS`,
         clipped into :data:`BOUNDS`).
-      learn_normal_weights: also learn the normal weighting (``tpsn_rpm`` only).
+      learn_normal_weights: also learn the normal weighting (``tpsn-rpm`` only).
       theta_learning_rate: Adam step of the normal-weight parameters.
       fixed: untuned keyword arguments of the method (e.g. ``n_iter``).
 
@@ -206,11 +200,11 @@ def tune(method: str, problem: TuningProblem, *, n_steps: int = 20, learning_rat
     """
     if method not in BOUNDS:
         raise ValueError(f"method must be one of {tuple(BOUNDS)}, got {method!r}")
-    if learn_normal_weights and method != "tpsn_rpm":
-        raise ValueError("learn_normal_weights needs method='tpsn_rpm'")
+    if learn_normal_weights and method != "tpsn-rpm":
+        raise ValueError("learn_normal_weights needs method='tpsn-rpm'")
     if n_steps < 0:
         raise ValueError(f"n_steps must be >= 0, got {n_steps}")
-    start = dict(episodes.DEFAULTS[method], outlier_prior=0.1, **(init or {}))
+    start = dict(methods.DEFAULTS[method], outlier_prior=0.1, **(init or {}))
     params = {"log_hp": _project(method, {k: jnp.log(jnp.float32(start[k]))
                                           for k in BOUNDS[method]})}
     labels = {"log_hp": "hp"}
@@ -284,7 +278,7 @@ def evaluate(method: str, hyper: dict, offsets, pad_shifts=None, theta=None,
     if theta is not None:
         wk = normal_weights(jnp.asarray(theta, jnp.float32),
                             normal_features(demo.sites, demo.normals, demo.task))
-    reg = jax.jit(jax.vmap(lambda y, s, v: tj.warp_poses(register(method, obs, (y, s, v), hp, wk),
+    reg = jax.jit(jax.vmap(lambda y, s, v: tj.warp_poses(_warp(method, obs, (y, s, v), hp, wk),
                                                           poses)))
     t0 = time.perf_counter()
     warped = jax.block_until_ready(reg(ys, ss, vs))
