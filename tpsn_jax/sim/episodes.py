@@ -4,7 +4,7 @@ A batch of episodes of one registration method runs as the registrations and
 pose warps of every episode in one ``jit(vmap(...))`` (hyper-parameters and
 test scenes are batched arrays), then IK and physics in fixed-size chunks that
 share one compiled program across methods: MJX
-(:func:`tpsn_jax.sim.insertion.execute_jit`), or the JAX IK and MuJoCo's
+(:func:`tpsn_jax.sim.insertion.execute`), or the JAX IK and MuJoCo's
 threaded C simulator (:mod:`tpsn_jax.sim.mujoco_physics`).  The test
 scenes' observations come from the scene geometry only (no simulator state).
 """
@@ -49,18 +49,10 @@ class EpisodeBatch(NamedTuple):
     backend: str = "mjx"
 
 
-def _execute_one(mx, poses_w44, hole_offset_3, chain, grasp_step, task):
+def _execute_one(poses_w44, hole_offset_3, mx, chain, grasp_step, task):
     """:func:`~tpsn_jax.sim.insertion.execute` for one episode (un-batched)."""
     out = insertion.execute(mx, chain, poses_w44[None], hole_offset_3[None], grasp_step, task)
     return jax.tree.map(lambda a: a[0], out)
-
-
-@functools.lru_cache(maxsize=8)
-def _sharded_execute(mesh, chain, grasp_step: int, task: insertion.Task):
-    """One sharded episode program per (mesh, chain, grasp step, task) (the model replicated)."""
-    return sharding.sharded_vmap(functools.partial(_execute_one, chain=chain,
-                                                   grasp_step=grasp_step, task=task), mesh,
-                                 in_axes=(None, 0, 0))
 
 
 def test_observations(offsets, pad_shifts=None, task: insertion.Task = insertion.DEFAULT_TASK):
@@ -210,29 +202,30 @@ _PROGRAMS: dict = {}  # compiled IK / episode programs by chunk shape and static
 
 
 def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh, chain, mx):
-    """One compiled IK (+ MJX physics) program per chunk and model shape, shared by every method.
+    """One compiled IK (+ MJX physics) program per chunk shape and model, shared by every method.
 
-    Returns ``(program, compiled_now)``; the key holds the ``mjx.Model``'s tree
-    structure (its static fields included), not its arrays, which are an
-    argument of the MJX program.
+    Returns ``(program, compiled_now)``.  The MJX program has the model's
+    arrays compiled in as constants (as the scene always was: results equal
+    earlier runs bit for bit), one per model object, which the cache holds.
     """
-    key = (kind, chunk, n_way, grasp_step, task, mesh, chain,
-           jax.tree.structure(mx) if kind == "mjx" else None)
-    if key in _PROGRAMS:
-        return _PROGRAMS[key], False
+    key = (kind, chunk, n_way, grasp_step, task, mesh, chain, id(mx) if kind == "mjx" else None)
+    hit = _PROGRAMS.get(key)
+    if hit is not None and (kind != "mjx" or hit[1] is mx):
+        return hit[0], False
     poses = jax.ShapeDtypeStruct((chunk, n_way, 4, 4), jnp.float32)
     offs = jax.ShapeDtypeStruct((chunk, 3), jnp.float32)
     if kind == "ik":
         ik = jax.jit(jax.vmap(functools.partial(insertion.inverse_kinematics, chain)))
         program = ik.lower(poses).compile()
     elif mesh is None:
-        program = insertion.execute_jit.lower(mx, chain, poses, offs, grasp_step=grasp_step,
-                                              task=task).compile()
+        program = jax.jit(functools.partial(insertion.execute, mx, chain, grasp_step=grasp_step,
+                                            task=task)).lower(poses, offs).compile()
     else:
-        program = _sharded_execute(mesh, chain, grasp_step, task)
+        program = sharding.sharded_vmap(functools.partial(
+            _execute_one, mx=mx, chain=chain, grasp_step=grasp_step, task=task), mesh)
     if len(_PROGRAMS) >= 16:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
-    _PROGRAMS[key] = program
+    _PROGRAMS[key] = (program, mx)
     return program, True
 
 
@@ -288,8 +281,7 @@ def execute_episodes(model: insertion.SceneModel, warped_bw44, hole_offsets_b3, 
                                                 task)
             errs.append(np.asarray(perr)[:n].max(axis=1))
         else:
-            out, _, perr = jax.block_until_ready(program(model.mjx, jnp.asarray(p),
-                                                         jnp.asarray(o)))
+            out, _, perr = jax.block_until_ready(program(jnp.asarray(p), jnp.asarray(o)))
             out = jax.tree.map(lambda a: np.asarray(a)[:n], out)
             errs.append(np.asarray(perr)[:n].max(axis=1))
         outs.append(out)

@@ -143,7 +143,7 @@ def record_demonstrations(specs=DEMO_SPECS, bucket: Optional[int] = None,
     q, _, perr = (np.asarray(a)[:k] for a in planned)
     ctrl = control.stack([control.kinematic_controller(qq) for qq in q])
     zeros3 = np.zeros((k, 3), np.float32)
-    rec = rollout.rollout_jit(model.mjx, *rollout.pad_batch(
+    rec = rollout.rollout_program(model.mjx)(*rollout.pad_batch(
         (ctrl, np.zeros(k, np.float32), zeros3), bucket))
     mk = np.broadcast_to(scene.marks().astype(np.float32), (bucket, scene.N_MARKS, 3))
     erased, _ = rollout.metrics_jit(rec, mk)

@@ -144,7 +144,7 @@ def compare(demos: demos_mod.Demonstrations, scenes, bucket: Optional[int] = Non
     ctrl = control.stack(ctrls)
     grasp = np.repeat([s.grasp_height for s in scenes], 2).astype(np.float32)
     board = np.repeat([s.board_offset for s in scenes], 2, axis=0).astype(np.float32)
-    rec = rollout.rollout_jit(model.mjx, *rollout.pad_batch((ctrl, grasp, board), bucket))
+    rec = rollout.rollout_program(model.mjx)(*rollout.pad_batch((ctrl, grasp, board), bucket))
     mk = rollout.pad_batch((scene.marks()[None] + board[:, None]).astype(np.float32), bucket)
     erased_t, _ = rollout.metrics_jit(rec, mk)
     erased_t = np.asarray(erased_t)[:n_ep]

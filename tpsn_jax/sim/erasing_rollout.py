@@ -3,7 +3,7 @@
 * :func:`rollout` — one MJX episode of either controller
   (:mod:`tpsn_jax.sim.erasing_control`), batched with ``vmap`` over episodes
   (grasp height, board height, controller) and, if wanted, over the model's
-  fields; :data:`rollout_jit` is that batch with the model shared.
+  fields; :func:`rollout_program` is that batch compiled for one model.
 * :func:`erasing_metrics` — the eraser-board normal force every physics step
   (sum of the contact normal forces from the constraint solver) and the
   fraction of the marks erased: a mark is erased once the eraser's footprint
@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -163,7 +164,24 @@ def pad_batch(tree, size):
     return jax.tree.map(pad, tree)
 
 
-rollout_jit = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0, 0)))
+_PROGRAMS: dict = {}  # compiled batched rollouts, one per model object (held alive here)
+
+
+def rollout_program(mx):
+    """``jit(vmap(rollout))`` over episodes for the model ``mx`` (compiled once per model object).
+
+    The model's arrays are compiled in as constants, as the scene always was
+    (so results equal the earlier runs bit for bit); to batch model fields,
+    ``vmap`` :func:`rollout` itself.  Called as ``program(ctrl, grasp_height_b,
+    board_offset_b3)``.
+    """
+    hit = _PROGRAMS.get(id(mx))
+    if hit is None or hit[0] is not mx:
+        hit = (mx, jax.jit(jax.vmap(functools.partial(rollout, mx))))
+        if len(_PROGRAMS) >= 4:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        _PROGRAMS[id(mx)] = hit
+    return hit[1]
 
 
 def _metrics(rec: Rollout, marks_bm3):
