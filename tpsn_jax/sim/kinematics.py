@@ -1,11 +1,10 @@
 """Forward kinematics, Jacobian and damped-least-squares IK of the PR2 right arm, in JAX.
 
-The chain (:class:`Chain`, :func:`arm_chain`) is read from a MuJoCo model of
-a scene with the arm (generated from the PR2 facts by
-:func:`tpsn_jax.sim.model.build_mjcf`) and passed to every function here:
-seven hinge joints whose body
-frames carry no rotation at zero angle, so the tool pose is a product of
-translations and axis rotations.  The Jacobian is the
+The chain (:class:`Chain`, read by :func:`arm_chain` from a MuJoCo model of a
+scene with the arm, generated from the PR2 facts by
+:func:`tpsn_jax.sim.model.build_mjcf`) is passed to every function here: seven
+hinge joints whose body frames carry no rotation at zero angle, so the tool
+pose is a product of translations and axis rotations.  The Jacobian is the
 geometric one (``a_j x (p_tool - p_j)`` and ``a_j`` per hinge), the same
 quantity as MuJoCo's ``mj_jac`` at the tool site (tested).  It is plain JAX on
 a few constants, so it is cheap to compile and every physics backend tracks
