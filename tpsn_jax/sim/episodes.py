@@ -198,7 +198,7 @@ def _pad_rows(a, size):
     return np.concatenate([a, np.repeat(a[-1:], size - a.shape[0], axis=0)]) if size > len(a) else a
 
 
-_PROGRAMS: dict = {}  # compiled IK / episode programs by chunk shape and static model structure
+_PROGRAMS: dict = {}  # compiled IK / episode programs by chunk shape and model
 
 
 def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh, chain, mx):
@@ -206,12 +206,13 @@ def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh, ch
 
     Returns ``(program, compiled_now)``.  The MJX program has the model's
     arrays compiled in as constants (as the scene always was: results equal
-    earlier runs bit for bit), one per model object, which the cache holds.
+    earlier runs bit for bit), one per model value
+    (:func:`~tpsn_jax.sim.insertion.model_fingerprint`).
     """
-    key = (kind, chunk, n_way, grasp_step, task, mesh, chain, id(mx) if kind == "mjx" else None)
-    hit = _PROGRAMS.get(key)
-    if hit is not None and (kind != "mjx" or hit[1] is mx):
-        return hit[0], False
+    key = (kind, chunk, n_way, grasp_step, task, mesh, chain,
+           insertion.model_fingerprint(mx) if kind == "mjx" else None)
+    if key in _PROGRAMS:
+        return _PROGRAMS[key], False
     poses = jax.ShapeDtypeStruct((chunk, n_way, 4, 4), jnp.float32)
     offs = jax.ShapeDtypeStruct((chunk, 3), jnp.float32)
     if kind == "ik":
@@ -225,7 +226,7 @@ def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh, ch
             _execute_one, mx=mx, chain=chain, grasp_step=grasp_step, task=task), mesh)
     if len(_PROGRAMS) >= 16:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
-    _PROGRAMS[key] = (program, mx)
+    _PROGRAMS[key] = program
     return program, True
 
 

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax.sim import erasing_scene as scene
+from tpsn_jax.sim import insertion
 from tpsn_jax.sim import model as arm
 from tpsn_jax.sim.erasing_control import Controller
 
@@ -164,24 +165,24 @@ def pad_batch(tree, size):
     return jax.tree.map(pad, tree)
 
 
-_PROGRAMS: dict = {}  # compiled batched rollouts, one per model object (held alive here)
+_PROGRAMS: dict = {}  # jitted batched rollouts, one per model value
 
 
 def rollout_program(mx):
-    """``jit(vmap(rollout))`` over episodes for the model ``mx`` (compiled once per model object).
+    """``jit(vmap(rollout))`` over episodes for the model ``mx`` (one per model value).
 
     The model's arrays are compiled in as constants, as the scene always was
     (so results equal the earlier runs bit for bit); to batch model fields,
     ``vmap`` :func:`rollout` itself.  Called as ``program(ctrl, grasp_height_b,
-    board_offset_b3)``.
+    board_offset_b3)``; equal models (:func:`~tpsn_jax.sim.insertion.model_fingerprint`)
+    share the program and its compilations.
     """
-    hit = _PROGRAMS.get(id(mx))
-    if hit is None or hit[0] is not mx:
-        hit = (mx, jax.jit(jax.vmap(functools.partial(rollout, mx))))
+    key = insertion.model_fingerprint(mx)
+    if key not in _PROGRAMS:
         if len(_PROGRAMS) >= 4:
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
-        _PROGRAMS[id(mx)] = hit
-    return hit[1]
+        _PROGRAMS[key] = jax.jit(jax.vmap(functools.partial(rollout, mx)))
+    return _PROGRAMS[key]
 
 
 def _metrics(rec: Rollout, marks_bm3):

@@ -149,7 +149,8 @@ def _timed(fn, *args):
 
 def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TASK,
              rot_prior: str = "none", methods: Optional[list] = None, offsets=None, seeds=None,
-             tune_seeds=None, progress=None, mesh=None, backend: str = "auto") -> dict:
+             tune_seeds=None, progress=None, mesh=None, backend: str = "auto",
+             model: Optional[insertion.SceneModel] = None) -> dict:
     """Runs every episode of a grid and returns the records (nothing is written).
 
     Args:
@@ -163,6 +164,8 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
       backend: physics backend (:func:`tpsn_jax.sim.episodes.resolve_backend`);
         every method's episodes run in chunks of one shape, so IK and physics
         compile once per grid.
+      model: the scene's :class:`~tpsn_jax.sim.insertion.SceneModel` for
+        ``task`` (default: ``insertion.build_model(task)``).
 
     Returns:
       The ``episodes.json`` content: mode, task, offsets, seeds, grids,
@@ -178,6 +181,7 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
     tune_seeds = d_tune if tune_seeds is None else list(tune_seeds)
     fixed = dict(rot_coef=ROT_PRIORS[rot_prior])
     demo = insertion.demonstration(task)
+    model = insertion.build_model(task) if model is None else model
     backend = episodes.resolve_backend(backend, mesh)
     most = max(len(grid[m]) for m in methods) * len(offsets) * len(seeds)
     chunk = min(256 if backend == "mujoco" else 512, most)
@@ -200,7 +204,7 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
         batch = episodes.run_episodes(method, [offsets[o] for _, o, _ in rows], hyper,
                                       pad_shifts=np.stack([pad_shift(s, o) for _, o, s in rows]),
                                       demo=demo, mesh=mesh, fixed=fixed, backend=backend,
-                                      chunk=chunk, program=program)
+                                      chunk=chunk, program=program, model=model)
         if compile_s is not None:  # compiled in a thread, concurrently with other work
             batch.timings["register_compile"] = compile_s
         out = batch.outcome

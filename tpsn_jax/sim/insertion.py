@@ -392,6 +392,23 @@ def build_model(task: Task = DEFAULT_TASK) -> SceneModel:
     return SceneModel(m, mx, kinematics.arm_chain(m))
 
 
+def model_fingerprint(mx) -> tuple:
+    """A hashable key of an ``mjx.Model``'s value: its tree structure and a digest of its arrays.
+
+    Compiled programs that hold a model's arrays as constants are cached on
+    it, so equal models (e.g. two :func:`build_model` calls) share one program.
+    """
+    import hashlib
+
+    leaves, treedef = jax.tree.flatten(mx)
+    digest = hashlib.sha256()
+    for leaf in leaves:
+        a = np.asarray(leaf)
+        digest.update(str((a.dtype, a.shape)).encode())
+        digest.update(a.tobytes())
+    return treedef, digest.hexdigest()
+
+
 def _ids(m):
     """Ids of the tool site, palm and needle bodies in an ``MjModel`` or ``mjx.Model``."""
     import mujoco
