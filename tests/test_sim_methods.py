@@ -56,13 +56,15 @@ def test_register_dispatches_to_the_core_calls():
 def test_old_underscored_names_in_result_files_are_converted_on_load():
     old = {"grids": {"tps_rpm": [{"bend_final": 1e-3}], "tpsn_rpm_x": []},
            "records": [{"method": "tps_rpm_then_tpsn", "reason": "tps_rpma"}],
-           "methods": ["tpsn_rpm", "tps-rpm"], "n": 3}
+           "methods": ["tpsn_rpm", "tps-rpm"], "n": 3,
+           "timing": {"protocol/tps_rpma": 1.0, "a/b": 2.0}}
     keep = copy.deepcopy(old)
     new = methods.canonical_names(old)
     assert old == keep  # the input is not modified
     assert new == {"grids": {"tps-rpm": [{"bend_final": 1e-3}], "tpsn_rpm_x": []},
                    "records": [{"method": "tps-rpm-then-tpsn", "reason": "tps-rpma"}],
-                   "methods": ["tpsn-rpm", "tps-rpm"], "n": 3}
+                   "methods": ["tpsn-rpm", "tps-rpm"], "n": 3,
+                   "timing": {"protocol/tps-rpma": 1.0, "a/b": 2.0}}
 
 
 def test_the_committed_insertion_grid_still_gives_its_committed_tables():

@@ -90,7 +90,8 @@ def canonical_names(data):
     """A copy of a loaded result (dicts, lists) with old underscored method names hyphenated.
 
     Every string (key or value) equal to an old name (``"tps_rpm"``,
-    ``"tps_rpm_then_tpsn"``, ``"tps_rpma"``, ``"tpsn_rpm"``) becomes the
+    ``"tps_rpm_then_tpsn"``, ``"tps_rpma"``, ``"tpsn_rpm"``), or a
+    ``/``-separated key with one as a part (``"protocol/tps_rpm"``), gets the
     method's name in :data:`METHODS`; everything else is kept.
     """
     if isinstance(data, dict):
@@ -100,5 +101,5 @@ def canonical_names(data):
     if isinstance(data, tuple):
         return tuple(canonical_names(v) for v in data)
     if isinstance(data, str):
-        return _LEGACY.get(data, data)
+        return "/".join(_LEGACY.get(part, part) for part in data.split("/"))
     return data
