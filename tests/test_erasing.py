@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from tpsn_jax.sim import erasing_control, erasing_demos, erasing_experiment, erasing_rollout
+from tpsn_jax.sim import erasing_demos, erasing_experiment, erasing_rollout
 from tpsn_jax.sim import erasing_scene, kinematics, model
 
 pytestmark = pytest.mark.timeout(600)
