@@ -285,3 +285,14 @@ def test_a_batched_model_field_under_vmap_equals_a_loop_of_single_rollouts(demo,
     # the field took effect: the damping changes how fast the arm moves and where the needle is
     assert abs(batched.peak_speed[0] - batched.peak_speed[1]) > 1e-3
     assert np.max(np.abs(batched.needle_pos[0] - batched.needle_pos[1])) > 1e-5
+
+
+def test_compiled_programs_are_keyed_on_the_model_value(scene):
+    """Two builds of one scene share compiled programs; a changed field gets its own."""
+    again = insertion.build_model()
+    assert again.mjx is not scene.mjx and again.chain == scene.chain
+    assert insertion.model_fingerprint(again.mjx) == insertion.model_fingerprint(scene.mjx)
+    changed = scene.mjx.replace(geom_friction=scene.mjx.geom_friction * 0.5)
+    assert insertion.model_fingerprint(changed) != insertion.model_fingerprint(scene.mjx)
+    longer = insertion.build_model(insertion.Task(working_height=0.08))
+    assert insertion.model_fingerprint(longer.mjx) != insertion.model_fingerprint(scene.mjx)
