@@ -74,9 +74,8 @@ import warnings
 from tpsn_jax.sim import insertion
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
-    insertion.mjx_model()
-    insertion._mjx_model.cache_clear()
-    insertion.mjx_model()
+    insertion.build_model()
+    insertion.build_model()
 texts = [str(w.message) for w in caught if "XLA_FLAGS" in str(w.message)]
 print(repr(texts))
 """

@@ -4,7 +4,7 @@ A batch of episodes of one registration method runs as the registrations and
 pose warps of every episode in one ``jit(vmap(...))`` (hyper-parameters and
 test scenes are batched arrays), then IK and physics in fixed-size chunks that
 share one compiled program across methods: MJX
-(:func:`tpsn_jax.sim.insertion.execute_jit`), or the JAX IK and MuJoCo's
+(:func:`tpsn_jax.sim.insertion.execute`), or the JAX IK and MuJoCo's
 threaded C simulator (:mod:`tpsn_jax.sim.mujoco_physics`).  The test
 scenes' observations come from the scene geometry only (no simulator state).
 """
@@ -21,47 +21,8 @@ import numpy as np
 
 import tpsn_jax as tj
 from tpsn_jax._src import sharding
-from tpsn_jax.sim import insertion, mujoco_physics
+from tpsn_jax.sim import insertion, methods, mujoco_physics
 from tpsn_jax.sim import model as scene_model
-
-METHODS = ("tps_rpm", "tps_rpm_then_tpsn", "tps_rpma", "tpsn_rpm")
-
-# default hyper-parameters per method (metre-scale scene; temperatures in m^2)
-DEFAULTS = {
-    "tps_rpm": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4),
-    "tps_rpm_then_tpsn": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4,
-                              beta=1e-2),
-    "tps_rpma": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4, eps=0.01),
-    "tpsn_rpm": dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4,
-                     normal_temp_init=0.5, normal_temp_final=0.05, beta_init=1e-4,
-                     beta_final=1e-2),
-}
-
-
-def register(method: str, demo_obs, test_obs, **hp):
-    """Registers the demo scene's observation onto a test scene's with ``method``.
-
-    Args:
-      method: one of :data:`METHODS`.
-      demo_obs, test_obs: ``(points, sites, normals)`` tuples (arrays).
-      **hp: the method's keyword hyper-parameters (defaults: :data:`DEFAULTS`).
-
-    Returns:
-      The forward warp (a spline).
-    """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    kw = dict(DEFAULTS[method], **hp)
-    x, xs, xu = demo_obs
-    y, ys, yv = test_obs
-    if method == "tps_rpm":
-        return tj.tps_rpm(x, y, **kw).f
-    if method == "tps_rpm_then_tpsn":
-        return tj.tps_rpm_then_tpsn(x, y, xs, xu, ys, yv, **kw).f
-    if method == "tps_rpma":
-        return tj.tps_rpma(x, y, xs, xu, ys, yv, **kw).f
-    return tj.tpsn_rpm(x, y, xs, xu, ys, yv, **kw).f
-
 
 class EpisodeBatch(NamedTuple):
     """Outcomes of a batch of episodes and where the time went.
@@ -88,17 +49,10 @@ class EpisodeBatch(NamedTuple):
     backend: str = "mjx"
 
 
-def _execute_one(poses_w44, hole_offset_3, grasp_step, task):
+def _execute_one(poses_w44, hole_offset_3, mx, chain, grasp_step, task):
     """:func:`~tpsn_jax.sim.insertion.execute` for one episode (un-batched)."""
-    out = insertion.execute(poses_w44[None], hole_offset_3[None], grasp_step, task)
+    out = insertion.execute(mx, chain, poses_w44[None], hole_offset_3[None], grasp_step, task)
     return jax.tree.map(lambda a: a[0], out)
-
-
-@functools.lru_cache(maxsize=8)
-def _sharded_execute(mesh, grasp_step: int, task: insertion.Task):
-    """One sharded episode program per (mesh, grasp step, task), reused by every method."""
-    return sharding.sharded_vmap(functools.partial(_execute_one, grasp_step=grasp_step,
-                                                   task=task), mesh)
 
 
 def test_observations(offsets, pad_shifts=None, task: insertion.Task = insertion.DEFAULT_TASK):
@@ -115,8 +69,12 @@ def _warp_fn(method: str, demo: insertion.Demonstration, fixed: dict):
     demo_obs = tuple(np.asarray(a, np.float32) for a in (demo.points, demo.sites, demo.normals))
     poses = jnp.asarray(demo.poses, jnp.float32)
 
+    methods.check(method)
+    x, xs, xu = demo_obs
+
     def warp_one(y, s, v, hp):
-        f = register(method, demo_obs, (y, s, v), **fixed, **hp)
+        f = methods.register(method, x, y, xs, xu, s, v,
+                             **dict(methods.DEFAULTS[method], **fixed, **hp))
         return tj.warp_poses(f, poses)
 
     return warp_one
@@ -130,7 +88,7 @@ def registration_program(method: str, batch: int, hyper_keys, demo: insertion.De
     it as ``run_episodes(..., program=)`` gives the same results.
 
     Args:
-      method: registration method (:data:`METHODS`).
+      method: registration method (:data:`tpsn_jax.sim.methods.METHODS`).
       batch: episodes per call (B).
       hyper_keys: names of the batched hyper-parameters (each a ``(B,)`` array).
       demo: the demonstration.
@@ -149,11 +107,12 @@ def registration_program(method: str, batch: int, hyper_keys, demo: insertion.De
 def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=None,
                  demo: Optional[insertion.Demonstration] = None, mesh=None,
                  fixed: Optional[dict] = None, backend: str = "auto",
-                 chunk: Optional[int] = None, program=None) -> EpisodeBatch:
+                 chunk: Optional[int] = None, program=None,
+                 model: Optional[insertion.SceneModel] = None) -> EpisodeBatch:
     """Runs one episode per offset (and per row of batched hyper-parameters).
 
     Args:
-      method: registration method (:data:`METHODS`).
+      method: registration method (:data:`tpsn_jax.sim.methods.METHODS`).
       offsets: ``(B,)`` right-pad displacements towards the robot (m).
       hyper: dict of hyper-parameters, each a scalar or a ``(B,)`` array.
       pad_shifts: optional ``(B, 2)`` extra pad perturbations (m).
@@ -171,12 +130,15 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
       program: a :func:`registration_program` for this method, batch size and
         hyper-parameter names (single device only); its compile time is then
         not counted here.
+      model: the scene's :class:`~tpsn_jax.sim.insertion.SceneModel` for
+        ``demo.task`` (default: ``insertion.build_model(demo.task)``).
 
     Returns:
       :class:`EpisodeBatch`.
     """
     demo = insertion.demonstration() if demo is None else demo
     task = demo.task
+    model = insertion.build_model(task) if model is None else model
     offsets = np.asarray(offsets, float)
     b = len(offsets)
     hyper = {k: np.broadcast_to(np.asarray(v, np.float32), (b,)) for k, v in (hyper or {}).items()}
@@ -201,8 +163,9 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
     t0 = time.perf_counter()
     warped = unpad(jax.block_until_ready(reg_c(*placed)), b)
     timings["register_run"] = time.perf_counter() - t0
-    outcome, ik_err, exe_t = execute_episodes(np.asarray(warped), hole_offsets, demo.grasp_step,
-                                              task, backend=backend, mesh=mesh, chunk=chunk)
+    outcome, ik_err, exe_t = execute_episodes(model, np.asarray(warped), hole_offsets,
+                                              demo.grasp_step, task, backend=backend, mesh=mesh,
+                                              chunk=chunk)
     timings.update(exe_t)
     steps = demo.poses.shape[0] * insertion.STEPS_PER_WAYPOINT
     holes = np.asarray(scene_model.RIGHT_PAD_CENTRE, float) + hole_offsets
@@ -235,22 +198,39 @@ def _pad_rows(a, size):
     return np.concatenate([a, np.repeat(a[-1:], size - a.shape[0], axis=0)]) if size > len(a) else a
 
 
-_ik_batch = jax.jit(jax.vmap(insertion.inverse_kinematics))
+_PROGRAMS: dict = {}  # compiled IK / episode programs by chunk shape and model
 
 
-@functools.lru_cache(maxsize=16)
-def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh):
-    """One compiled IK (+ MJX physics) program per chunk shape, shared by every method."""
+def _compiled(kind: str, chunk: int, n_way: int, grasp_step: int, task, mesh, chain, mx):
+    """One compiled IK (+ MJX physics) program per chunk shape and model, shared by every method.
+
+    Returns ``(program, compiled_now)``.  The MJX program has the model's
+    arrays compiled in as constants (as the scene always was: results equal
+    earlier runs bit for bit), one per model value
+    (:func:`~tpsn_jax.sim.insertion.model_fingerprint`).
+    """
+    key = (kind, chunk, n_way, grasp_step, task, mesh, chain,
+           insertion.model_fingerprint(mx) if kind == "mjx" else None)
+    if key in _PROGRAMS:
+        return _PROGRAMS[key], False
     poses = jax.ShapeDtypeStruct((chunk, n_way, 4, 4), jnp.float32)
     offs = jax.ShapeDtypeStruct((chunk, 3), jnp.float32)
     if kind == "ik":
-        return _ik_batch.lower(poses).compile()
-    if mesh is None:
-        return insertion.execute_jit.lower(poses, offs, grasp_step=grasp_step, task=task).compile()
-    return _sharded_execute(mesh, grasp_step, task)
+        ik = jax.jit(jax.vmap(functools.partial(insertion.inverse_kinematics, chain)))
+        program = ik.lower(poses).compile()
+    elif mesh is None:
+        program = jax.jit(functools.partial(insertion.execute, mx, chain, grasp_step=grasp_step,
+                                            task=task)).lower(poses, offs).compile()
+    else:
+        program = sharding.sharded_vmap(functools.partial(
+            _execute_one, mx=mx, chain=chain, grasp_step=grasp_step, task=task), mesh)
+    if len(_PROGRAMS) >= 16:
+        _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    _PROGRAMS[key] = program
+    return program, True
 
 
-def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
+def execute_episodes(model: insertion.SceneModel, warped_bw44, hole_offsets_b3, grasp_step: int,
                      task: insertion.Task = insertion.DEFAULT_TASK, *, backend: str = "auto",
                      mesh=None, chunk: Optional[int] = None):
     """IK and physics for a batch of warped tool trajectories, in fixed-size chunks.
@@ -259,6 +239,8 @@ def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
     episode), so one compiled program serves every batch and method.
 
     Args:
+      model: the scene's :class:`~tpsn_jax.sim.insertion.SceneModel`
+        (:func:`~tpsn_jax.sim.insertion.build_model` of ``task``).
       warped_bw44: ``(B, W, 4, 4)`` warped tool poses.
       hole_offsets_b3: ``(B, 3)`` right-pad displacements (m).
       grasp_step: physics step of the grasp.
@@ -284,10 +266,9 @@ def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
         chunk = -(-chunk // n_dev) * n_dev
     timings = {"execute_compile": 0.0, "execute_run": 0.0}
     t0 = time.perf_counter()
-    key = ("ik" if backend == "mujoco" else "mjx", chunk, n_way, grasp_step, task, mesh)
-    hit = _compiled.cache_info().hits
-    program = _compiled(*key)
-    if _compiled.cache_info().hits == hit:
+    program, compiled = _compiled("ik" if backend == "mujoco" else "mjx", chunk, n_way,
+                                  grasp_step, task, mesh, model.chain, model.mjx)
+    if compiled:
         timings["execute_compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     outs, errs = [], []
@@ -297,7 +278,8 @@ def execute_episodes(warped_bw44, hole_offsets_b3, grasp_step: int,
         o = _pad_rows(offsets[lo:lo + n], chunk)
         if backend == "mujoco":
             q, perr, _ = jax.block_until_ready(program(jnp.asarray(p)))
-            out = mujoco_physics.simulate_batch(np.asarray(q)[:n], o[:n], grasp_step, task)
+            out = mujoco_physics.simulate_batch(model.mj, np.asarray(q)[:n], o[:n], grasp_step,
+                                                task)
             errs.append(np.asarray(perr)[:n].max(axis=1))
         else:
             out, _, perr = jax.block_until_ready(program(jnp.asarray(p), jnp.asarray(o)))
