@@ -55,5 +55,11 @@ def test_bad_batches_and_meshes_are_rejected(checks):
 @pytest.mark.slow
 def test_sharded_insertion_episodes_equal_unsharded():
     out = _run("--sim")
+    # registration and IK are the same program on every device: equal to rounding
+    assert out["sim_ik_max_abs"] < 1e-6
     assert out["sim_success"][0] == out["sim_success"][1]
-    assert out["sim_max_abs"] < 1e-4
+    # the physics is not bitwise batch-size invariant (contact in float32 amplifies rounding: the
+    # unsharded run with one more episode in its batch moves the needle by sim_batch_jitter,
+    # 0.5 mm when measured); sharding pads the batch, so it gets the same kind of difference.
+    # 5 mm is far below the centimetre hole margins that decide success.
+    assert out["sim_max_abs"] < 5e-3, (out["sim_max_abs"], out["sim_batch_jitter"])

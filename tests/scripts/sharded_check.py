@@ -77,10 +77,17 @@ def main():
 
         offsets = [0.0, 0.1, 0.2]
         a = episodes.run_episodes("tps-rpm", offsets, backend="mjx")
-        c = episodes.run_episodes("tps-rpm", offsets, mesh=tj.batch_mesh(2))
+        c = episodes.run_episodes("tps-rpm", offsets, backend="mjx", mesh=tj.batch_mesh(2))
         checks["sim_success"] = [np.asarray(a.outcome.success).tolist(),
                                  np.asarray(c.outcome.success).tolist()]
         checks["sim_max_abs"] = float(np.max(np.abs(a.outcome.needle_pos - c.outcome.needle_pos)))
+        checks["sim_ik_max_abs"] = float(np.max(np.abs(np.asarray(a.ik_error)
+                                                       - np.asarray(c.ik_error))))
+        # the same three episodes in a batch of four, one device: batched MJX contact in float32
+        # is not batch-size invariant, and the sharded run pads the batch to the device count
+        d = episodes.run_episodes("tps-rpm", offsets + [0.0], backend="mjx")
+        checks["sim_batch_jitter"] = float(np.max(np.abs(a.outcome.needle_pos
+                                                         - d.outcome.needle_pos[:3])))
     print("CHECKS " + json.dumps(checks))
 
 

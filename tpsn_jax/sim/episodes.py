@@ -120,8 +120,10 @@ def run_episodes(method: str, offsets, hyper: Optional[dict] = None, pad_shifts=
         its ``task`` sets the scene variant.
       mesh: optional 1-D device mesh (:func:`tpsn_jax.batch_mesh`): registrations
         and episodes are split across its devices with ``shard_map`` (the
-        batch is padded to a multiple of the device count); results equal the
-        single-device run.
+        batch is padded to a multiple of the device count); registrations and
+        IK equal the single-device run, and the MJX physics equals it up to
+        float32 contact rounding, which depends on the batch size (about 1 mm
+        of final needle position, the same as adding an episode to the batch).
       fixed: keyword hyper-parameters shared by every episode (not batched),
         e.g. ``rot_coef``.
       backend: physics backend, ``"auto"`` (MJX on an accelerator, C MuJoCo on
