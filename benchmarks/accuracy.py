@@ -292,6 +292,8 @@ for key in sorted({k.rsplit("/", 1)[0] for k in data.files}):
                                       time_s=time.perf_counter() - t0)
         except Exception as err:
             out[key + "|" + v] = dict(error=repr(err)[:300])
+        print(key, v, out[key + "|" + v].get("time_s"), flush=True)
+        json.dump(out, open(sys.argv[3] + ".tmp", "w"))  # a partial result survives a kill
 json.dump(out, open(sys.argv[3], "w"))
 """
 
@@ -304,8 +306,11 @@ def run_cpd(cases, python, variants=CPD_VARIANTS):
                  **{f"{k}/y": c["y"] for k, c in cases.items()})
         with open(script, "w") as fh:
             fh.write(_CPD_SCRIPT)
+        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+                   MKL_NUM_THREADS="1")  # one thread, as the table says
         proc = subprocess.run([python, script, data, json.dumps(list(variants)), out],
-                              capture_output=True, text=True, timeout=6 * 3600)
+                              stdout=sys.stdout, stderr=subprocess.PIPE, text=True,
+                              timeout=6 * 3600, env=env)
         if proc.returncode != 0:
             raise RuntimeError(f"CPD subprocess failed: {proc.stderr[-800:]}")
         raw = json.load(open(out))
@@ -506,6 +511,10 @@ def evaluate(args):
         case = build(spec)
         row = dict(family=fam, condition=cond, n=n, m=len(case["y"]), seed=seed, units=units)
         if args.conditions and cond not in args.conditions.split(","):
+            continue
+        if args.families and fam not in args.families.split(","):
+            continue
+        if args.units and units != args.units:
             continue
         if args.cpd_only:
             if units == "m":
@@ -728,6 +737,8 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="a quarter of the cases")
     parser.add_argument("--sizes", default=None, help="comma-separated subset of n (test set)")
     parser.add_argument("--conditions", default=None, help="comma-separated subset of conditions")
+    parser.add_argument("--families", default=None, help="comma-separated subset of families")
+    parser.add_argument("--units", default=None, help="m or mm: only these units (test set)")
     parser.add_argument("--cpd-only", action="store_true", help="run only the CPD baselines")
     parser.add_argument("--cpd-variants", default=None, help="CPD variants for n >= 2000")
     parser.add_argument("--cpd-from", default=None,
