@@ -390,6 +390,60 @@ V3_CANDIDATES = (
 )
 
 
+# fourth round (--tune --v4), written down before any was scored: a rigid first stage
+# (RIGID_DEFAULTS of tpsn_jax._src.anneal), as CPD users run rigid then deformable CPD: the
+# remaining tuning-set failure (contour 600, seed 101) and its test-set twin (contour 500,
+# seed 1) fail with every TPS setting and only rigid + CPD registers them.  Base: the v3
+# choice (V3_CANDIDATES[9], score 0.257 in tuning_v3_9.json; the same code path when
+# rigid_iter = 0).  Candidates: 20 rigid iterations from T = 0.1 (about CPD's initial sigma^2
+# in the unit box) to the TPS stage's first temperature (rigid_temp_end = 1), or one decade
+# below it (0.1).  Rule: the lowest geometric mean; a rigid stage is adopted only if it beats
+# the base.
+V3_CHOICE = dict(V1_CHOICE, **V3_CANDIDATES[9])
+V4_CANDIDATES = (
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0),
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=0.1),
+)
+RIGID_KEYS = ("rigid_iter", "rigid_temp_init", "rigid_temp_end")
+
+
+def run_auto(x, y, mx=None, my=None, **setting):
+    """``tps_rpm_auto`` with the rigid stage's settings (``RIGID_KEYS``) as well."""
+    from tpsn_jax._src import anneal
+
+    rigid = {k: setting.pop(k) for k in RIGID_KEYS if k in setting}
+    kw = dict({k: v for k, v in anneal.AUTO_DEFAULTS.items()}, **setting)
+    x_nd, y_md, x_mask_n, y_mask_m, hp, counts = anneal.validate_auto_args(
+        x, y, mx, my, kw["n_iter"], kw["em_iter"], kw["bend_init"], kw["bend_final"],
+        kw["temp_init"], kw["temp_spacing"], kw["rot_coef"], kw["outlier_prior"],
+        kw["prior_power"], kw["outlier_frac"], kw["sinkhorn_iters"], kw["init"],
+        kw["temp_ratio"], rigid.get("rigid_temp_init"), rigid.get("rigid_temp_end"))
+    return anneal._auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp,
+                            bidirectional=bool(kw["bidirectional"]), init=kw["init"],
+                            rigid_iter=int(rigid.get("rigid_iter", 0)), **counts)
+
+
+def tune_v4(out_dir, quick=False, only=None):
+    """Scores ``V4_CANDIDATES`` (changes to ``V3_CHOICE``) on tuning set v2 (``tuning_v4*.json``)."""
+    specs = case_grid("tune2", quick)
+    cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
+    log = []
+    name = "tuning_v4.json" if only is None else f"tuning_v4_{'_'.join(map(str, only))}.json"
+    for i, change in enumerate(V4_CANDIDATES):
+        if only is not None and i not in only:
+            continue
+        setting = dict(V3_CHOICE, **change)
+        t0 = time.perf_counter()
+        score, errs = score_setting(cases, setting)
+        bad = [key_of(s) for s, e in zip(specs, errs) if e > 1.0]
+        log.append(dict(index=i, change=change, setting=setting, score=score, above_1pct=len(bad),
+                        worst=float(max(errs)), bad=bad, errors=errs))
+        print(f"[{i}] {change}: {score:.3f}, {len(bad)} above 1 %, worst {max(errs):.2f} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        _write_json(os.path.join(out_dir, name), dict(
+            cases=[key_of(s) for s in specs], base=V3_CHOICE, indices=only, log=log))
+
+
 def tune_v3(out_dir, quick=False, only=None):
     """Scores ``V3_CANDIDATES`` (changes to ``V1_CHOICE``) on tuning set v2 (``tuning_v3.json``;
     ``only``: a subset of their indices, ``tuning_v3_<i>.json``)."""
@@ -432,7 +486,10 @@ def score_setting(cases, setting):
 
     errs = []
     for case, (x, y, mx, my) in cases:
-        res = tj.tps_rpm_auto(x, y, x_mask=mx, y_mask=my, **setting)
+        if any(k in setting for k in RIGID_KEYS):
+            res = run_auto(x, y, mx, my, **setting)
+        else:
+            res = tj.tps_rpm_auto(x, y, x_mask=mx, y_mask=my, **setting)
         errs.append(rmse_pct(np.asarray(jax.block_until_ready(res.f(x)))[mx], case))
     errs = np.asarray(errs)
     return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
@@ -632,12 +689,17 @@ def markdown(rows):
 
 
 # ---- size buckets: compiles and the cost of padding ------------------------------------------
-def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
+def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3, rule="default",
+            tag=""):
     """20 targets of sizes drawn from 50-1,000 against one source: XLA compiles per call
     (``jax.monitoring``), and on every ``timed_every``-th size the warm bucketed vs warm
     exact-size (``pad=False``) time (best of ``pairs`` alternating pairs).  A first call on a
     20-point target (bucket 24, outside the stream) takes the one-off compiles of the process
-    (eager checks' scalar conversions), so the counts are those of the buckets."""
+    (eager checks' scalar conversions), so the counts are those of the buckets.
+
+    ``rule="coarse"`` passes the explicit list of :func:`tpsn_jax.clouds.bucket_size`'s
+    buckets, so the source is padded like the target (the rule before the source got its
+    finer buckets): the same-session baseline."""
     import jax
 
     import tpsn_jax as tj
@@ -656,7 +718,13 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
         return warp(sample_shape("patch", shape_params("patch", seed), int(m), rng)).astype(
             np.float32)
 
+    from tpsn_jax._src import clouds as _src_clouds
+
+    coarse = sorted({clouds.bucket_size(k) for k in range(1, 4097)})
+    extra = dict(buckets=coarse) if rule == "coarse" else {}
+
     def timed(y, **kw):
+        kw = dict(extra, **kw) if kw.get("pad", True) else kw
         t0 = time.perf_counter()
         jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
         return time.perf_counter() - t0
@@ -684,14 +752,16 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
     per_bucket = {}
     for r in rows:
         per_bucket[r["bucket"]] = per_bucket.get(r["bucket"], 0) + r["compiles"]
-    summary = dict(source_n=source_n, calls=count, buckets=len(per_bucket),
+    src = (clouds.bucket_size(source_n) if rule == "coarse" else
+           _src_clouds.source_bucket_size(source_n))
+    summary = dict(rule=rule, source_n=source_n, source_bucket=src, calls=count, buckets=len(per_bucket),
                    compiles=int(sum(r["compiles"] for r in rows)), warmup=warmup,
                    max_compiles_per_bucket=int(max(per_bucket.values())),
                    compiles_per_bucket={int(k): int(v) for k, v in sorted(per_bucket.items())},
                    timed=len(ratios), ratio_median=float(np.median(ratios)),
                    ratio_max=float(ratios.max()), ratio_min=float(ratios.min()))
     print(summary)
-    _write_json(os.path.join(out_dir, "buckets.json"), dict(summary=summary, rows=rows))
+    _write_json(os.path.join(out_dir, f"buckets{tag}.json"), dict(summary=summary, rows=rows))
     return summary
 
 
@@ -728,10 +798,14 @@ def main(argv=None):
     parser.add_argument("--v2", action="store_true", help="tuning set v2 (see TUNE_GRID_V2)")
     parser.add_argument("--v3", action="store_true",
                         help="score V3_CANDIDATES on tuning set v2 (with --tune)")
+    parser.add_argument("--v4", action="store_true",
+                        help="score V4_CANDIDATES (the rigid first stage) on tuning set v2")
     parser.add_argument("--candidates", default=None,
                         help="comma-separated indices of V3_CANDIDATES (with --tune --v3)")
     parser.add_argument("--buckets", action="store_true",
                         help="compile counts and padding cost of a stream of sizes")
+    parser.add_argument("--bucket-rule", choices=("default", "coarse"), default="default",
+                        help="with --buckets: coarse pads the source like the target")
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd and probreg (optional baselines)")
     parser.add_argument("--quick", action="store_true", help="a quarter of the cases")
@@ -758,7 +832,11 @@ def main(argv=None):
         merge_tables(args.merge.split(","), args.merge_out)
         return 0
     if args.buckets:
-        buckets(args.out)
+        buckets(args.out, rule=args.bucket_rule, tag=args.tag)
+        return 0
+    if args.tune and args.v4:
+        tune_v4(args.out, args.quick, None if args.candidates is None else
+                [int(v) for v in args.candidates.split(",")])
         return 0
     if args.tune and args.v3:
         tune_v3(args.out, args.quick, None if args.candidates is None else

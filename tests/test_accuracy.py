@@ -100,7 +100,7 @@ def test_padded_registration_equals_the_exact_size_one():
     x, y = np.float32(case["x"]), np.float32(case["y"])
     padded = tj.register(x, y, **IT)
     exact = tj.register(x, y, pad=False, **IT)
-    assert padded.warp.ctrl_nd.shape[0] == clouds.bucket_size(70)
+    assert padded.warp.ctrl_nd.shape[0] == 72  # the source's bucket (clouds.bucket_size: 96)
     assert padded.correspondence.shape == exact.correspondence.shape == (70, len(y))
     np.testing.assert_allclose(padded.transform(x), exact.transform(x), atol=2e-5 * case["diag"])
     np.testing.assert_allclose(padded.correspondence, exact.correspondence, atol=1e-4)
@@ -184,3 +184,89 @@ def test_default_register_is_the_identity_on_itself_and_recovers_a_rigid_motion(
     assert np.abs(np.asarray(moved.transform(x)) - y).max() < 5e-3 * diag
     jac = np.asarray(moved.jacobian(x), np.float64)
     assert np.abs(jac - rot).max() < 0.1 and np.linalg.det(jac).min() > 0.8
+
+
+def _rotation(d, seed):
+    """A proper rotation from the QR of a seeded Gaussian matrix (float64)."""
+    q, r = np.linalg.qr(np.random.default_rng(seed).normal(size=(d, d)))
+    q = q * np.sign(np.diag(r))[None, :]
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_weighted_rigid_fit_is_the_float64_kabsch_solution(d):
+    rng = np.random.default_rng(d)
+    x = rng.normal(size=(40, d))
+    rot, trans = _rotation(d, 10 + d), rng.normal(size=d)
+    targ = x @ rot.T + trans + 0.01 * rng.normal(size=(40, d))
+    wt = rng.uniform(0.1, 1.0, 40)
+    wt[:5] = 0.0  # points without a match carry no weight
+    # reference: weighted centroids and the SVD of the weighted cross-covariance (Kabsch)
+    mx, mt = wt @ x / wt.sum(), wt @ targ / wt.sum()
+    u, _, vt = np.linalg.svd(((x - mx) * wt[:, None]).T @ (targ - mt))
+    fix = np.ones(d)
+    fix[-1] = np.sign(np.linalg.det(u @ vt))
+    ref_rot = (vt.T * fix) @ u.T
+    got_rot, got_t = anneal.weighted_rigid_fit(np.float32(x), np.float32(targ), np.float32(wt))
+    np.testing.assert_allclose(got_rot, ref_rot, atol=1e-5)
+    np.testing.assert_allclose(got_t, mt - ref_rot @ mx, atol=1e-5)
+    assert abs(np.linalg.det(np.asarray(got_rot, np.float64)) - 1.0) < 1e-5
+    # a reflected target still gives a rotation (det +1), never the mirror
+    mirror = targ * np.r_[np.ones(d - 1), -1.0]
+    r2, _ = anneal.weighted_rigid_fit(np.float32(x), np.float32(mirror), np.float32(wt))
+    assert abs(np.linalg.det(np.asarray(r2, np.float64)) - 1.0) < 1e-5
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_composing_the_rigid_stage_into_the_spline_is_exact(d):
+    from tpsn_jax._src import tps
+
+    rng = np.random.default_rng(20 + d)
+    x = rng.uniform(-0.5, 0.5, (30, d))
+    rot, trans = _rotation(d, 30 + d), rng.normal(size=d) * 0.1
+    xr = x @ rot.T + trans
+    w = rng.normal(size=(30, d)) * 0.1
+    w -= w.mean(0)  # any weights: the identity does not need the side conditions
+    aff = rng.normal(size=(d + 1, d))
+    f = tps.ThinPlateSpline(np.float32(xr), np.float32(w), np.float32(aff))
+    g = tps.ThinPlateSpline(np.float32(xr), np.float32(w), np.float32(aff))  # any spline
+    p = rng.uniform(-0.6, 0.6, (50, d))
+    composed = anneal.compose_rigid(f, np.float32(x), np.float32(rot), np.float32(trans))
+    np.testing.assert_allclose(composed(np.float32(p)), f(np.float32(p @ rot.T + trans)),
+                               atol=2e-5)
+    np.testing.assert_array_equal(composed.ctrl_nd, np.float32(x))
+    inv = anneal.post_rigid_inverse(g, np.float32(rot), np.float32(trans))
+    np.testing.assert_allclose(inv(np.float32(p)), (np.asarray(g(np.float32(p)), np.float64)
+                                                    - trans) @ rot, atol=2e-5)
+
+
+def test_rigid_anneal_recovers_a_rigid_motion_under_outliers_and_occlusion():
+    case = accuracy.make_case("towel", 150, 0.0, 0.0, seed=4)  # a 0.5 x 0.35 m sheet
+    x = np.float32(case["x"])
+    c, s = np.cos(0.5), np.sin(0.5)  # 29 degrees about the vertical
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    y = x[20:] @ rot.T + np.float32([0.03, -0.02, 0.01])  # 20 points occluded
+    rng = np.random.default_rng(6)
+    y = np.float32(np.concatenate([y, rng.uniform(y.min(0), y.max(0), (15, 3))]))  # outliers
+    xm, ym = np.ones(len(x), bool), np.ones(len(y), bool)
+    side = float(np.max(np.concatenate([x, y]).max(0) - np.concatenate([x, y]).min(0)))
+    temps = np.float32(np.geomspace(0.1, 1e-4, 20) * side ** 2)  # unit-box temperatures
+    got_rot, got_t = anneal.rigid_anneal(x, y, xm, ym, temps, np.float32(1e-4), np.float32(1.0),
+                                         sinkhorn_iters=10)
+    np.testing.assert_allclose(got_rot, rot, atol=0.02)
+    np.testing.assert_allclose(got_t, [0.03, -0.02, 0.01], atol=0.01 * case["diag"])
+
+
+def test_source_buckets_are_finer_than_the_target_buckets():
+    from tpsn_jax._src.clouds import source_bucket_size
+
+    sizes = np.arange(1, 3000)
+    src = np.array([source_bucket_size(int(n)) for n in sizes])
+    assert np.all(src >= sizes) and np.all(np.diff(src) >= 0)
+    assert np.all(src % 8 == 0) and (src / sizes)[sizes >= 64].max() <= 1.125
+    assert len(set(src[(sizes >= 50) & (sizes <= 1000)])) <= 34  # 8 per octave
+    case = accuracy.make_case("rope", 70, 0.1, 0.1, seed=6)
+    reg = tj.register(np.float32(case["x"]), np.float32(case["y"]), **IT)
+    assert reg.warp.ctrl_nd.shape[0] == source_bucket_size(70) == 72

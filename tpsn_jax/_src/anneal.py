@@ -195,7 +195,14 @@ def translation_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats=None, y_stats=None)
     return jnp.ones_like(med_x), med_y - med_x
 
 
-INITS = {"median_scale": median_scale_init, "translation": translation_init}
+def identity_init(x_nd, y_md, x_mask_n, y_mask_m, x_stats=None, y_stats=None):
+    """The identity map ``(ones_d, zeros_d)`` (for clouds already aligned, e.g. by
+    :func:`rigid_anneal`)."""
+    return jnp.ones(x_nd.shape[1], x_nd.dtype), jnp.zeros(x_nd.shape[1], x_nd.dtype)
+
+
+INITS = {"median_scale": median_scale_init, "translation": translation_init,
+         "identity": identity_init}
 
 
 def median_spacing(p_nd, mask_n):
@@ -559,6 +566,9 @@ class AutoParams:
       temp_ratio: the largest ``temp_init / temp_final`` (a curve's spacing
         falls like ``1 / n``: without the cap a dense contour would be
         annealed over many decades in ``n_iter`` steps, too fast to track).
+      rigid_temp_init: first temperature of the rigid stage (``rigid_iter > 0``).
+      rigid_temp_end: the rigid stage ends at ``rigid_temp_end`` times the TPS
+        stage's first temperature.
       rot_d: ``(d,)`` rotation coefficients.
       outlier_prior: outlier prior at the last temperature.
       prior_power: the prior of iteration ``t`` is
@@ -580,6 +590,8 @@ class AutoParams:
     prior_power: jax.Array
     outlier_frac: jax.Array
     temp_ratio: jax.Array
+    rigid_temp_init: jax.Array
+    rigid_temp_end: jax.Array
 
 
 def auto_schedule(xu_nd, yu_md, x_mask_n, y_mask_m, hp: AutoParams, n_iter: int):
@@ -595,20 +607,105 @@ def auto_schedule(xu_nd, yu_md, x_mask_n, y_mask_m, hp: AutoParams, n_iter: int)
     return temp_init, temp_final, jnp.exp(jnp.minimum(log_prior_t, 0.0))
 
 
+def weighted_rigid_fit(x_nd, targ_nd, wt_n):
+    """Least-squares rotation and translation (Kabsch) of ``x_i -> targ_i`` with weights.
+
+    Returns:
+      ``(rot_dd, trans_d)`` with ``x @ rot.T + trans`` the fit, ``det(rot) = +1``; the
+      identity rotation (and the weighted-mean translation) where the weights vanish.
+    """
+    dt = x_nd.dtype
+    total = jnp.sum(wt_n)
+    safe = jnp.where(total > 0, total, jnp.ones_like(total))
+    mu_x = mm(wt_n, x_nd) / safe
+    mu_t = mm(wt_n, targ_nd) / safe
+    cov_dd = mm(((x_nd - mu_x) * wt_n[:, None]).T, targ_nd - mu_t)  # sum w x t^T
+    u_dd, _, vt_dd = jnp.linalg.svd(cov_dd)
+    d = x_nd.shape[1]
+    sign = jnp.sign(jnp.linalg.det(mm(u_dd, vt_dd)))
+    fix_d = jnp.concatenate([jnp.ones((d - 1,), dt), jnp.where(sign == 0, 1.0, sign)[None]])
+    rot_dd = mm(vt_dd.T * fix_d[None, :], u_dd.T)
+    rot_dd = jnp.where(total > 0, rot_dd, jnp.eye(d, dtype=dt))
+    return rot_dd, mu_t - mm(rot_dd, mu_x)
+
+
+def rigid_anneal(x_nd, y_md, x_mask_n, y_mask_m, temps_t, outlier_prior, outlier_frac,
+                 sinkhorn_iters: int):
+    """Deterministic annealing of a rigid map (rotation + translation), the first stage of
+    :func:`tps_rpm_auto` (as CPD users run rigid, then deformable registration).
+
+    Starts at the median translation; at each temperature ``T`` of ``temps_t`` the outlier
+    Sinkhorn of :math:`\exp(-|R x_i + t - y_j|^2 / 2T)` gives soft correspondences, and the
+    weighted Procrustes fit of ``x_i`` onto their targets (:func:`forward_targets`) the next
+    ``(R, t)``.
+
+    Returns:
+      ``(rot_dd, trans_d)``: the map ``x @ rot.T + trans``.
+    """
+    dt = x_nd.dtype
+    d = x_nd.shape[1]
+    _, trans0 = translation_init(x_nd, y_md, x_mask_n, y_mask_m)
+    params = RPMParams(None, None, None, None, None, outlier_prior, outlier_frac)
+
+    def step(carry, temp):
+        rot_dd, trans_d = carry
+        fx_nd = mm(x_nd, rot_dd.T) + trans_d
+        log_p_nm = -kernels.pairwise_sqdist(fx_nd, y_md) / (2.0 * temp)
+        sk = _sinkhorn(log_p_nm, params, x_mask_n, y_mask_m, sinkhorn_iters)
+        targ_nd, wt_n = forward_targets(sk.corr_nm, y_md, x_mask_n)
+        return weighted_rigid_fit(x_nd, targ_nd, wt_n), None
+
+    (rot_dd, trans_d), _ = jax.lax.scan(step, (jnp.eye(d, dtype=dt), trans0), temps_t)
+    return rot_dd, trans_d
+
+
+def compose_rigid(f: tps.ThinPlateSpline, x_nd, rot_dd, trans_d) -> tps.ThinPlateSpline:
+    """``p -> f(p @ rot.T + trans)`` on the centres ``x`` (``f``'s centres are
+    ``x @ rot.T + trans``): exact, the kernels depend on distances only."""
+    lin = f.aff_Dd[1:]
+    trans = f.aff_Dd[0] + mm(trans_d, lin)
+    return tps.ThinPlateSpline(x_nd, f.w_nd, jnp.concatenate([trans[None, :], mm(rot_dd.T, lin)],
+                                                             axis=0))
+
+
+def post_rigid_inverse(g: tps.ThinPlateSpline, rot_dd, trans_d) -> tps.ThinPlateSpline:
+    """``q -> (g(q) - trans) @ rot`` (the inverse of the rigid map after ``g``): exact."""
+    aff = jnp.asarray(g.aff_Dd).at[0].add(-trans_d)
+    return tps.ThinPlateSpline(g.ctrl_nd, mm(g.w_nd, rot_dd), mm(aff, rot_dd))
+
+
 def tps_rpm_auto_core(x_nd, y_md, x_mask_n, y_mask_m, hp: AutoParams, *, n_iter: int,
                       em_iter: int, sinkhorn_iters: int, bidirectional: bool,
-                      init: str = "translation") -> RegistrationResult:
-    """Traceable :func:`tps_rpm_auto` (arguments validated)."""
+                      init: str = "translation", rigid_iter: int = 0) -> RegistrationResult:
+    """Traceable :func:`tps_rpm_auto` (arguments validated).
+
+    ``rigid_iter > 0`` (static) runs :func:`rigid_anneal` first over ``rigid_iter``
+    temperatures log-spaced from ``hp.rigid_temp_init`` to the TPS stage's first temperature
+    times ``hp.rigid_temp_end``; the TPS annealing then starts from the rigidly moved source
+    (identity init) and the warp is rewritten exactly on the original source.
+    """
     c, s = unit_box(x_nd, y_md, x_mask_n, y_mask_m)
     xu, yu = (x_nd - c[None, :]) / s, (y_md - c[None, :]) / s
     temp_init, temp_final, prior_t = auto_schedule(xu, yu, x_mask_n, y_mask_m, hp, n_iter)
     params = RPMParams(hp.bend_init, hp.bend_final, temp_init, temp_final, hp.rot_d,
                        hp.outlier_prior, hp.outlier_frac)
-    res = tps_rpm_core(xu, yu, x_mask_n, y_mask_m, params, None, n_iter=n_iter, em_iter=em_iter,
+    xr = xu
+    if rigid_iter > 0:
+        t_end = temp_init * hp.rigid_temp_end
+        temps_r = loglinspace(jnp.maximum(hp.rigid_temp_init, t_end), t_end, rigid_iter)
+        rot_dd, trans_d = rigid_anneal(xu, yu, x_mask_n, y_mask_m, temps_r, hp.outlier_prior,
+                                       hp.outlier_frac, sinkhorn_iters)
+        xr = mm(xu, rot_dd.T) + trans_d
+        init = "identity"
+    res = tps_rpm_core(xr, yu, x_mask_n, y_mask_m, params, None, n_iter=n_iter, em_iter=em_iter,
                        sinkhorn_iters=sinkhorn_iters, bidirectional=bidirectional,
                        prior_t=prior_t, init=init)
-    f = denormalize_box(res.f, c, s)
-    g = None if res.g is None else denormalize_box(res.g, c, s)
+    fu, gu = res.f, res.g
+    if rigid_iter > 0:
+        fu = compose_rigid(fu, xu, rot_dd, trans_d)
+        gu = None if gu is None else post_rigid_inverse(gu, rot_dd, trans_d)
+    f = denormalize_box(fu, c, s)
+    g = None if gu is None else denormalize_box(gu, c, s)
     return RegistrationResult(f, g, res.corr, res.cost, res.trace)
 
 
@@ -618,7 +715,7 @@ def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline
 
 
 _auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
-    "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init"))
+    "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init", "rigid_iter"))
 
 # Chosen on the tuning sets of benchmarks/accuracy.py (--tune, --tune --refine, then --tune --v3:
 # the ratio cap and 40 iterations; logs in benchmarks/results/accuracy/tuning*.json), scored on
@@ -627,6 +724,8 @@ AUTO_DEFAULTS = dict(n_iter=40, em_iter=1, sinkhorn_iters=10, bend_init=0.1, ben
                      temp_init=0.01, temp_spacing=0.03, temp_ratio=1e3, rot_coef=1e-4,
                      outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
                      init="translation")
+# the rigid first stage (not arguments of tps_rpm_auto; rigid_iter = 0: none)
+RIGID_DEFAULTS = dict(rigid_iter=0, rigid_temp_init=0.1, rigid_temp_end=1.0)
 
 
 def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
@@ -681,12 +780,13 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_spacing,
         rot_coef, outlier_prior, prior_power, outlier_frac, sinkhorn_iters, init, temp_ratio)
     return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
-                     init=init, **counts)
+                     init=init, rigid_iter=RIGID_DEFAULTS["rigid_iter"], **counts)
 
 
 def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
                        temp_spacing, rot_coef, outlier_prior, prior_power, outlier_frac,
-                       sinkhorn_iters, init, temp_ratio=AUTO_DEFAULTS["temp_ratio"]):
+                       sinkhorn_iters, init, temp_ratio=AUTO_DEFAULTS["temp_ratio"],
+                       rigid_temp_init=None, rigid_temp_end=None):
     """Eager checks of :func:`tps_rpm_auto`'s arguments: ``(x, y, x_mask, y_mask, hp, counts)``."""
     x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
     n, d = x_nd.shape
@@ -706,5 +806,9 @@ def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fi
                     validate.positive_scalar(outlier_prior, "outlier_prior", dt),
                     validate.scalar(prior_power, "prior_power", dt, positive=False),
                     validate.positive_scalar(outlier_frac, "outlier_frac", dt),
-                    validate.positive_scalar(temp_ratio, "temp_ratio", dt))
+                    validate.positive_scalar(temp_ratio, "temp_ratio", dt),
+                    validate.positive_scalar(RIGID_DEFAULTS["rigid_temp_init"] if rigid_temp_init
+                                             is None else rigid_temp_init, "rigid_temp_init", dt),
+                    validate.positive_scalar(RIGID_DEFAULTS["rigid_temp_end"] if rigid_temp_end
+                                             is None else rigid_temp_end, "rigid_temp_end", dt))
     return x_nd, y_md, x_mask_n, y_mask_m, hp, counts

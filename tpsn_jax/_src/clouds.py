@@ -569,6 +569,31 @@ def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 
     raise ValueError(f"buckets: a cloud of {n} points exceeds the largest bucket {sizes[-1]}")
 
 
+def source_bucket_size(n: int, minimum: int = 8) -> int:
+    """The finer padded size :func:`tpsn_jax.register` uses for a source cloud.
+
+    Eight buckets per octave, ``2^k + j 2^(k-3)`` (``j = 0..7``; ..., 256, 288,
+    320, ..., 480, 512, 576, ...), multiples of 8 below 64: at most 1.125x
+    padding from 64 points on (1.06x on average).  Each annealing iteration solves an
+    ``(n + d + 1)``-square TPS system, cubic in the source size, and forms
+    ``n x m`` correspondences, linear in each; the target keeps
+    :func:`bucket_size`'s coarser buckets.  A fixed source (a demonstration
+    registered onto a stream of test clouds) compiles once per target bucket
+    either way.
+
+    Raises:
+      ValueError: ``n`` is not a positive int.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    n, minimum = int(n), int(minimum)
+    if n <= minimum:
+        return minimum
+    octave = 1 << (int(n - 1).bit_length() - 1)  # the power of two below n (n > 1)
+    step = max(octave // 8, 8)
+    return max(minimum, octave + step * (-(-(n - octave) // step)))
+
+
 def pad_clouds(clouds, *, size: Optional[int] = None, buckets: Optional[Sequence[int]] = None,
                dtype=np.float32) -> PaddedClouds:
     """Pads clouds of different sizes into one masked batch.

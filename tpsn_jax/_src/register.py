@@ -576,6 +576,9 @@ def _sizes(method, n, m, k, l, buckets):
     size = lambda c: None if c is None else clouds.bucket_size(int(c), buckets)
     if method in KNOWN_CORRESPONDENCE:  # one target row per source row (and normal)
         return size(n), size(n), size(k), size(k)
+    if buckets is None:  # the source's cost is cubic in its size: finer buckets
+        src = lambda c: None if c is None else clouds.source_bucket_size(int(c))
+        return src(n), size(m), src(k), size(l)
     return size(n), size(m), size(k), size(l)
 
 
@@ -748,10 +751,12 @@ def register(source, target, *, method: str = "auto", source_normals=None,
     result where almost no point found a correspondence.
 
     **Shapes.**  With ``pad=True`` (default) the clouds (and normal sites)
-    are padded to bucket sizes (:func:`tpsn_jax.clouds.bucket_size`, or
-    ``buckets``) with masks and the whole registration is one compiled
-    program per method, option set and bucket: a stream of clouds of varying
-    size compiles once per bucket.  Padded points carry no mass; the result
+    are padded to bucket sizes with masks and the whole registration is one
+    compiled program per method, option set and bucket: a stream of clouds of
+    varying size compiles once per bucket.  The target is padded to
+    :func:`tpsn_jax.clouds.bucket_size` (two buckets per octave), the source,
+    whose TPS solve is cubic in its size, to finer buckets (eight per octave,
+    at most 1.125x padding); ``buckets`` sets both.  Padded points carry no mass; the result
     equals the unpadded registration up to float rounding.  ``warp`` and
     ``inverse`` keep the padded centres (with zero weights).
 
