@@ -245,6 +245,58 @@ def floor(case):
     return best
 
 
+def model_floors(case, bends=tuple(10.0 ** np.arange(-6, 1.5, 0.5)),
+                 lams=tuple(10.0 ** np.arange(-4, 1.5, 0.5)), betas=(0.5, 1.0, 2.0, 4.0)):
+    """Oracle fits with the known correspondences of the visible points (float64 NumPy), to
+    tell the model's limit from the matching's: ``tps`` (the TPS floor on a finer bend grid,
+    with the reference's ``-r`` / ``r^2 log r`` kernel and an affine part, in the unit box),
+    and ``gauss`` (CPD's model: a rigid Kabsch fit plus a Gaussian-kernel displacement
+    ``G W``, ``G_ij = exp(-|x_i - x_j|^2 / 2 beta^2)``, ridge ``lam``, in CPD's normalisation
+    to unit RMS radius); each the best over its grid (% of the diagonal)."""
+    vis = case["visible"]
+    xa, ta = case["x"], case["noisy_truth"]
+    x, t = xa[vis], ta[vis]
+    d = x.shape[1]
+    c = 0.5 * (xa.max(0) + xa.min(0))
+    side = float(np.max(xa.max(0) - xa.min(0)))
+
+    def kern(a, b):
+        r = np.sqrt(np.maximum(np.sum((a[:, None] - b[None]) ** 2, axis=-1), 0.0))
+        if d == 3:
+            return -r
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(r > 0, r * r * np.log(r), 0.0)
+
+    xu, tu, au = (x - c) / side, (t - c) / side, (xa - c) / side
+    k = kern(xu, xu)
+    p = np.column_stack([np.ones(len(xu)), xu])
+    n = len(xu)
+    best_tps = np.inf
+    for bend in bends:
+        lhs = np.block([[k + bend * np.eye(n), p], [p.T, np.zeros((d + 1, d + 1))]])
+        sol = np.linalg.lstsq(lhs, np.vstack([tu, np.zeros((d + 1, d))]), rcond=None)[0]
+        out = kern(au, xu) @ sol[:n] + np.column_stack([np.ones(len(au)), au]) @ sol[n:]
+        best_tps = min(best_tps, rmse_pct(out * side + c, case))
+    mu = t.mean(0)
+    sc = np.sqrt(np.mean(np.sum((t - mu) ** 2, axis=1)))
+    xn, tn, an = (x - mu) / sc, (t - mu) / sc, (xa - mu) / sc
+    mx, mt = xn.mean(0), tn.mean(0)
+    u, _, vt = np.linalg.svd((xn - mx).T @ (tn - mt))
+    fix = np.ones(d)
+    fix[-1] = np.sign(np.linalg.det(u @ vt))
+    rot = (vt.T * fix) @ u.T
+    rn = (xn - mx) @ rot.T + mt
+    ra = (an - mx) @ rot.T + mt
+    best_g = np.inf
+    for beta in betas:
+        g = np.exp(-np.sum((rn[:, None] - rn[None]) ** 2, axis=-1) / (2 * beta * beta))
+        ga = np.exp(-np.sum((ra[:, None] - rn[None]) ** 2, axis=-1) / (2 * beta * beta))
+        for lam in lams:
+            w = np.linalg.solve(g + lam * np.eye(n), tn - rn)
+            best_g = min(best_g, rmse_pct((ra + ga @ w) * sc + mu, case))
+    return dict(tps=best_tps, gauss=best_g)
+
+
 # ---- CPD in another interpreter -------------------------------------------------------------
 CPD_VARIANTS = ("pycpd D", "pycpd RD", "pycpd D w=0.1", "pycpd RD w=0.1", "probreg D",
                 "probreg RD")
