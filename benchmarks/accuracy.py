@@ -741,11 +741,12 @@ def markdown(rows):
 
 
 # ---- size buckets: compiles and the cost of padding ------------------------------------------
-def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3, rule="default",
+def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=5, rule="default",
             tag=""):
     """20 targets of sizes drawn from 50-1,000 against one source: XLA compiles per call
     (``jax.monitoring``), and on every ``timed_every``-th size the warm bucketed vs warm
-    exact-size (``pad=False``) time (best of ``pairs`` alternating pairs).  A first call on a
+    exact-size (``pad=False``) wall and process CPU time (best of ``pairs`` alternating pairs;
+    the CPU time is the fairer measure on a shared machine).  A first call on a
     20-point target (bucket 24, outside the stream) takes the one-off compiles of the process
     (eager checks' scalar conversions), so the counts are those of the buckets.
 
@@ -775,10 +776,13 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3, rul
     coarse = sorted({clouds.bucket_size(k) for k in range(1, 4097)})
     extra = dict(buckets=coarse) if rule == "coarse" else {}
 
+    cpu = []
+
     def timed(y, **kw):
         kw = dict(extra, **kw) if kw.get("pad", True) else kw
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
+        cpu.append(time.process_time() - c0)  # CPU time of the process: robust to a shared CPU
         return time.perf_counter() - t0
 
     c0 = compiles[0]
@@ -793,14 +797,19 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3, rul
                    first_s=first)
         if i % timed_every == 0:
             timed(y, pad=False)  # compiles the exact size
-            warm, exact = [], []
+            warm, exact, warm_cpu, exact_cpu = [], [], [], []
             for _ in range(pairs):
                 warm.append(timed(y))
+                warm_cpu.append(cpu[-1])
                 exact.append(timed(y, pad=False))
-            row.update(warm_s=min(warm), exact_s=min(exact), ratio=min(warm) / min(exact))
+                exact_cpu.append(cpu[-1])
+            row.update(warm_s=min(warm), exact_s=min(exact), ratio=min(warm) / min(exact),
+                       warm_cpu_s=min(warm_cpu), exact_cpu_s=min(exact_cpu),
+                       ratio_cpu=min(warm_cpu) / min(exact_cpu))
         rows.append(row)
         print(row, flush=True)
     ratios = np.array([r["ratio"] for r in rows if "ratio" in r])
+    ratios_cpu = np.array([r["ratio_cpu"] for r in rows if "ratio_cpu" in r])
     per_bucket = {}
     for r in rows:
         per_bucket[r["bucket"]] = per_bucket.get(r["bucket"], 0) + r["compiles"]
@@ -811,7 +820,10 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3, rul
                    max_compiles_per_bucket=int(max(per_bucket.values())),
                    compiles_per_bucket={int(k): int(v) for k, v in sorted(per_bucket.items())},
                    timed=len(ratios), ratio_median=float(np.median(ratios)),
-                   ratio_max=float(ratios.max()), ratio_min=float(ratios.min()))
+                   ratio_max=float(ratios.max()), ratio_min=float(ratios.min()),
+                   ratio_cpu_median=float(np.median(ratios_cpu)),
+                   ratio_cpu_max=float(ratios_cpu.max()), ratio_cpu_min=float(ratios_cpu.min()),
+                   load_avg=os.getloadavg())
     print(summary)
     _write_json(os.path.join(out_dir, f"buckets{tag}.json"), dict(summary=summary, rows=rows))
     return summary

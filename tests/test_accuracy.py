@@ -157,12 +157,13 @@ def test_a_stream_of_50_to_1000_points_compiles_once_per_bucket_and_runs_near_ex
     def best(**kw):
         jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)  # warm
         times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
+        for _ in range(3):  # the process's CPU time: a fair measure on a shared machine
+            t0 = time.process_time()
             jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
-            times.append(time.perf_counter() - t0)
+            times.append(time.process_time() - t0)
         return min(times)
 
+    # source 300 -> 320 (clouds.source_bucket_size), target 700 -> 768 (clouds.bucket_size)
     assert best() < 1.5 * best(pad=False)
 
 
