@@ -455,8 +455,13 @@ V3_CHOICE = dict(V1_CHOICE, **V3_CANDIDATES[9])
 V4_CANDIDATES = (
     dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0),
     dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=0.1),
+    # added after candidate 0 was scored (0.297 vs 0.257: it fixed the dense contours, 2.37 ->
+    # 0.23 %, and broke occluded ones, 0.1-0.26 -> 1-4 %) and before candidate 1's score was
+    # seen: both starts annealed, the one whose target log-likelihood under the warped source's
+    # mixture is higher at the last temperature kept (a model-based choice, twice the cost)
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=True),
 )
-RIGID_KEYS = ("rigid_iter", "rigid_temp_init", "rigid_temp_end")
+RIGID_KEYS = ("rigid_iter", "rigid_temp_init", "rigid_temp_end", "rigid_select")
 
 
 def run_auto(x, y, mx=None, my=None, **setting):
@@ -472,7 +477,8 @@ def run_auto(x, y, mx=None, my=None, **setting):
         kw["temp_ratio"], rigid.get("rigid_temp_init"), rigid.get("rigid_temp_end"))
     return anneal._auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp,
                             bidirectional=bool(kw["bidirectional"]), init=kw["init"],
-                            rigid_iter=int(rigid.get("rigid_iter", 0)), **counts)
+                            rigid_iter=int(rigid.get("rigid_iter", 0)),
+                            rigid_select=bool(rigid.get("rigid_select", False)), **counts)
 
 
 def tune_v4(out_dir, quick=False, only=None):

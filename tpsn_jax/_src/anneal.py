@@ -674,38 +674,57 @@ def post_rigid_inverse(g: tps.ThinPlateSpline, rot_dd, trans_d) -> tps.ThinPlate
     return tps.ThinPlateSpline(g.ctrl_nd, mm(g.w_nd, rot_dd), mm(aff, rot_dd))
 
 
+def mixture_log_likelihood(fx_nd, y_md, x_mask_n, y_mask_m, temp, prior):
+    """``sum_j log(prior + sum_i exp(-|f(x_i) - y_j|^2 / 2T))`` over the valid points: the
+    target's log-likelihood under the warped source's Gaussian mixture plus a uniform
+    outlier term (up to constants), used to choose between two annealing starts."""
+    log_p_nm = -kernels.pairwise_sqdist(fx_nd, y_md) / (2.0 * temp)
+    log_p_nm = jnp.where(x_mask_n[:, None], log_p_nm, -jnp.inf)
+    log_p_nm = jnp.concatenate([log_p_nm, jnp.full((1, y_md.shape[0]), jnp.log(prior),
+                                                   log_p_nm.dtype)])
+    ll_m = jax.scipy.special.logsumexp(log_p_nm, axis=0)
+    return jnp.sum(jnp.where(y_mask_m, ll_m, jnp.zeros_like(ll_m)))
+
+
 def tps_rpm_auto_core(x_nd, y_md, x_mask_n, y_mask_m, hp: AutoParams, *, n_iter: int,
                       em_iter: int, sinkhorn_iters: int, bidirectional: bool,
-                      init: str = "translation", rigid_iter: int = 0) -> RegistrationResult:
+                      init: str = "translation", rigid_iter: int = 0,
+                      rigid_select: bool = False) -> RegistrationResult:
     """Traceable :func:`tps_rpm_auto` (arguments validated).
 
     ``rigid_iter > 0`` (static) runs :func:`rigid_anneal` first over ``rigid_iter``
     temperatures log-spaced from ``hp.rigid_temp_init`` to the TPS stage's first temperature
     times ``hp.rigid_temp_end``; the TPS annealing then starts from the rigidly moved source
     (identity init) and the warp is rewritten exactly on the original source.
+    ``rigid_select`` (static) runs the annealing from ``init`` as well and keeps the result
+    whose :func:`mixture_log_likelihood` at the last temperature is higher.
     """
     c, s = unit_box(x_nd, y_md, x_mask_n, y_mask_m)
     xu, yu = (x_nd - c[None, :]) / s, (y_md - c[None, :]) / s
     temp_init, temp_final, prior_t = auto_schedule(xu, yu, x_mask_n, y_mask_m, hp, n_iter)
     params = RPMParams(hp.bend_init, hp.bend_final, temp_init, temp_final, hp.rot_d,
                        hp.outlier_prior, hp.outlier_frac)
-    xr = xu
+    kw = dict(n_iter=n_iter, em_iter=em_iter, sinkhorn_iters=sinkhorn_iters,
+              bidirectional=bidirectional, prior_t=prior_t)
     if rigid_iter > 0:
         t_end = temp_init * hp.rigid_temp_end
         temps_r = loglinspace(jnp.maximum(hp.rigid_temp_init, t_end), t_end, rigid_iter)
         rot_dd, trans_d = rigid_anneal(xu, yu, x_mask_n, y_mask_m, temps_r, hp.outlier_prior,
                                        hp.outlier_frac, sinkhorn_iters)
         xr = mm(xu, rot_dd.T) + trans_d
-        init = "identity"
-    res = tps_rpm_core(xr, yu, x_mask_n, y_mask_m, params, None, n_iter=n_iter, em_iter=em_iter,
-                       sinkhorn_iters=sinkhorn_iters, bidirectional=bidirectional,
-                       prior_t=prior_t, init=init)
-    fu, gu = res.f, res.g
-    if rigid_iter > 0:
-        fu = compose_rigid(fu, xu, rot_dd, trans_d)
-        gu = None if gu is None else post_rigid_inverse(gu, rot_dd, trans_d)
-    f = denormalize_box(fu, c, s)
-    g = None if gu is None else denormalize_box(gu, c, s)
+        res = tps_rpm_core(xr, yu, x_mask_n, y_mask_m, params, None, init="identity", **kw)
+        res = dataclasses.replace(res, f=compose_rigid(res.f, xu, rot_dd, trans_d), g=(
+            None if res.g is None else post_rigid_inverse(res.g, rot_dd, trans_d)))
+        if rigid_select:
+            plain = tps_rpm_core(xu, yu, x_mask_n, y_mask_m, params, None, init=init, **kw)
+            score = lambda r: mixture_log_likelihood(r.f(xu), yu, x_mask_n, y_mask_m,
+                                                     temp_final, hp.outlier_prior)
+            take = score(res) >= score(plain)
+            res = jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), res, plain)
+    else:
+        res = tps_rpm_core(xu, yu, x_mask_n, y_mask_m, params, None, init=init, **kw)
+    f = denormalize_box(res.f, c, s)
+    g = None if res.g is None else denormalize_box(res.g, c, s)
     return RegistrationResult(f, g, res.corr, res.cost, res.trace)
 
 
@@ -715,7 +734,8 @@ def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline
 
 
 _auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
-    "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init", "rigid_iter"))
+    "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init", "rigid_iter",
+    "rigid_select"))
 
 # Chosen on the tuning sets of benchmarks/accuracy.py (--tune, --tune --refine, then --tune --v3:
 # the ratio cap and 40 iterations; logs in benchmarks/results/accuracy/tuning*.json), scored on
@@ -725,7 +745,7 @@ AUTO_DEFAULTS = dict(n_iter=40, em_iter=1, sinkhorn_iters=10, bend_init=0.1, ben
                      outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
                      init="translation")
 # the rigid first stage (not arguments of tps_rpm_auto; rigid_iter = 0: none)
-RIGID_DEFAULTS = dict(rigid_iter=0, rigid_temp_init=0.1, rigid_temp_end=1.0)
+RIGID_DEFAULTS = dict(rigid_iter=0, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=False)
 
 
 def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
@@ -780,7 +800,8 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
         x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_spacing,
         rot_coef, outlier_prior, prior_power, outlier_frac, sinkhorn_iters, init, temp_ratio)
     return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
-                     init=init, rigid_iter=RIGID_DEFAULTS["rigid_iter"], **counts)
+                     init=init, rigid_iter=RIGID_DEFAULTS["rigid_iter"],
+                     rigid_select=RIGID_DEFAULTS["rigid_select"], **counts)
 
 
 def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
