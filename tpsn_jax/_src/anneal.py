@@ -744,8 +744,9 @@ AUTO_DEFAULTS = dict(n_iter=40, em_iter=1, sinkhorn_iters=10, bend_init=0.1, ben
                      temp_init=0.01, temp_spacing=0.03, temp_ratio=1e3, rot_coef=1e-4,
                      outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
                      init="translation")
-# the rigid first stage (not arguments of tps_rpm_auto; rigid_iter = 0: none)
-RIGID_DEFAULTS = dict(rigid_iter=0, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=False)
+# the rigid first stage and the choice between the two starts (not arguments of tps_rpm_auto;
+# rigid_iter = 0: none), chosen on tuning set v2 (--tune --v4, candidate 2: 0.244 vs 0.257)
+RIGID_DEFAULTS = dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=True)
 
 
 def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
