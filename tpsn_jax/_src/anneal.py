@@ -779,6 +779,13 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
     * the outlier prior may follow the temperature (``prior_power``);
     * the initial map is the median translation (``init="translation"``);
       the reference's per-axis extent ratio is wild on flat clouds;
+    * a rigid first stage (:data:`RIGID_DEFAULTS`, as CPD users run rigid,
+      then deformable registration): :func:`rigid_anneal` over 20
+      temperatures from 0.1 down to ``temp_init``; the TPS annealing runs
+      from the rigidly moved source and, as well, from ``init``, and the run
+      whose target log-likelihood under the warped source's Gaussian mixture
+      (:func:`mixture_log_likelihood`) at the last temperature is higher is
+      returned (about 2.5 times the work of one annealing);
     * the rotation coefficient is uniform.
 
     Args:
