@@ -631,7 +631,7 @@ def weighted_rigid_fit(x_nd, targ_nd, wt_n):
 
 def rigid_anneal(x_nd, y_md, x_mask_n, y_mask_m, temps_t, outlier_prior, outlier_frac,
                  sinkhorn_iters: int):
-    """Deterministic annealing of a rigid map (rotation + translation), the first stage of
+    r"""Deterministic annealing of a rigid map (rotation + translation), the first stage of
     :func:`tps_rpm_auto` (as CPD users run rigid, then deformable registration).
 
     Starts at the median translation; at each temperature ``T`` of ``temps_t`` the outlier
