@@ -835,6 +835,52 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=5, rul
     return summary
 
 
+def bucket_timing(out_dir, sizes=(322, 450, 684, 808, 931), source_n=300, seed=9, repeats=5,
+                  tag=""):
+    """Warm time of one target size under three rules in one process, interleaved: the default
+    padding (finer source buckets), the coarse rule (source padded like the target) and the
+    exact size (``pad=False``); best of ``repeats`` rounds, wall and process CPU time."""
+    import jax
+
+    import tpsn_jax as tj
+    from tpsn_jax import clouds
+
+    coarse = sorted({clouds.bucket_size(k) for k in range(1, 4097)})
+    rules = {"default": {}, "coarse": dict(buckets=coarse), "exact": dict(pad=False)}
+    rng = np.random.default_rng(seed)
+    x = sample_shape("patch", shape_params("patch", seed), source_n, rng).astype(np.float32)
+    warp = Warp(x, seed)
+    rows = []
+    for m in sizes:
+        y = warp(sample_shape("patch", shape_params("patch", seed), int(m), rng)).astype(
+            np.float32)
+        best = {k: [np.inf, np.inf] for k in rules}
+        for kw in rules.values():
+            jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)  # compile
+        for _ in range(repeats):
+            for name, kw in rules.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
+                best[name] = [min(best[name][0], time.perf_counter() - t0),
+                              min(best[name][1], time.process_time() - c0)]
+        row = dict(m=int(m), bucket=clouds.bucket_size(int(m)), load_avg=os.getloadavg(),
+                   **{f"{k}_s": v[0] for k, v in best.items()},
+                   **{f"{k}_cpu_s": v[1] for k, v in best.items()})
+        for k in ("default", "coarse"):
+            row[f"{k}_ratio"] = best[k][0] / best["exact"][0]
+            row[f"{k}_ratio_cpu"] = best[k][1] / best["exact"][1]
+        rows.append(row)
+        print(row, flush=True)
+    summary = {f"{k}_{q}_median": float(np.median([r[f"{k}_{q}"] for r in rows]))
+               for k in ("default", "coarse") for q in ("ratio", "ratio_cpu")}
+    summary.update({f"{k}_ratio_max": float(max(r[f"{k}_ratio"] for r in rows))
+                    for k in ("default", "coarse")})
+    print(summary)
+    _write_json(os.path.join(out_dir, f"bucket_timing{tag}.json"), dict(
+        source_n=source_n, repeats=repeats, summary=summary, rows=rows))
+    return summary
+
+
 def merge_tables(paths, out_path):
     """Merges the rows of accuracy JSON files (a later file adds the keys an earlier one lacks:
     e.g. a register() run and a CPD-only run of the same cases) and writes the JSON and table."""
@@ -874,6 +920,8 @@ def main(argv=None):
                         help="comma-separated indices of V3_CANDIDATES (with --tune --v3)")
     parser.add_argument("--buckets", action="store_true",
                         help="compile counts and padding cost of a stream of sizes")
+    parser.add_argument("--bucket-timing", action="store_true",
+                        help="with --buckets: default / coarse / exact warm times, interleaved")
     parser.add_argument("--bucket-rule", choices=("default", "coarse"), default="default",
                         help="with --buckets: coarse pads the source like the target")
     parser.add_argument("--cpd-python", default=None,
@@ -900,6 +948,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.merge:
         merge_tables(args.merge.split(","), args.merge_out)
+        return 0
+    if args.buckets and args.bucket_timing:
+        bucket_timing(args.out, tag=args.tag)
         return 0
     if args.buckets:
         buckets(args.out, rule=args.bucket_rule, tag=args.tag)
