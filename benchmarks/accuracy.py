@@ -881,6 +881,36 @@ def bucket_timing(out_dir, sizes=(322, 450, 684, 808, 931), source_n=300, seed=9
     return summary
 
 
+def default_cost(out_dir, n=500, repeats=3, tag=""):
+    """Warm time of ``register()``'s default (rigid stage + choice) against the v3 defaults
+    (one annealing) on the hard test clouds of size ``n``, seed 0, interleaved (best of
+    ``repeats``, wall and process CPU time)."""
+    import jax
+
+    rows = []
+    for fam in FAMILIES:
+        case = build((fam, "hard", n, 0, "m"))
+        x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+        runs = {"default": {}, "v3": dict(rigid_iter=0)}
+        best = {k: [np.inf, np.inf] for k in runs}
+        for kw in runs.values():
+            jax.block_until_ready(run_auto(x, y, **kw).f.w_nd)  # compile
+        for _ in range(repeats):
+            for name, kw in runs.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                jax.block_until_ready(run_auto(x, y, **kw).f.w_nd)
+                best[name] = [min(best[name][0], time.perf_counter() - t0),
+                              min(best[name][1], time.process_time() - c0)]
+        row = dict(family=fam, n=n, m=len(y), load_avg=os.getloadavg(),
+                   **{f"{k}_s": v[0] for k, v in best.items()},
+                   **{f"{k}_cpu_s": v[1] for k, v in best.items()},
+                   ratio=best["default"][0] / best["v3"][0],
+                   ratio_cpu=best["default"][1] / best["v3"][1])
+        rows.append(row)
+        print(row, flush=True)
+    _write_json(os.path.join(out_dir, f"default_cost{tag}.json"), dict(rows=rows))
+
+
 def merge_tables(paths, out_path):
     """Merges the rows of accuracy JSON files (a later file adds the keys an earlier one lacks:
     e.g. a register() run and a CPD-only run of the same cases) and writes the JSON and table."""
@@ -920,6 +950,8 @@ def main(argv=None):
                         help="comma-separated indices of V3_CANDIDATES (with --tune --v3)")
     parser.add_argument("--buckets", action="store_true",
                         help="compile counts and padding cost of a stream of sizes")
+    parser.add_argument("--cost", action="store_true",
+                        help="warm time of the default against the v3 defaults (hard, n = 500)")
     parser.add_argument("--bucket-timing", action="store_true",
                         help="with --buckets: default / coarse / exact warm times, interleaved")
     parser.add_argument("--bucket-rule", choices=("default", "coarse"), default="default",
@@ -948,6 +980,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.merge:
         merge_tables(args.merge.split(","), args.merge_out)
+        return 0
+    if args.cost:
+        default_cost(args.out, tag=args.tag)
         return 0
     if args.buckets and args.bucket_timing:
         bucket_timing(args.out, tag=args.tag)
