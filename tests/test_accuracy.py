@@ -271,3 +271,15 @@ def test_source_buckets_are_finer_than_the_target_buckets():
     case = accuracy.make_case("rope", 70, 0.1, 0.1, seed=6)
     reg = tj.register(np.float32(case["x"]), np.float32(case["y"]), **IT)
     assert reg.warp.ctrl_nd.shape[0] == source_bucket_size(70) == 72
+
+
+def test_mixture_log_likelihood_matches_float64_numpy_and_ignores_padding():
+    rng = np.random.default_rng(12)
+    fx, y = rng.normal(size=(12, 3)), rng.normal(size=(9, 3))
+    xm, ym = np.arange(12) < 10, np.arange(9) < 7  # padded rows and columns
+    temp, prior = 0.3, 1e-3
+    d2 = np.sum((fx[:10, None] - y[None, :7]) ** 2, axis=-1)
+    ref = np.sum(np.log(prior + np.exp(-d2 / (2 * temp)).sum(axis=0)))
+    got = anneal.mixture_log_likelihood(np.float32(fx), np.float32(y), xm, ym, np.float32(temp),
+                                        np.float32(prior))
+    np.testing.assert_allclose(float(got), ref, rtol=1e-5)
