@@ -453,8 +453,8 @@ V3_CANDIDATES = (
 # the base.
 V3_CHOICE = dict(V1_CHOICE, **V3_CANDIDATES[9])
 V4_CANDIDATES = (
-    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0),
-    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=0.1),
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=False),
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=0.1, rigid_select=False),
     # added after candidate 0 was scored (0.297 vs 0.257: it fixed the dense contours, 2.37 ->
     # 0.23 %, and broke occluded ones, 0.1-0.26 -> 1-4 %) and before candidate 1's score was
     # seen: both starts annealed, the one whose target log-likelihood under the warped source's
@@ -465,10 +465,11 @@ RIGID_KEYS = ("rigid_iter", "rigid_temp_init", "rigid_temp_end", "rigid_select")
 
 
 def run_auto(x, y, mx=None, my=None, **setting):
-    """``tps_rpm_auto`` with the rigid stage's settings (``RIGID_KEYS``) as well."""
+    """``tps_rpm_auto`` with the rigid stage's settings (``RIGID_KEYS``, default
+    ``RIGID_DEFAULTS``) as well."""
     from tpsn_jax._src import anneal
 
-    rigid = {k: setting.pop(k) for k in RIGID_KEYS if k in setting}
+    rigid = dict(anneal.RIGID_DEFAULTS, **{k: setting.pop(k) for k in RIGID_KEYS if k in setting})
     kw = dict({k: v for k, v in anneal.AUTO_DEFAULTS.items()}, **setting)
     x_nd, y_md, x_mask_n, y_mask_m, hp, counts = anneal.validate_auto_args(
         x, y, mx, my, kw["n_iter"], kw["em_iter"], kw["bend_init"], kw["bend_final"],
@@ -891,7 +892,7 @@ def default_cost(out_dir, n=500, repeats=3, tag=""):
     for fam in FAMILIES:
         case = build((fam, "hard", n, 0, "m"))
         x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
-        runs = {"default": {}, "v3": dict(rigid_iter=0)}
+        runs = {"default": {}, "v3": dict(rigid_iter=0, rigid_select=False)}
         best = {k: [np.inf, np.inf] for k in runs}
         for kw in runs.values():
             jax.block_until_ready(run_auto(x, y, **kw).f.w_nd)  # compile
