@@ -154,17 +154,18 @@ def test_a_stream_of_50_to_1000_points_compiles_once_per_bucket_and_runs_near_ex
     x = rng.uniform(size=(300, 3)).astype(np.float32)
     y = (rng.uniform(size=(700, 3)) * 1.05).astype(np.float32)
 
-    def best(**kw):
-        jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)  # warm
-        times = []
-        for _ in range(3):  # the process's CPU time: a fair measure on a shared machine
-            t0 = time.process_time()
-            jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
-            times.append(time.process_time() - t0)
-        return min(times)
+    def timed(**kw):  # the process's CPU time: a fairer measure on a shared machine
+        t0 = time.process_time()
+        jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
+        return time.process_time() - t0
 
+    timed(), timed(pad=False)  # compile both
+    padded, exact = [], []
+    for _ in range(5):  # alternating pairs: a burst of load hits both
+        padded.append(timed())
+        exact.append(timed(pad=False))
     # source 300 -> 320 (clouds.source_bucket_size), target 700 -> 768 (clouds.bucket_size)
-    assert best() < 1.5 * best(pad=False)
+    assert min(padded) < 1.5 * min(exact), (padded, exact)
 
 
 @pytest.mark.parametrize("units", [1.0, 1000.0])  # metres and millimetres
