@@ -785,7 +785,7 @@ def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter
       from the rigidly moved source and, as well, from ``init``, and the run
       whose target log-likelihood under the warped source's Gaussian mixture
       (:func:`mixture_log_likelihood`) at the last temperature is higher is
-      returned (about 2.5 times the work of one annealing);
+      returned (about 2.3 times the time of one annealing);
     * the rotation coefficient is uniform.
 
     Args:
