@@ -39,8 +39,12 @@ Protocol (fixed before any score was looked at; the tuning set and the test set 
 and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/accuracy``).
 ``--tune`` runs the tuning sweep over ``tps_rpm_auto``'s hyper-parameters on the tuning set
 (``--refine``, ``--v2``: later rounds; ``--v3 [--candidates i,j]``: the designed list
-``V3_CANDIDATES`` on tuning set v2); ``--buckets`` counts compiles over a stream of sizes;
-``--merge`` joins the rows of several result files into one table.
+``V3_CANDIDATES`` on tuning set v2; ``--v4``: ``V4_CANDIDATES``, the rigid first stage);
+``--buckets`` counts compiles over a stream of sizes (``--bucket-rule coarse``: the source
+padded like the target; ``--bucket-timing``: interleaved warm times of the rules);
+``--cost`` times the default against the v3 defaults; ``--families``, ``--conditions``,
+``--units`` select test cells; ``--merge`` joins the rows of several result files into one
+table; :func:`model_floors` gives the oracle TPS and Gaussian-kernel fits.
 """
 
 from __future__ import annotations
