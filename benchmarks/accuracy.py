@@ -39,8 +39,12 @@ Protocol (fixed before any score was looked at; the tuning set and the test set 
 and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/accuracy``).
 ``--tune`` runs the tuning sweep over ``tps_rpm_auto``'s hyper-parameters on the tuning set
 (``--refine``, ``--v2``: later rounds; ``--v3 [--candidates i,j]``: the designed list
-``V3_CANDIDATES`` on tuning set v2); ``--buckets`` counts compiles over a stream of sizes;
-``--merge`` joins the rows of several result files into one table.
+``V3_CANDIDATES`` on tuning set v2; ``--v4``: ``V4_CANDIDATES``, the rigid first stage);
+``--buckets`` counts compiles over a stream of sizes (``--bucket-rule coarse``: the source
+padded like the target; ``--bucket-timing``: interleaved warm times of the rules);
+``--cost`` times the default against the v3 defaults; ``--families``, ``--conditions``,
+``--units`` select test cells; ``--merge`` joins the rows of several result files into one
+table; :func:`model_floors` gives the oracle TPS and Gaussian-kernel fits.
 """
 
 from __future__ import annotations
@@ -245,6 +249,58 @@ def floor(case):
     return best
 
 
+def model_floors(case, bends=tuple(10.0 ** np.arange(-6, 1.5, 0.5)),
+                 lams=tuple(10.0 ** np.arange(-4, 1.5, 0.5)), betas=(0.5, 1.0, 2.0, 4.0)):
+    """Oracle fits with the known correspondences of the visible points (float64 NumPy), to
+    tell the model's limit from the matching's: ``tps`` (the TPS floor on a finer bend grid,
+    with the reference's ``-r`` / ``r^2 log r`` kernel and an affine part, in the unit box),
+    and ``gauss`` (CPD's model: a rigid Kabsch fit plus a Gaussian-kernel displacement
+    ``G W``, ``G_ij = exp(-|x_i - x_j|^2 / 2 beta^2)``, ridge ``lam``, in CPD's normalisation
+    to unit RMS radius); each the best over its grid (% of the diagonal)."""
+    vis = case["visible"]
+    xa, ta = case["x"], case["noisy_truth"]
+    x, t = xa[vis], ta[vis]
+    d = x.shape[1]
+    c = 0.5 * (xa.max(0) + xa.min(0))
+    side = float(np.max(xa.max(0) - xa.min(0)))
+
+    def kern(a, b):
+        r = np.sqrt(np.maximum(np.sum((a[:, None] - b[None]) ** 2, axis=-1), 0.0))
+        if d == 3:
+            return -r
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(r > 0, r * r * np.log(r), 0.0)
+
+    xu, tu, au = (x - c) / side, (t - c) / side, (xa - c) / side
+    k = kern(xu, xu)
+    p = np.column_stack([np.ones(len(xu)), xu])
+    n = len(xu)
+    best_tps = np.inf
+    for bend in bends:
+        lhs = np.block([[k + bend * np.eye(n), p], [p.T, np.zeros((d + 1, d + 1))]])
+        sol = np.linalg.lstsq(lhs, np.vstack([tu, np.zeros((d + 1, d))]), rcond=None)[0]
+        out = kern(au, xu) @ sol[:n] + np.column_stack([np.ones(len(au)), au]) @ sol[n:]
+        best_tps = min(best_tps, rmse_pct(out * side + c, case))
+    mu = t.mean(0)
+    sc = np.sqrt(np.mean(np.sum((t - mu) ** 2, axis=1)))
+    xn, tn, an = (x - mu) / sc, (t - mu) / sc, (xa - mu) / sc
+    mx, mt = xn.mean(0), tn.mean(0)
+    u, _, vt = np.linalg.svd((xn - mx).T @ (tn - mt))
+    fix = np.ones(d)
+    fix[-1] = np.sign(np.linalg.det(u @ vt))
+    rot = (vt.T * fix) @ u.T
+    rn = (xn - mx) @ rot.T + mt
+    ra = (an - mx) @ rot.T + mt
+    best_g = np.inf
+    for beta in betas:
+        g = np.exp(-np.sum((rn[:, None] - rn[None]) ** 2, axis=-1) / (2 * beta * beta))
+        ga = np.exp(-np.sum((ra[:, None] - rn[None]) ** 2, axis=-1) / (2 * beta * beta))
+        for lam in lams:
+            w = np.linalg.solve(g + lam * np.eye(n), tn - rn)
+            best_g = min(best_g, rmse_pct((ra + ga @ w) * sc + mu, case))
+    return dict(tps=best_tps, gauss=best_g)
+
+
 # ---- CPD in another interpreter -------------------------------------------------------------
 CPD_VARIANTS = ("pycpd D", "pycpd RD", "pycpd D w=0.1", "pycpd RD w=0.1", "probreg D",
                 "probreg RD")
@@ -292,6 +348,8 @@ for key in sorted({k.rsplit("/", 1)[0] for k in data.files}):
                                       time_s=time.perf_counter() - t0)
         except Exception as err:
             out[key + "|" + v] = dict(error=repr(err)[:300])
+        print(key, v, out[key + "|" + v].get("time_s"), flush=True)
+        json.dump(out, open(sys.argv[3] + ".tmp", "w"))  # a partial result survives a kill
 json.dump(out, open(sys.argv[3], "w"))
 """
 
@@ -304,8 +362,11 @@ def run_cpd(cases, python, variants=CPD_VARIANTS):
                  **{f"{k}/y": c["y"] for k, c in cases.items()})
         with open(script, "w") as fh:
             fh.write(_CPD_SCRIPT)
+        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+                   MKL_NUM_THREADS="1")  # one thread, as the table says
         proc = subprocess.run([python, script, data, json.dumps(list(variants)), out],
-                              capture_output=True, text=True, timeout=6 * 3600)
+                              stdout=sys.stdout, stderr=subprocess.PIPE, text=True,
+                              timeout=6 * 3600, env=env)
         if proc.returncode != 0:
             raise RuntimeError(f"CPD subprocess failed: {proc.stderr[-800:]}")
         raw = json.load(open(out))
@@ -385,6 +446,67 @@ V3_CANDIDATES = (
 )
 
 
+# fourth round (--tune --v4), written down before any was scored: a rigid first stage
+# (RIGID_DEFAULTS of tpsn_jax._src.anneal), as CPD users run rigid then deformable CPD: the
+# remaining tuning-set failure (contour 600, seed 101) and its test-set twin (contour 500,
+# seed 1) fail with every TPS setting and only rigid + CPD registers them.  Base: the v3
+# choice (V3_CANDIDATES[9], score 0.257 in tuning_v3_9.json; the same code path when
+# rigid_iter = 0).  Candidates: 20 rigid iterations from T = 0.1 (about CPD's initial sigma^2
+# in the unit box) to the TPS stage's first temperature (rigid_temp_end = 1), or one decade
+# below it (0.1).  Rule: the lowest geometric mean; a rigid stage is adopted only if it beats
+# the base.
+V3_CHOICE = dict(V1_CHOICE, **V3_CANDIDATES[9])
+V4_CANDIDATES = (
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=False),
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=0.1, rigid_select=False),
+    # added after candidate 0 was scored (0.297 vs 0.257: it fixed the dense contours, 2.37 ->
+    # 0.23 %, and broke occluded ones, 0.1-0.26 -> 1-4 %) and before candidate 1's score was
+    # seen: both starts annealed, the one whose target log-likelihood under the warped source's
+    # mixture is higher at the last temperature kept (a model-based choice, twice the cost)
+    dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=True),
+)
+RIGID_KEYS = ("rigid_iter", "rigid_temp_init", "rigid_temp_end", "rigid_select")
+
+
+def run_auto(x, y, mx=None, my=None, **setting):
+    """``tps_rpm_auto`` with the rigid stage's settings (``RIGID_KEYS``, default
+    ``RIGID_DEFAULTS``) as well."""
+    from tpsn_jax._src import anneal
+
+    rigid = dict(anneal.RIGID_DEFAULTS, **{k: setting.pop(k) for k in RIGID_KEYS if k in setting})
+    kw = dict({k: v for k, v in anneal.AUTO_DEFAULTS.items()}, **setting)
+    x_nd, y_md, x_mask_n, y_mask_m, hp, counts = anneal.validate_auto_args(
+        x, y, mx, my, kw["n_iter"], kw["em_iter"], kw["bend_init"], kw["bend_final"],
+        kw["temp_init"], kw["temp_spacing"], kw["rot_coef"], kw["outlier_prior"],
+        kw["prior_power"], kw["outlier_frac"], kw["sinkhorn_iters"], kw["init"],
+        kw["temp_ratio"], rigid.get("rigid_temp_init"), rigid.get("rigid_temp_end"))
+    return anneal._auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp,
+                            bidirectional=bool(kw["bidirectional"]), init=kw["init"],
+                            rigid_iter=int(rigid.get("rigid_iter", 0)),
+                            rigid_select=bool(rigid.get("rigid_select", False)), **counts)
+
+
+def tune_v4(out_dir, quick=False, only=None):
+    """Scores ``V4_CANDIDATES`` (changes to ``V3_CHOICE``) on tuning set v2 (``tuning_v4*.json``)."""
+    specs = case_grid("tune2", quick)
+    cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
+    log = []
+    name = "tuning_v4.json" if only is None else f"tuning_v4_{'_'.join(map(str, only))}.json"
+    for i, change in enumerate(V4_CANDIDATES):
+        if only is not None and i not in only:
+            continue
+        setting = dict(V3_CHOICE, **change)
+        t0 = time.perf_counter()
+        score, errs = score_setting(cases, setting)
+        bad = [key_of(s) for s, e in zip(specs, errs) if e > 1.0]
+        log.append(dict(index=i, change=change, setting=setting, score=score, above_1pct=len(bad),
+                        worst=float(max(errs)), bad=bad, errors=errs))
+        print(f"[{i}] {change}: {score:.3f}, {len(bad)} above 1 %, worst {max(errs):.2f} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        _write_json(os.path.join(out_dir, name), dict(
+            cases=[key_of(s) for s in specs], base=V3_CHOICE, indices=only, log=log))
+
+
 def tune_v3(out_dir, quick=False, only=None):
     """Scores ``V3_CANDIDATES`` (changes to ``V1_CHOICE``) on tuning set v2 (``tuning_v3.json``;
     ``only``: a subset of their indices, ``tuning_v3_<i>.json``)."""
@@ -427,7 +549,10 @@ def score_setting(cases, setting):
 
     errs = []
     for case, (x, y, mx, my) in cases:
-        res = tj.tps_rpm_auto(x, y, x_mask=mx, y_mask=my, **setting)
+        if any(k in setting for k in RIGID_KEYS):
+            res = run_auto(x, y, mx, my, **setting)
+        else:
+            res = tj.tps_rpm_auto(x, y, x_mask=mx, y_mask=my, **setting)
         errs.append(rmse_pct(np.asarray(jax.block_until_ready(res.f(x)))[mx], case))
     errs = np.asarray(errs)
     return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
@@ -506,6 +631,10 @@ def evaluate(args):
         case = build(spec)
         row = dict(family=fam, condition=cond, n=n, m=len(case["y"]), seed=seed, units=units)
         if args.conditions and cond not in args.conditions.split(","):
+            continue
+        if args.families and fam not in args.families.split(","):
+            continue
+        if args.units and units != args.units:
             continue
         if args.cpd_only:
             if units == "m":
@@ -623,12 +752,18 @@ def markdown(rows):
 
 
 # ---- size buckets: compiles and the cost of padding ------------------------------------------
-def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
+def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=5, rule="default",
+            tag=""):
     """20 targets of sizes drawn from 50-1,000 against one source: XLA compiles per call
     (``jax.monitoring``), and on every ``timed_every``-th size the warm bucketed vs warm
-    exact-size (``pad=False``) time (best of ``pairs`` alternating pairs).  A first call on a
+    exact-size (``pad=False``) wall and process CPU time (best of ``pairs`` alternating pairs;
+    the CPU time is the fairer measure on a shared machine).  A first call on a
     20-point target (bucket 24, outside the stream) takes the one-off compiles of the process
-    (eager checks' scalar conversions), so the counts are those of the buckets."""
+    (eager checks' scalar conversions), so the counts are those of the buckets.
+
+    ``rule="coarse"`` passes the explicit list of :func:`tpsn_jax.clouds.bucket_size`'s
+    buckets, so the source is padded like the target (the rule before the source got its
+    finer buckets): the same-session baseline."""
     import jax
 
     import tpsn_jax as tj
@@ -647,9 +782,18 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
         return warp(sample_shape("patch", shape_params("patch", seed), int(m), rng)).astype(
             np.float32)
 
+    from tpsn_jax._src import clouds as _src_clouds
+
+    coarse = sorted({clouds.bucket_size(k) for k in range(1, 4097)})
+    extra = dict(buckets=coarse) if rule == "coarse" else {}
+
+    cpu = []
+
     def timed(y, **kw):
-        t0 = time.perf_counter()
+        kw = dict(extra, **kw) if kw.get("pad", True) else kw
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
+        cpu.append(time.process_time() - c0)  # CPU time of the process: robust to a shared CPU
         return time.perf_counter() - t0
 
     c0 = compiles[0]
@@ -664,26 +808,112 @@ def buckets(out_dir, count=20, source_n=300, seed=9, timed_every=3, pairs=3):
                    first_s=first)
         if i % timed_every == 0:
             timed(y, pad=False)  # compiles the exact size
-            warm, exact = [], []
+            warm, exact, warm_cpu, exact_cpu = [], [], [], []
             for _ in range(pairs):
                 warm.append(timed(y))
+                warm_cpu.append(cpu[-1])
                 exact.append(timed(y, pad=False))
-            row.update(warm_s=min(warm), exact_s=min(exact), ratio=min(warm) / min(exact))
+                exact_cpu.append(cpu[-1])
+            row.update(warm_s=min(warm), exact_s=min(exact), ratio=min(warm) / min(exact),
+                       warm_cpu_s=min(warm_cpu), exact_cpu_s=min(exact_cpu),
+                       ratio_cpu=min(warm_cpu) / min(exact_cpu))
         rows.append(row)
         print(row, flush=True)
     ratios = np.array([r["ratio"] for r in rows if "ratio" in r])
+    ratios_cpu = np.array([r["ratio_cpu"] for r in rows if "ratio_cpu" in r])
     per_bucket = {}
     for r in rows:
         per_bucket[r["bucket"]] = per_bucket.get(r["bucket"], 0) + r["compiles"]
-    summary = dict(source_n=source_n, calls=count, buckets=len(per_bucket),
+    src = (clouds.bucket_size(source_n) if rule == "coarse" else
+           _src_clouds.source_bucket_size(source_n))
+    summary = dict(rule=rule, source_n=source_n, source_bucket=src, calls=count, buckets=len(per_bucket),
                    compiles=int(sum(r["compiles"] for r in rows)), warmup=warmup,
                    max_compiles_per_bucket=int(max(per_bucket.values())),
                    compiles_per_bucket={int(k): int(v) for k, v in sorted(per_bucket.items())},
                    timed=len(ratios), ratio_median=float(np.median(ratios)),
-                   ratio_max=float(ratios.max()), ratio_min=float(ratios.min()))
+                   ratio_max=float(ratios.max()), ratio_min=float(ratios.min()),
+                   ratio_cpu_median=float(np.median(ratios_cpu)),
+                   ratio_cpu_max=float(ratios_cpu.max()), ratio_cpu_min=float(ratios_cpu.min()),
+                   load_avg=os.getloadavg())
     print(summary)
-    _write_json(os.path.join(out_dir, "buckets.json"), dict(summary=summary, rows=rows))
+    _write_json(os.path.join(out_dir, f"buckets{tag}.json"), dict(summary=summary, rows=rows))
     return summary
+
+
+def bucket_timing(out_dir, sizes=(322, 450, 684, 808, 931), source_n=300, seed=9, repeats=5,
+                  tag=""):
+    """Warm time of one target size under three rules in one process, interleaved: the default
+    padding (finer source buckets), the coarse rule (source padded like the target) and the
+    exact size (``pad=False``); best of ``repeats`` rounds, wall and process CPU time."""
+    import jax
+
+    import tpsn_jax as tj
+    from tpsn_jax import clouds
+
+    coarse = sorted({clouds.bucket_size(k) for k in range(1, 4097)})
+    rules = {"default": {}, "coarse": dict(buckets=coarse), "exact": dict(pad=False)}
+    rng = np.random.default_rng(seed)
+    x = sample_shape("patch", shape_params("patch", seed), source_n, rng).astype(np.float32)
+    warp = Warp(x, seed)
+    rows = []
+    for m in sizes:
+        y = warp(sample_shape("patch", shape_params("patch", seed), int(m), rng)).astype(
+            np.float32)
+        best = {k: [np.inf, np.inf] for k in rules}
+        for kw in rules.values():
+            jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)  # compile
+        for _ in range(repeats):
+            for name, kw in rules.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                jax.block_until_ready(tj.register(x, y, **kw).warp.w_nd)
+                best[name] = [min(best[name][0], time.perf_counter() - t0),
+                              min(best[name][1], time.process_time() - c0)]
+        row = dict(m=int(m), bucket=clouds.bucket_size(int(m)), load_avg=os.getloadavg(),
+                   **{f"{k}_s": v[0] for k, v in best.items()},
+                   **{f"{k}_cpu_s": v[1] for k, v in best.items()})
+        for k in ("default", "coarse"):
+            row[f"{k}_ratio"] = best[k][0] / best["exact"][0]
+            row[f"{k}_ratio_cpu"] = best[k][1] / best["exact"][1]
+        rows.append(row)
+        print(row, flush=True)
+    summary = {f"{k}_{q}_median": float(np.median([r[f"{k}_{q}"] for r in rows]))
+               for k in ("default", "coarse") for q in ("ratio", "ratio_cpu")}
+    summary.update({f"{k}_ratio_max": float(max(r[f"{k}_ratio"] for r in rows))
+                    for k in ("default", "coarse")})
+    print(summary)
+    _write_json(os.path.join(out_dir, f"bucket_timing{tag}.json"), dict(
+        source_n=source_n, repeats=repeats, summary=summary, rows=rows))
+    return summary
+
+
+def default_cost(out_dir, n=500, repeats=3, tag=""):
+    """Warm time of ``register()``'s default (rigid stage + choice) against the v3 defaults
+    (one annealing) on the hard test clouds of size ``n``, seed 0, interleaved (best of
+    ``repeats``, wall and process CPU time)."""
+    import jax
+
+    rows = []
+    for fam in FAMILIES:
+        case = build((fam, "hard", n, 0, "m"))
+        x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+        runs = {"default": {}, "v3": dict(rigid_iter=0, rigid_select=False)}
+        best = {k: [np.inf, np.inf] for k in runs}
+        for kw in runs.values():
+            jax.block_until_ready(run_auto(x, y, **kw).f.w_nd)  # compile
+        for _ in range(repeats):
+            for name, kw in runs.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                jax.block_until_ready(run_auto(x, y, **kw).f.w_nd)
+                best[name] = [min(best[name][0], time.perf_counter() - t0),
+                              min(best[name][1], time.process_time() - c0)]
+        row = dict(family=fam, n=n, m=len(y), load_avg=os.getloadavg(),
+                   **{f"{k}_s": v[0] for k, v in best.items()},
+                   **{f"{k}_cpu_s": v[1] for k, v in best.items()},
+                   ratio=best["default"][0] / best["v3"][0],
+                   ratio_cpu=best["default"][1] / best["v3"][1])
+        rows.append(row)
+        print(row, flush=True)
+    _write_json(os.path.join(out_dir, f"default_cost{tag}.json"), dict(rows=rows))
 
 
 def merge_tables(paths, out_path):
@@ -719,15 +949,25 @@ def main(argv=None):
     parser.add_argument("--v2", action="store_true", help="tuning set v2 (see TUNE_GRID_V2)")
     parser.add_argument("--v3", action="store_true",
                         help="score V3_CANDIDATES on tuning set v2 (with --tune)")
+    parser.add_argument("--v4", action="store_true",
+                        help="score V4_CANDIDATES (the rigid first stage) on tuning set v2")
     parser.add_argument("--candidates", default=None,
                         help="comma-separated indices of V3_CANDIDATES (with --tune --v3)")
     parser.add_argument("--buckets", action="store_true",
                         help="compile counts and padding cost of a stream of sizes")
+    parser.add_argument("--cost", action="store_true",
+                        help="warm time of the default against the v3 defaults (hard, n = 500)")
+    parser.add_argument("--bucket-timing", action="store_true",
+                        help="with --buckets: default / coarse / exact warm times, interleaved")
+    parser.add_argument("--bucket-rule", choices=("default", "coarse"), default="default",
+                        help="with --buckets: coarse pads the source like the target")
     parser.add_argument("--cpd-python", default=None,
                         help="a Python interpreter with pycpd and probreg (optional baselines)")
     parser.add_argument("--quick", action="store_true", help="a quarter of the cases")
     parser.add_argument("--sizes", default=None, help="comma-separated subset of n (test set)")
     parser.add_argument("--conditions", default=None, help="comma-separated subset of conditions")
+    parser.add_argument("--families", default=None, help="comma-separated subset of families")
+    parser.add_argument("--units", default=None, help="m or mm: only these units (test set)")
     parser.add_argument("--cpd-only", action="store_true", help="run only the CPD baselines")
     parser.add_argument("--cpd-variants", default=None, help="CPD variants for n >= 2000")
     parser.add_argument("--cpd-from", default=None,
@@ -746,8 +986,18 @@ def main(argv=None):
     if args.merge:
         merge_tables(args.merge.split(","), args.merge_out)
         return 0
+    if args.cost:
+        default_cost(args.out, tag=args.tag)
+        return 0
+    if args.buckets and args.bucket_timing:
+        bucket_timing(args.out, tag=args.tag)
+        return 0
     if args.buckets:
-        buckets(args.out)
+        buckets(args.out, rule=args.bucket_rule, tag=args.tag)
+        return 0
+    if args.tune and args.v4:
+        tune_v4(args.out, args.quick, None if args.candidates is None else
+                [int(v) for v in args.candidates.split(",")])
         return 0
     if args.tune and args.v3:
         tune_v3(args.out, args.quick, None if args.candidates is None else

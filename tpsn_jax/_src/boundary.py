@@ -54,7 +54,7 @@ def _check_params(p: Params, config: Config, dtype) -> None:
     for name in ("outlier_prior", "outlier_frac"):
         validate.positive_scalar(getattr(p, name), name, dtype)
     if method == "auto":
-        for name in ("temp_spacing", "temp_ratio"):
+        for name in ("temp_spacing", "temp_ratio", "rigid_temp_init", "rigid_temp_end"):
             validate.positive_scalar(getattr(p, name), name, dtype)
         validate.scalar(p.prior_power, "prior_power", dtype, positive=False)
     elif method == "tpsn-rpm":

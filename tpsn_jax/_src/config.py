@@ -54,6 +54,10 @@ class Config:
         ``"translation"`` (None: ``"translation"`` for ``"auto"``, else lfd's).
       normal_scale: TPSN-RPM's target normal length rule, ``"point_fit"`` (the
         paper's eq. 13) or ``"previous_warp"`` (an ablation).
+      rigid_iter: ``"auto"``'s rigid first stage: temperatures of the rigid
+        anneal before the TPS annealing (0: none; None: 20).
+      rigid_select: ``"auto"`` also anneals from ``init`` and keeps the run
+        whose target likelihood is higher (None: True).
     """
 
     method: str = "auto"
@@ -67,12 +71,17 @@ class Config:
     uniform_weights: bool = False
     init: Optional[str] = None
     normal_scale: str = "point_fit"
+    rigid_iter: Optional[int] = None
+    rigid_select: Optional[bool] = None
 
     def __post_init__(self):
         method = str(self.method).replace("_", "-")
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         object.__setattr__(self, "method", method)
+        if self.rigid_iter is not None and (isinstance(self.rigid_iter, bool) or not isinstance(
+                self.rigid_iter, int) or self.rigid_iter < 0):
+            raise ValueError(f"rigid_iter must be an integer >= 0, got {self.rigid_iter!r}")
         for name in ("n_iter", "em_iter", "sinkhorn_iters", "implicit_iters"):
             value = getattr(self, name)
             if value is None and name == "n_iter":
@@ -95,7 +104,7 @@ class Config:
                              "is not available for it)")
         if self.uniform_weights and method != "tps-rpm-bij":
             raise ValueError("uniform_weights=True needs method='tps-rpm-bij'")
-        for name in ("normalize",):
+        for name in ("normalize", "rigid_select"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, bool):
                 raise TypeError(f"{name} must be True, False or None, got {value!r}")
@@ -118,6 +127,12 @@ class Config:
         if self.init is not None:
             return self.init
         return "translation" if self.method == "auto" else "median_scale"
+
+    @property
+    def rigid_stage(self) -> tuple:
+        """``(rigid_iter, rigid_select)`` with ``"auto"``'s defaults filled in."""
+        return (20 if self.rigid_iter is None else self.rigid_iter,
+                True if self.rigid_select is None else self.rigid_select)
 
     def replace(self, **changes) -> "Config":
         """A copy with ``changes`` (unknown names raise ``TypeError``)."""
@@ -152,6 +167,8 @@ class Params:
       eps: ``"tps-rpma"``'s offset of the artificial points along the normals.
       temp_spacing, temp_ratio, prior_power: ``"auto"``'s temperature rule
         and outlier-prior exponent.
+      rigid_temp_init, rigid_temp_end: ``"auto"``'s rigid stage: its first
+        temperature, and its last as a multiple of the TPS stage's first.
       normal_coef: ``"tpsn"``'s weight of the normal terms.
     """
 
@@ -174,6 +191,8 @@ class Params:
     temp_spacing: jax.Array
     temp_ratio: jax.Array
     prior_power: jax.Array
+    rigid_temp_init: jax.Array
+    rigid_temp_end: jax.Array
     normal_coef: jax.Array
 
     @classmethod
@@ -210,7 +229,8 @@ _COMMON = dict(bend_init=0.1, bend_final=1e-4, temp_init=0.01, temp_final=1e-4, 
                outlier_prior=0.1, outlier_frac=1e-2, normal_temp_init=0.5,
                normal_temp_final=0.02, beta_init=1e-4, beta_final=1e-2,
                normal_outlier_prior=0.1, normal_outlier_frac=1e-2, beta=1e-3, normal_gate=0.5,
-               eps=0.01, temp_spacing=0.03, temp_ratio=1e3, prior_power=0.0, normal_coef=1.0)
+               eps=0.01, temp_spacing=0.03, temp_ratio=1e3, prior_power=0.0,
+               rigid_temp_init=0.1, rigid_temp_end=1.0, normal_coef=1.0)
 
 DEFAULTS = {
     # chosen on the tuning set of benchmarks/accuracy.py, scored on its separate test set

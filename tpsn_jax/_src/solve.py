@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from tpsn_jax._src import anneal, implicit, normal_anneal, normals, tps
 from tpsn_jax._src.cloud import Cloud
-from tpsn_jax._src.config import KNOWN_CORRESPONDENCE, NORMAL_METHODS, Config, Params
+from tpsn_jax._src.config import KNOWN_CORRESPONDENCE, Config, Params
 from tpsn_jax._src.register import Registration, _tps_cost, _tpsn_cost, denormalize
 
 BATCH_AXES = {"sources": (0, None), "targets": (None, 0), "pairs": (0, 0)}
@@ -82,9 +82,12 @@ def solve(source: Cloud, target: Cloud, config: Config, params: Params,
     elif method == "auto":
         hp = anneal.AutoParams(params.bend_init, params.bend_final, params.temp_init,
                                params.temp_spacing, params.rot_coef, params.outlier_prior,
-                               params.prior_power, params.outlier_frac, params.temp_ratio)
+                               params.prior_power, params.outlier_frac, params.temp_ratio,
+                               params.rigid_temp_init, params.rigid_temp_end)
+        rigid_iter, rigid_select = config.rigid_stage
         res = anneal.tps_rpm_auto_core(x, y, xm, ym, hp, bidirectional=False,
-                                       init=config.initial_map, **counts)
+                                       init=config.initial_map, rigid_iter=rigid_iter,
+                                       rigid_select=rigid_select, **counts)
         f, g, corr, ncorr, cost, trace = res.f, res.g, res.corr, None, res.cost, res.trace
     elif method in ("tps-rpm", "tps-rpm-bij"):
         rpm = _rpm_params(params)
