@@ -114,7 +114,8 @@ def test_lbfgs_runs_and_lowers_the_objective():
     assert np.all(np.isfinite(total)) and total[-1] < total[0]
 
 
-@pytest.mark.parametrize("experiment", ["box", "towel"])
+# the box case is the suite's slowest test (about 90 s on 2 busy cores): it runs with -m slow
+@pytest.mark.parametrize("experiment", [pytest.param("box", marks=pytest.mark.slow), "towel"])
 def test_tiny_instance_trajectory_aware_beats_the_ablation(experiment):
     n_tests = 20
     if experiment == "box":

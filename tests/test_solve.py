@@ -11,6 +11,7 @@ from tpsn_jax._src.config import Config, Params
 from tpsn_jax._src.solve import solve, solve_batch
 
 N_ITER = 6
+_solve = jax.jit(solve, static_argnums=2)  # one compiled program per config and shapes
 
 
 def _scene(seed=0, n=24, m=22, d=3):
@@ -56,7 +57,7 @@ def test_solve_equals_the_normal_functions(method):
           "tps-rpma": tj.tps_rpma}[method]
     extra = dict(eps=0.01) if method == "tps-rpma" else {}
     ref = fn(x, y, x, u, y, v, n_iter=N_ITER, **extra)
-    reg = solve(Cloud.create(x, u), Cloud.create(y, v), Config(method=method, n_iter=N_ITER),
+    reg = _solve(Cloud.create(x, u), Cloud.create(y, v), Config(method=method, n_iter=N_ITER),
                 Params.default(method, 3))
     _close(reg.warp(x), ref.f(x))
     _close(reg.normal_correspondence, ref.normal_corr)
@@ -65,7 +66,7 @@ def test_solve_equals_the_normal_functions(method):
 def test_solve_auto_equals_register_default():
     x, y = _scene(2)
     ref = tj.register(x, y, pad=False)
-    reg = solve(Cloud.create(x), Cloud.create(y), Config(), Params.default("auto", 3))
+    reg = _solve(Cloud.create(x), Cloud.create(y), Config(), Params.default("auto", 3))
     _close(reg.warp(x), ref.transform(x), 1e-4)
 
 
@@ -74,10 +75,10 @@ def test_known_correspondences_equal_fit_tps_and_fit_tpsn():
     y = y[:20]
     x, u, v = x[:20], u[:20], v[:20]
     f = tj.fit_tps(x, y, bend_coef=1e-4)
-    reg = solve(Cloud.create(x), Cloud.create(y), Config(method="tps"), Params.default("tps", 3))
+    reg = _solve(Cloud.create(x), Cloud.create(y), Config(method="tps"), Params.default("tps", 3))
     _close(reg.warp(x), f(x))
     g = tj.fit_tpsn(x, y, x, u, v, bend_coef=1e-4)
-    reg = solve(Cloud.create(x, u), Cloud.create(y, v, sites=x), Config(method="tpsn"),
+    reg = _solve(Cloud.create(x, u), Cloud.create(y, v, sites=x), Config(method="tpsn"),
                 Params.default("tpsn", 3))
     _close(reg.warp(x), g(x))
 
@@ -92,7 +93,7 @@ def test_vmap_over_params_equals_a_loop():
     batched = jax.jit(jax.vmap(solve, in_axes=(None, None, None, 0)), static_argnums=2)(
         src, tgt, cfg, sweep)
     for i, t in enumerate(temps):
-        one = solve(src, tgt, cfg, base.replace(temp_final=t))
+        one = _solve(src, tgt, cfg, base.replace(temp_final=t))
         _close(batched.warp.w_nd[i], one.warp.w_nd)
 
 
@@ -102,7 +103,7 @@ def test_gradient_modes_through_one_call():
     base = Params.default("tps-rpm", 3)
 
     def loss(temp_final, mode):
-        reg = solve(src, tgt, Config(method="tps-rpm", n_iter=N_ITER, grad_mode=mode),
+        reg = _solve(src, tgt, Config(method="tps-rpm", n_iter=N_ITER, grad_mode=mode),
                     base.replace(temp_final=temp_final))
         return jnp.sum((reg.warp(x[:22]) - y) ** 2)
 
@@ -129,7 +130,7 @@ def test_batch_axes_equal_loops():
     pairs = run(Cloud.create(np.stack(xs[:2])), T, cfg, p, "pairs")
     for i in range(3):
         for j in range(2):
-            one = solve(Cloud.create(xs[i]), Cloud.create(ys[j]), cfg, p)
+            one = _solve(Cloud.create(xs[i]), Cloud.create(ys[j]), cfg, p)
             _close(prod.warp.w_nd[i, j], one.warp.w_nd, 1e-3)
             if j == 0:
                 _close(srcs.warp.w_nd[i], one.warp.w_nd, 1e-3)
@@ -143,8 +144,8 @@ def test_unit_box_normalisation_is_unit_free():
     x, y = _scene(6)
     cfg = Config(method="tps-rpm", n_iter=N_ITER, normalize=True)
     p = Params.default("tps-rpm", 3)
-    a = solve(Cloud.create(x), Cloud.create(y), cfg, p)
-    b = solve(Cloud.create(1000 * x), Cloud.create(1000 * y), cfg, p)
+    a = _solve(Cloud.create(x), Cloud.create(y), cfg, p)
+    b = _solve(Cloud.create(1000 * x), Cloud.create(1000 * y), cfg, p)
     _close(1000 * a.warp(x), b.warp(1000 * x), 5e-2)
 
 
@@ -169,7 +170,7 @@ from tpsn_jax._src.boundary import register as register_new  # noqa: E402
 def test_register_overrides_and_unknown_names():
     x, y = _scene(7)
     a = register_new(x, y, method="tps-rpm", n_iter=N_ITER, temp_final=3e-4)
-    b = solve(Cloud.create(x), Cloud.create(y), Config(method="tps-rpm", n_iter=N_ITER),
+    b = _solve(Cloud.create(x), Cloud.create(y), Config(method="tps-rpm", n_iter=N_ITER),
               Params.default("tps-rpm", 3).replace(temp_final=3e-4))
     _close(a.warp(x), b.warp(x))
     with pytest.raises(TypeError, match="unknown argument"):
