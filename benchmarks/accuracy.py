@@ -486,16 +486,19 @@ def run_auto(x, y, mx=None, my=None, **setting):
                             rigid_select=bool(rigid.get("rigid_select", False)), **counts)
 
 
-def tune_v4(out_dir, quick=False, only=None):
-    """Scores ``V4_CANDIDATES`` (changes to ``V3_CHOICE``) on tuning set v2 (``tuning_v4*.json``)."""
+def _tune_round(out_dir, quick, only, candidates, base, stem, choose):
+    """Scores ``candidates`` (changes to ``base``) on tuning set v2; logs to ``<stem>.json``
+    (``only``: a subset of their indices, ``<stem>_<i>.json``); with ``choose`` the log also
+    names the best setting, which is returned."""
     specs = case_grid("tune2", quick)
     cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
     log = []
-    name = "tuning_v4.json" if only is None else f"tuning_v4_{'_'.join(map(str, only))}.json"
-    for i, change in enumerate(V4_CANDIDATES):
+    name = f"{stem}.json" if only is None else f"{stem}_{'_'.join(map(str, only))}.json"
+    best = None
+    for i, change in enumerate(candidates):
         if only is not None and i not in only:
             continue
-        setting = dict(V3_CHOICE, **change)
+        setting = dict(base, **change)
         t0 = time.perf_counter()
         score, errs = score_setting(cases, setting)
         bad = [key_of(s) for s, e in zip(specs, errs) if e > 1.0]
@@ -503,33 +506,23 @@ def tune_v4(out_dir, quick=False, only=None):
                         worst=float(max(errs)), bad=bad, errors=errs))
         print(f"[{i}] {change}: {score:.3f}, {len(bad)} above 1 %, worst {max(errs):.2f} "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
-        _write_json(os.path.join(out_dir, name), dict(
-            cases=[key_of(s) for s in specs], base=V3_CHOICE, indices=only, log=log))
+        record = dict(cases=[key_of(s) for s in specs], base=base, indices=only)
+        if choose:
+            best = min(log, key=lambda r: r["score"])
+            record.update(chosen=best["setting"], score=best["score"])
+        _write_json(os.path.join(out_dir, name), dict(record, log=log))
+    return None if best is None else best["setting"]
+
+
+def tune_v4(out_dir, quick=False, only=None):
+    """Scores ``V4_CANDIDATES`` (changes to ``V3_CHOICE``) on tuning set v2 (``tuning_v4*.json``)."""
+    _tune_round(out_dir, quick, only, V4_CANDIDATES, V3_CHOICE, "tuning_v4", choose=False)
 
 
 def tune_v3(out_dir, quick=False, only=None):
     """Scores ``V3_CANDIDATES`` (changes to ``V1_CHOICE``) on tuning set v2 (``tuning_v3.json``;
     ``only``: a subset of their indices, ``tuning_v3_<i>.json``)."""
-    specs = case_grid("tune2", quick)
-    cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
-    log = []
-    name = "tuning_v3.json" if only is None else f"tuning_v3_{'_'.join(map(str, only))}.json"
-    for i, change in enumerate(V3_CANDIDATES):
-        if only is not None and i not in only:
-            continue
-        setting = dict(V1_CHOICE, **change)
-        t0 = time.perf_counter()
-        score, errs = score_setting(cases, setting)
-        bad = [key_of(s) for s, e in zip(specs, errs) if e > 1.0]
-        log.append(dict(index=i, change=change, setting=setting, score=score, above_1pct=len(bad),
-                        worst=float(max(errs)), bad=bad, errors=errs))
-        print(f"[{i}] {change}: {score:.3f}, {len(bad)} above 1 %, worst {max(errs):.2f} "
-              f"({time.perf_counter() - t0:.0f} s)", flush=True)
-        best = min(log, key=lambda r: r["score"])
-        _write_json(os.path.join(out_dir, name), dict(
-            cases=[key_of(s) for s in specs], base=V1_CHOICE, indices=only, chosen=best["setting"],
-            score=best["score"], log=log))
-    return best["setting"]
+    return _tune_round(out_dir, quick, only, V3_CANDIDATES, V1_CHOICE, "tuning_v3", choose=True)
 
 
 def _padded(case):

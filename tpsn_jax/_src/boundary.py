@@ -9,10 +9,10 @@ from typing import Optional
 import jax
 import numpy as np
 
-from tpsn_jax._src import clouds, validate
+from tpsn_jax._src import clouds, normal_anneal, validate
 from tpsn_jax._src.cloud import Cloud
 from tpsn_jax._src.config import KNOWN_CORRESPONDENCE, NORMAL_METHODS, Config, Params
-from tpsn_jax._src.register import Registration, _check_extent, _check_matched
+from tpsn_jax._src.register import Registration, _check_extent, _check_matched, _pad_cloud
 from tpsn_jax._src.solve import solve, solve_batch
 
 BATCHES = (None, "sources", "targets", "pairs", "product")
@@ -58,14 +58,9 @@ def _check_params(p: Params, config: Config, dtype) -> None:
             validate.positive_scalar(getattr(p, name), name, dtype)
         validate.scalar(p.prior_power, "prior_power", dtype, positive=False)
     elif method == "tpsn-rpm":
-        validate.schedule(p.normal_temp_init, p.normal_temp_final, "normal_temp", dtype)
-        lo = validate.positive_scalar(p.beta_init, "beta_init", dtype)
-        hi = validate.positive_scalar(p.beta_final, "beta_final", dtype)
-        if float(lo) > float(hi):
-            raise ValueError(f"beta_init must be <= beta_final (beta increases), got "
-                             f"{float(lo)} > {float(hi)}")
-        for name in ("normal_outlier_prior", "normal_outlier_frac"):
-            validate.positive_scalar(getattr(p, name), name, dtype)
+        normal_anneal.validate_normal_params(p.normal_temp_init, p.normal_temp_final, p.beta_init,
+                                             p.beta_final, p.normal_outlier_prior,
+                                             p.normal_outlier_frac, dtype)
     elif method == "tps-rpm-then-tpsn":
         validate.positive_scalar(p.beta, "beta", dtype)
         validate.scalar(p.normal_gate, "normal_gate", dtype, positive=False)
@@ -101,23 +96,19 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
                  np.asarray(normal_mask))
 
 
-def _pad_rows(arr, size, fill=None):
-    arr = np.asarray(arr)
-    out = np.empty((size,) + arr.shape[1:], arr.dtype)
-    out[:len(arr)] = arr
-    out[len(arr):] = arr[0] if fill is None else fill
-    return out
+def _pad_mask(mask, size):
+    return np.pad(np.asarray(mask, bool), (0, size - len(mask)), constant_values=False)
 
 
 def _padded(cloud: Cloud, n_size: int, k_size: Optional[int], dtype) -> Cloud:
     """The cloud padded to ``n_size`` points and ``k_size`` normal sites (masks False there)."""
-    pts = _pad_rows(cloud.points, n_size).astype(dtype)
-    mask = _pad_rows(cloud.mask, n_size, False)
+    pts = _pad_cloud(cloud.points, n_size).astype(dtype)
+    mask = _pad_mask(cloud.mask, n_size)
     if cloud.normals is None:
         return Cloud(pts, mask)
-    return Cloud(pts, mask, _pad_rows(cloud.sites, k_size).astype(dtype),
-                 _pad_rows(cloud.normals, k_size).astype(dtype),
-                 _pad_rows(cloud.normal_mask, k_size, False))
+    return Cloud(pts, mask, _pad_cloud(cloud.sites, k_size).astype(dtype),
+                 _pad_cloud(cloud.normals, k_size).astype(dtype),
+                 _pad_mask(cloud.normal_mask, k_size))
 
 
 def _size(count, pad, buckets):
