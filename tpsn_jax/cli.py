@@ -79,7 +79,7 @@ def _demo(args) -> int:
         t0 = time.perf_counter()
         res = jax.block_until_ready(tj.tps_rpm_bij(x, y, **kw))
         runs.append(time.perf_counter() - t0)
-    warped = np.asarray(res.f(x))
+    warped = np.asarray(res.transform(x))
     print(f"tps_rpm_bij on {len(x)} source / {len(y)} target points ({np.dtype(dt).name}, "
           f"{jax.devices()[0].platform})")
     print(f"  first call (compile + run): {first:.2f} s; run: {np.median(runs) * 1e3:.1f} ms "
@@ -96,7 +96,7 @@ def _demo(args) -> int:
         from tpsn_jax._src.plot import plot_registration
 
         with _staged(out) as tmp:
-            plot_registration(source, target, res.f, path=tmp,
+            plot_registration(source, target, res.warp, path=tmp,
                               title=f"tps_rpm_bij: {len(x)} -> {len(y)} points")
         print(f"  figure: {out}")
     return 0
@@ -402,20 +402,22 @@ def _register(args) -> int:
     tgt = clouds.load_cloud(args.target, n_points=args.n_points, seed=1)
     if args.voxel:
         src = clouds.voxel_downsample(src.points, args.voxel, normals=src.normals) \
-            if src.normals is not None else clouds.Cloud(clouds.voxel_downsample(src.points, args.voxel))
+            if src.normals is not None else tj.Cloud.create(clouds.voxel_downsample(src.points, args.voxel))
         tgt = clouds.voxel_downsample(tgt.points, args.voxel, normals=tgt.normals) \
-            if tgt.normals is not None else clouds.Cloud(clouds.voxel_downsample(tgt.points, args.voxel))
+            if tgt.normals is not None else tj.Cloud.create(clouds.voxel_downsample(tgt.points, args.voxel))
     bar.update()
-    kw = {}
+    kw, normals = {}, {}
     if needs_normals:
         for side, cloud in (("source", src), ("target", tgt)):
             if args.normals == "file":
                 if cloud.normals is None:
                     raise UserError(f"--normals file: {getattr(args, side)} has no normals "
                                     "(use --normals auto)")
-                kw[f"{side}_normals"] = cloud.normals.astype(np.float32)
+                normals[side] = np.asarray(cloud.normals, np.float32)
             else:
-                kw[f"{side}_normals"] = "auto"
+                normals[side], ambiguous = _auto(np.asarray(cloud.points, np.float32))
+                if ambiguous and method in ("tpsn-rpm", "tps-rpm-then-tpsn"):
+                    kw["sign_invariant"] = True  # PCA could not decide some signs
     elif args.normals == "file":
         raise UserError(f"--normals only applies to the normal methods, not {method}")
     bar.update()
@@ -425,11 +427,13 @@ def _register(args) -> int:
     if method in ("tps", "tpsn") and len(x) != len(y):
         raise UserError(f"--method {method} needs corresponding points: {len(x)} source vs "
                         f"{len(y)} target points")
-    if method == "tpsn":
-        kw["target_normals"] = kw.pop("target_normals") if isinstance(
-            kw.get("target_normals"), np.ndarray) else _auto(y)
+    if needs_normals:  # normals at the points ("tpsn": the target normal of each source normal)
+        x = tj.Cloud.create(x, normals["source"])
+        y = tj.Cloud.create(y, normals["target"])
     t0 = time.perf_counter()
     reg = tj.register(x, y, method=method, normalize=not args.no_normalize, **kw)
+    x, y = np.asarray(x.points if needs_normals else x), np.asarray(
+        y.points if needs_normals else y)
     warped = np.asarray(reg.transform(x))
     elapsed = time.perf_counter() - t0
     if not np.all(np.isfinite(warped)):  # never write a warp that produces NaN
@@ -461,10 +465,12 @@ def _register(args) -> int:
 
 
 def _auto(points):
+    """PCA normals at the points and whether any sign was ambiguous."""
     from tpsn_jax import clouds
-    from tpsn_jax._src.register import auto_normal_radius
+    from tpsn_jax._src.clouds import auto_normal_radius
 
-    return clouds.estimate_normals(points, auto_normal_radius(points)).normals.astype(np.float32)
+    est = clouds.estimate_normals(points, auto_normal_radius(points))
+    return est.normals.astype(np.float32), bool(np.any(est.ambiguous))
 
 
 def _warp(args) -> int:
@@ -552,10 +558,9 @@ def _toy2d(args) -> int:
                       bend_final=1e-4)
         runs = {
             "TPS-RPM": tj.register(x, y, method="tps-rpm", **common),
-            "TPSN-RPM": tj.register(x, y, method="tpsn-rpm", source_sites=f32(src.sites),
-                                    source_normals=f32(src.normals), target_sites=f32(tgt.sites),
-                                    target_normals=f32(tgt.normals), beta_final=0.1,
-                                    beta_init=1e-3, **common),
+            "TPSN-RPM": tj.register(tj.Cloud.create(x, f32(src.normals), sites=f32(src.sites)),
+                                    tj.Cloud.create(y, f32(tgt.normals), sites=f32(tgt.sites)),
+                                    method="tpsn-rpm", beta_final=0.1, beta_init=1e-3, **common),
         }
         for col, (label, reg) in enumerate(runs.items()):
             err = np.linalg.norm(np.asarray(reg.transform(f32(src.corners))) - tgt.corners, axis=1)

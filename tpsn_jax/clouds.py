@@ -3,7 +3,6 @@
 See :mod:`tpsn_jax._src.clouds` for the conventions.
 """
 
-from tpsn_jax._src.clouds import Cloud as Cloud
 from tpsn_jax._src.clouds import Normals as Normals
 from tpsn_jax._src.clouds import PaddedClouds as PaddedClouds
 from tpsn_jax._src.clouds import bucket_size as bucket_size
@@ -15,3 +14,4 @@ from tpsn_jax._src.clouds import sample_surface as sample_surface
 from tpsn_jax._src.clouds import save_cloud as save_cloud
 from tpsn_jax._src.clouds import select_normal_sites as select_normal_sites
 from tpsn_jax._src.clouds import voxel_downsample as voxel_downsample
+from tpsn_jax._src.clouds import with_normals as with_normals

@@ -56,7 +56,7 @@ class RPMTrace(NamedTuple):
       bend: ``(t,)`` bending coefficient of the iteration.
       cost: ``(t, 3)`` (one-sided) or ``(t, 6)`` (bidirectional) objective
         terms after the iteration's last refit, ordered as
-        :attr:`RegistrationResult.cost`.
+        :attr:`CoreResult.cost`.
       sinkhorn_error: ``(t,)`` column-marginal error of the last Sinkhorn
         of the iteration (rows are exact).
     """
@@ -69,7 +69,7 @@ class RPMTrace(NamedTuple):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class RegistrationResult:
+class CoreResult:
     """Result of a TPS-RPM style registration (a pytree).
 
     Attributes:
@@ -216,7 +216,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
                  bidirectional: bool, sys_f=None, sys_g=None, x_stats=None,
                  y_stats=None, uniform_weights: bool = False, proj_f=None,
                  proj_g=None, remat: bool = False, prior_t=None,
-                 init: str = "median_scale") -> RegistrationResult:
+                 init: str = "median_scale") -> CoreResult:
     """Traceable TPS-RPM (one-sided or bidirectional); arguments already validated.
 
     ``sys_f``/``sys_g`` (:func:`tps.prepare_tps_system` of ``x``/``y`` with
@@ -305,11 +305,7 @@ def tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm
     (f, g, corr, cost, _, _, _), trace = annealing.anneal(
         em_step, init, (bends_t, temps_t, proj_f, proj_g, prior_t), em_iter=em_iter,
         record=record, remat=remat)
-    return RegistrationResult(f, g, corr, cost, trace)
-
-
-_tps_rpm_jit = jax.jit(tps_rpm_core,
-                       static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "bidirectional"))
+    return CoreResult(f, g, corr, cost, trace)
 
 
 def default_rot(d: int):
@@ -348,19 +344,6 @@ def validate_rpm_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fin
     return x_nd, y_md, x_mask_n, y_mask_m, params, counts
 
 
-def normalizing_similarity(x_nd, y_md, x_mask_n, y_mask_m):
-    """Centre and scale of the union of two masked clouds: ``(c_d, s)``, ``s`` the RMS radius."""
-    dt = x_nd.dtype
-    pts = jnp.concatenate([x_nd, y_md])
-    mask = jnp.concatenate([x_mask_n, y_mask_m]).astype(dt)
-    count = jnp.maximum(jnp.sum(mask), 1.0)
-    centre = jnp.sum(mask[:, None] * pts, axis=0) / count
-    dev = (pts - centre[None, :]) * mask[:, None]
-    scale = jnp.sqrt(jnp.sum(dev * dev) / count)
-    scale = jnp.where(scale > 0, scale, jnp.ones_like(scale))
-    return centre, scale
-
-
 def denormalize_spline(f: tps.ThinPlateSpline, centre, scale) -> tps.ThinPlateSpline:
     """The spline ``p -> s f((p - c) / s) + c`` expressed on the original centres (exact).
 
@@ -380,150 +363,6 @@ def denormalize_spline(f: tps.ThinPlateSpline, centre, scale) -> tps.ThinPlateSp
     return tps.ThinPlateSpline(ctrl, w, jnp.concatenate([trans[None, :], lin], axis=0))
 
 
-def normalized_core(x_nd, y_md, x_mask_n, y_mask_m, params: RPMParams, log_prior_nm=None, **kw):
-    """:func:`tps_rpm_core` run in similarity-normalised coordinates, results mapped back.
-
-    The problem is the same one (temperatures divided by ``s^2``, bend by
-    ``s`` in 3-D or ``s^2`` in 2-D, rotation coefficients by ``s^2``), solved
-    where the clouds have unit RMS radius, which keeps float32 accurate for
-    clouds of any scale; the cost terms are returned in the original units.
-    """
-    d = x_nd.shape[1]
-    c, s = normalizing_similarity(x_nd, y_md, x_mask_n, y_mask_m)
-    s2 = s * s
-    bend_scale = s if d == 3 else s2
-    scaled = dataclasses.replace(
-        params, bend_init=params.bend_init / bend_scale, bend_final=params.bend_final / bend_scale,
-        temp_init=params.temp_init / s2, temp_final=params.temp_final / s2, rot_d=params.rot_d / s2)
-    res = tps_rpm_core((x_nd - c[None, :]) / s, (y_md - c[None, :]) / s, x_mask_n, y_mask_m, scaled,
-                       log_prior_nm, **kw)
-    f = denormalize_spline(res.f, c, s)
-    g = None if res.g is None else denormalize_spline(res.g, c, s)
-    trace = RPMTrace(res.trace.temp * s2, res.trace.bend * bend_scale, res.trace.cost * s2,
-                     res.trace.sinkhorn_error)
-    return RegistrationResult(f, g, res.corr, res.cost * s2, trace)
-
-
-_normalized_jit = jax.jit(normalized_core,
-                          static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "bidirectional"))
-
-
-def _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
-                    temp_final, rot_coef, outlier_prior, outlier_frac, sinkhorn_iters, log_prior,
-                    bidirectional, normalize=False):
-    x_nd, y_md, x_mask_n, y_mask_m, params, counts = validate_rpm_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
-    prior = validate.log_prior(log_prior, x_nd.shape[0], y_md.shape[0], x_nd.dtype)
-    if normalize:
-        validate.normalized_params(x_nd, y_md, x_mask_n, y_mask_m, params)
-    run = _normalized_jit if normalize else _tps_rpm_jit
-    return run(x_nd, y_md, x_mask_n, y_mask_m, params, prior, bidirectional=bidirectional,
-               **counts)
-
-
-_COMMON_ARGS = r"""
-    Args:
-      x: ``(n, d)`` source (demonstration) cloud, ``d`` in {2, 3}, e.g. metres.
-      y: ``(m, d)`` target (test) cloud in the same units.
-      x_mask: ``(n,)`` bool, False for padded source rows (default all True).
-      y_mask: ``(m,)`` bool, False for padded target rows.
-      n_iter: outer annealing iterations (static).
-      em_iter: E/M steps per outer iteration (static).
-      bend_init, bend_final: bending-coefficient schedule endpoints, ``> 0``
-        (log-spaced).  In 2-D the reference kernel is 4 times ours: pass the
-        reference's values divided by 4 to reproduce it.
-      temp_init, temp_final: temperature schedule endpoints in squared length
-        units (m^2), ``> 0`` (log-spaced).  The reference advises ``temp_init``
-        about a tenth of the largest squared pairwise distance.
-      rot_coef: scalar or ``(d,)`` rotation coefficients (default: the
-        reference's ``(1e-4, 1e-4, 1e-1)`` in 3-D, ``(1e-4, 1e-4)`` in 2-D).
-      outlier_prior: prior mass of the outlier row/column entries, ``> 0``.
-      outlier_frac: outlier marginal fraction, ``> 0``.
-      sinkhorn_iters: Sinkhorn sweeps per E-step (static).
-      log_prior: optional ``(n, m)`` log-prior added to the E-step logits
-        (``-inf`` forbids a pair).
-      normalize: solve in similarity-normalised coordinates (union of the
-        clouds centred, unit RMS radius) and map the result back: the same
-        problem and result in exact arithmetic, with every hyper-parameter
-        still in the original units.  Use it for clouds far from metre scale
-        (millimetre parts, or kilometre maps) in float32; at metre scale it
-        changes nothing but rounding.
-
-    Returns:
-      A :class:`RegistrationResult`."""
-
-
-def tps_rpm(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
-            bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None, outlier_prior=0.1,
-            outlier_frac=1e-2, sinkhorn_iters=10, log_prior=None,
-            normalize=False) -> RegistrationResult:
-    """TPS-RPM (Chui and Rangarajan), one direction, with the reference's conventions.
-
-    Registers ``x`` onto ``y``: each E-step computes
-    ``p_ij = exp(-|f(x_i) - y_j|^2 / (2 T))`` and balances it with outliers,
-    each M-step refits ``f`` to the soft targets (see the module docstring for
-    every convention).  ``result.g`` is None; ``result.cost`` has 3 terms.
-
-    This is the reference (lfd) algorithm with lfd's defaults, in the
-    caller's units: the defaults are for metre-scale scenes (temperatures in
-    m^2) and do nothing useful on millimetre clouds.  :func:`tpsn_jax.register`
-    (unit box, robust defaults) or :func:`tps_rpm_auto` are unit-free.
-    """
-    return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
-                           temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
-                           sinkhorn_iters, log_prior, bidirectional=False,
-                           normalize=bool(normalize))
-
-
-def tps_rpm_bij(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
-                bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None,
-                outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
-                log_prior=None, normalize=False, fused=False,
-                fused_config=None) -> RegistrationResult:
-    """Bidirectional TPS-RPM: fits ``f: x -> y`` and ``g: y -> x`` together.
-
-    The correspondence probability combines both directions with weights
-    ``1/n`` and ``1/m`` (the reference ``lfd/registration/tps.py``
-    ``tps_rpm_bij``); ``result.cost`` has 6 terms (``f``'s, then ``g``'s).
-    Like :func:`tps_rpm` it keeps lfd's defaults in the caller's units
-    (metre-scale scenes); :func:`tpsn_jax.register` is unit-free.
-
-    >>> import numpy as np
-    >>> rng = np.random.default_rng(0)
-    >>> x = rng.uniform(size=(30, 3))
-    >>> res = tps_rpm_bij(x, x + 0.01, n_iter=5)
-    >>> res.corr.shape, res.cost.shape
-    ((30, 30), (6,))
-
-    ``fused=True`` runs the same registration on the fused Pallas GPU kernels
-    (:mod:`tpsn_jax._src.fused`; float32, at most 256 points a cloud, no
-    ``log_prior`` or ``normalize``; ``fused_config`` a
-    :class:`tpsn_jax._src.fused.FusedConfig`); gradients still flow through
-    this pure-JAX loop.  Off a GPU the kernels run in Pallas interpret mode
-    (correct, slow): the default ``fused=False`` is the CPU path.
-    """
-    if fused:
-        if log_prior is not None:
-            raise ValueError("log_prior is not supported with fused=True")
-        if normalize:
-            raise ValueError("normalize is not supported with fused=True")
-        from tpsn_jax._src import fused as fused_kernels  # noqa: PLC0415 (imports this module)
-        return fused_kernels.tps_rpm_bij_fused(
-            x, y, x_mask=x_mask, y_mask=y_mask, n_iter=n_iter, em_iter=em_iter,
-            bend_init=bend_init, bend_final=bend_final, temp_init=temp_init,
-            temp_final=temp_final, rot_coef=rot_coef, outlier_prior=outlier_prior,
-            outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters, config=fused_config)
-    return _validated_call(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final,
-                           temp_init, temp_final, rot_coef, outlier_prior, outlier_frac,
-                           sinkhorn_iters, log_prior, bidirectional=True,
-                           normalize=bool(normalize))
-
-
-tps_rpm.__doc__ += _COMMON_ARGS
-tps_rpm_bij.__doc__ += _COMMON_ARGS
-
-
 # ---- the robust, unit-free TPS-RPM behind ``register(method="auto")`` ----------------------------
 def unit_box(x_nd, y_md, x_mask_n, y_mask_m):
     """Centre and side of the masked union's bounding box: ``(c_d, s)`` (``s > 0``)."""
@@ -540,7 +379,7 @@ def unit_box(x_nd, y_md, x_mask_n, y_mask_m):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class AutoParams:
-    """Continuous hyper-parameters of :func:`tps_rpm_auto`, in unit-box units.
+    """Continuous hyper-parameters of ``"auto"``, in unit-box units.
 
     Attributes:
       bend_init, bend_final: bending-coefficient schedule (log-spaced).
@@ -581,7 +420,7 @@ class AutoParams:
 
 
 def auto_schedule(xu_nd, yu_md, x_mask_n, y_mask_m, hp: AutoParams, n_iter: int):
-    """``(temp_init, temp_final, prior_t)`` of :func:`tps_rpm_auto` for clouds in the unit box."""
+    """``(temp_init, temp_final, prior_t)`` of ``"auto"`` for clouds in the unit box."""
     dt = xu_nd.dtype
     h = jnp.maximum(median_spacing(xu_nd, x_mask_n), median_spacing(yu_md, y_mask_m))
     tiny = jnp.asarray(1e-12, dt)
@@ -618,7 +457,7 @@ def weighted_rigid_fit(x_nd, targ_nd, wt_n):
 def rigid_anneal(x_nd, y_md, x_mask_n, y_mask_m, temps_t, outlier_prior, outlier_frac,
                  sinkhorn_iters: int):
     r"""Deterministic annealing of a rigid map (rotation + translation), the first stage of
-    :func:`tps_rpm_auto` (as CPD users run rigid, then deformable registration).
+    ``"auto"`` (as CPD users run rigid, then deformable registration).
 
     Starts at the median translation; at each temperature ``T`` of ``temps_t`` the outlier
     Sinkhorn of :math:`\exp(-|R x_i + t - y_j|^2 / 2T)` gives soft correspondences, and the
@@ -676,8 +515,29 @@ def mixture_log_likelihood(fx_nd, y_md, x_mask_n, y_mask_m, temp, prior):
 def tps_rpm_auto_core(x_nd, y_md, x_mask_n, y_mask_m, hp: AutoParams, *, n_iter: int,
                       em_iter: int, sinkhorn_iters: int, bidirectional: bool,
                       init: str = "translation", rigid_iter: int = 0,
-                      rigid_select: bool = False) -> RegistrationResult:
-    """Traceable :func:`tps_rpm_auto` (arguments validated).
+                      rigid_select: bool = False) -> CoreResult:
+    r"""Unit-free, outlier-robust TPS-RPM: the algorithm behind ``register(method="auto")`` (traceable).
+
+    The clouds are mapped together to the unit box (centre and largest side
+    of the union's bounding box), registered there by :func:`tps_rpm_core`'s
+    annealing, and the warps are rewritten exactly on the original
+    coordinates (``cost`` and ``trace`` stay in unit-box units).  What differs from the reference
+    defaults, each chosen on a tuning set of synthetic clouds
+    (``benchmarks/accuracy.py``; values in ``tpsn_jax.Params.default("auto")``):
+
+    * the last temperature follows the clouds' sampling density:
+      ``T_final = temp_spacing * h^2``, ``h`` the larger median
+      nearest-neighbour spacing, but at most ``temp_ratio`` below the first,
+      annealed over 40 iterations (lfd: 20);
+    * the outlier row and column take any number of points
+      (``outlier_frac=1``): the outlier fraction is estimated by the balancing
+      against the prior, not fixed at 1 %;
+    * the outlier prior may follow the temperature (``prior_power``);
+    * the initial map is the median translation (``init="translation"``);
+      the reference's per-axis extent ratio is wild on flat clouds;
+    * a rigid first stage, as CPD users run rigid, then deformable
+      registration (below);
+    * the rotation coefficient is uniform.
 
     ``rigid_iter > 0`` (static) runs :func:`rigid_anneal` first over ``rigid_iter``
     temperatures log-spaced from ``hp.rigid_temp_init`` to the TPS stage's first temperature
@@ -712,7 +572,7 @@ def tps_rpm_auto_core(x_nd, y_md, x_mask_n, y_mask_m, hp: AutoParams, *, n_iter:
         res = tps_rpm_core(xu, yu, x_mask_n, y_mask_m, params, None, init=init, **kw)
     f = denormalize_box(res.f, c, s)
     g = None if res.g is None else denormalize_box(res.g, c, s)
-    return RegistrationResult(f, g, res.corr, res.cost, res.trace)
+    return CoreResult(f, g, res.corr, res.cost, res.trace)
 
 
 def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline:
@@ -720,90 +580,15 @@ def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline
     return denormalize_spline(f, centre, side)
 
 
-_auto_jit = jax.jit(tps_rpm_auto_core, static_argnames=(
-    "n_iter", "em_iter", "sinkhorn_iters", "bidirectional", "init", "rigid_iter",
-    "rigid_select"))
-
-# Chosen on the tuning sets of benchmarks/accuracy.py (--tune, --tune --refine, then --tune --v3:
-# the ratio cap and 40 iterations; logs in benchmarks/results/accuracy/tuning*.json), scored on
-# its separate test set.
-AUTO_DEFAULTS = dict(n_iter=40, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-3,
-                     temp_init=0.01, temp_spacing=0.03, temp_ratio=1e3, rot_coef=1e-4,
-                     outlier_prior=1e-4, prior_power=0.0, outlier_frac=1.0, bidirectional=False,
-                     init="translation")
-# the rigid first stage and the choice between the two starts (not arguments of tps_rpm_auto;
-# rigid_iter = 0: none), chosen on tuning set v2 (--tune --v4, candidate 2: 0.244 vs 0.257)
+# the rigid first stage's defaults (Config.rigid_stage, Params.rigid_temp_*), for internal callers
 RIGID_DEFAULTS = dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=True)
-
-
-def tps_rpm_auto(x, y, *, x_mask=None, y_mask=None, n_iter=AUTO_DEFAULTS["n_iter"],
-                 em_iter=AUTO_DEFAULTS["em_iter"], bend_init=AUTO_DEFAULTS["bend_init"],
-                 bend_final=AUTO_DEFAULTS["bend_final"], temp_init=AUTO_DEFAULTS["temp_init"],
-                 temp_spacing=AUTO_DEFAULTS["temp_spacing"],
-                 temp_ratio=AUTO_DEFAULTS["temp_ratio"], rot_coef=AUTO_DEFAULTS["rot_coef"],
-                 outlier_prior=AUTO_DEFAULTS["outlier_prior"],
-                 prior_power=AUTO_DEFAULTS["prior_power"],
-                 outlier_frac=AUTO_DEFAULTS["outlier_frac"],
-                 sinkhorn_iters=AUTO_DEFAULTS["sinkhorn_iters"],
-                 bidirectional=AUTO_DEFAULTS["bidirectional"],
-                 init=AUTO_DEFAULTS["init"]) -> RegistrationResult:
-    r"""Unit-free, outlier-robust TPS-RPM: the algorithm behind ``register(method="auto")``.
-
-    The two clouds are mapped together to the unit box (centre and largest
-    side of the union's bounding box), registered there by :func:`tps_rpm`'s
-    annealing, and the warps are rewritten exactly on the original
-    coordinates, so the result does not depend on the clouds' units or
-    placement.  What differs from the reference defaults, each chosen on a
-    tuning set of synthetic clouds (``benchmarks/accuracy.py``):
-
-    * the last temperature follows the clouds' sampling density:
-      ``T_final = temp_spacing * h^2``, ``h`` the larger median
-      nearest-neighbour spacing (in unit-box units), but at most
-      ``temp_ratio`` below the first, annealed over 40 iterations (lfd: 20);
-    * the outlier row and column take any number of points
-      (``outlier_frac=1``): the outlier fraction is estimated by the balancing
-      against the prior, not fixed at 1 %;
-    * the outlier prior may follow the temperature (``prior_power``);
-    * the initial map is the median translation (``init="translation"``);
-      the reference's per-axis extent ratio is wild on flat clouds;
-    * a rigid first stage (:data:`RIGID_DEFAULTS`, as CPD users run rigid,
-      then deformable registration): :func:`rigid_anneal` over 20
-      temperatures from 0.1 down to ``temp_init``; the TPS annealing runs
-      from the rigidly moved source and, as well, from ``init``, and the run
-      whose target log-likelihood under the warped source's Gaussian mixture
-      (:func:`mixture_log_likelihood`) at the last temperature is higher is
-      returned (about 2.3 times the time of one annealing);
-    * the rotation coefficient is uniform.
-
-    Args:
-      x, y, x_mask, y_mask, n_iter, em_iter, sinkhorn_iters: as in
-        :func:`tps_rpm`.
-      bend_init, bend_final: bending schedule in unit-box units.
-      temp_init: first temperature in squared unit-box lengths.
-      temp_spacing: ``T_final / h^2``.
-      temp_ratio: the largest ``temp_init / T_final``.
-      rot_coef: scalar or ``(d,)``, unit-box units.
-      outlier_prior, prior_power, outlier_frac: see :class:`AutoParams`.
-      bidirectional: fit ``g: y -> x`` too (static).
-      init: ``"translation"`` or ``"median_scale"`` (static).
-
-    Returns:
-      A :class:`RegistrationResult` in the caller's units, except ``cost``
-      and ``trace`` (unit-box units).
-    """
-    x_nd, y_md, x_mask_n, y_mask_m, hp, counts = validate_auto_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_spacing,
-        rot_coef, outlier_prior, prior_power, outlier_frac, sinkhorn_iters, init, temp_ratio)
-    return _auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp, bidirectional=bool(bidirectional),
-                     init=init, rigid_iter=RIGID_DEFAULTS["rigid_iter"],
-                     rigid_select=RIGID_DEFAULTS["rigid_select"], **counts)
 
 
 def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
                        temp_spacing, rot_coef, outlier_prior, prior_power, outlier_frac,
-                       sinkhorn_iters, init, temp_ratio=AUTO_DEFAULTS["temp_ratio"],
+                       sinkhorn_iters, init, temp_ratio=1e3,
                        rigid_temp_init=None, rigid_temp_end=None):
-    """Eager checks of :func:`tps_rpm_auto`'s arguments: ``(x, y, x_mask, y_mask, hp, counts)``."""
+    """Eager checks of ``"auto"``'s arguments: ``(x, y, x_mask, y_mask, hp, counts)``."""
     x_nd, y_md = validate.cloud_pair(x, "x", y, "y")
     n, d = x_nd.shape
     dt = x_nd.dtype

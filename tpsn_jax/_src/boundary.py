@@ -1,4 +1,4 @@
-"""The public boundary over :func:`solve`: validation once, padding to size buckets, one ``jit``."""
+"""``register``: the public boundary over :func:`solve` (validation once, size buckets, one ``jit``)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,15 @@ import functools
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from tpsn_jax._src import clouds, normal_anneal, validate
+from tpsn_jax._src import clouds, large, normal_anneal, validate
 from tpsn_jax._src.cloud import Cloud
 from tpsn_jax._src.config import KNOWN_CORRESPONDENCE, NORMAL_METHODS, Config, Params
-from tpsn_jax._src.register import Registration, _check_extent, _check_matched, _pad_cloud
-from tpsn_jax._src.solve import solve, solve_batch
+from tpsn_jax._src.register import (Registration, _check_extent, _check_matched, _pad_cloud,
+                                    denormalize)
+from tpsn_jax._src.solve import BATCH_AXES, solve, solve_batch
 
 BATCHES = (None, "sources", "targets", "pairs", "product")
 _CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
@@ -149,9 +151,98 @@ def _run(source, target, config, params, log_prior, batch):
     return solve_batch(source, target, config, params, batch)
 
 
+@functools.lru_cache(maxsize=64)
+def _pair_solver(config: Config):
+    """``(source, target, params) -> Registration`` of one pair (cached: one per config)."""
+    return lambda s, t, p: solve(s, t, config, p)
+
+
+def _run_sharded(source, target, config, params, batch, mesh):
+    from tpsn_jax._src import sharding  # noqa: PLC0415 (device meshes only when asked for)
+
+    if batch not in BATCH_AXES:
+        raise ValueError(f"mesh= splits batch='sources', 'targets' or 'pairs' over devices, "
+                         f"got batch={batch!r}")
+    axes = BATCH_AXES[batch] + (None,)
+    return sharding.sharded_vmap(_pair_solver(config), mesh, in_axes=axes)(source, target, params)
+
+
+def _is_traced(*trees) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for tree in trees
+               for leaf in jax.tree_util.tree_leaves(tree))
+
+
+def _traced_cloud(value, name: str, normals_needed: bool, lead: int) -> Cloud:
+    """A cloud of JAX values inside the caller's transform: shape checks only."""
+    cloud = value if isinstance(value, Cloud) else Cloud.create(value)
+    shape = jnp.shape(cloud.points)
+    if len(shape) != 2 + lead or shape[-1] not in (2, 3):
+        raise ValueError(f"{name} must be {'(b, n, d)' if lead else '(n, d)'} points with d in "
+                         f"{{2, 3}}, got shape {tuple(shape)}")
+    if normals_needed and cloud.normals is None:
+        raise ValueError(f"this method needs normals on {name}: pass "
+                         "tpsn_jax.Cloud.create(points, normals)")
+    return cloud
+
+
+def _register_traced(source, target, config, params, batch, log_prior, overrides, method):
+    """``register`` inside the caller's ``jit``/``vmap``/``grad``: no padding, no host checks."""
+    needs = method in NORMAL_METHODS
+    src = _traced_cloud(source, "source", needs, int(batch in ("sources", "pairs", "product")))
+    tgt = _traced_cloud(target, "target", needs, int(batch in ("targets", "pairs", "product")))
+    dtype = jnp.result_type(src.points.dtype, tgt.points.dtype)
+    config, params = _settings(config, params, overrides, src.points.shape[-1], dtype)
+    if config.max_points is not None:
+        raise TypeError("max_points subsamples on the host: call register() outside jit/vmap/grad")
+    if batch is None:
+        return solve(src, tgt, config, params, log_prior)
+    if log_prior is not None:
+        raise ValueError("log_prior needs one pair (batch=None)")
+    reg = solve_batch(src, tgt, config, params, batch)
+    lead = {"sources": src.points.shape[:1], "targets": tgt.points.shape[:1],
+            "pairs": src.points.shape[:1],
+            "product": src.points.shape[:1] + tgt.points.shape[:1]}[batch]
+    return dataclasses.replace(reg, batch_shape=tuple(int(b) for b in lead))
+
+
+def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dtype):
+    """``max_points``: farthest-point subsets registered, the forward warp refined on the full clouds."""
+    x = np.asarray(src.points)[np.asarray(src.mask)]
+    y = np.asarray(tgt.points)[np.asarray(tgt.mask)]
+    if config.normalize:  # the unit box of the full clouds, so every stage shares its units
+        lo, hi = np.minimum(x.min(0), y.min(0)), np.maximum(x.max(0), y.max(0))
+        centre, side = (lo + hi) / 2.0, float(np.max(hi - lo))
+        side = side if side > 0 else 1.0
+        x, y = (x - centre) / side, (y - centre) / side
+    x, y = x.astype(dtype), y.astype(dtype)
+    x_idx = large.farthest_point_indices(x, config.max_points)
+    y_idx = large.farthest_point_indices(y, config.max_points)
+    inner = config.replace(max_points=None, normalize=False)
+    reg = _run(Cloud(x[x_idx], np.ones(len(x_idx), bool)), Cloud(y[y_idx], np.ones(len(y_idx), bool)),
+               inner, params, None, None)
+    f, g = reg.warp, reg.inverse
+    if config.refine and (len(x_idx) < len(x) or len(y_idx) < len(y)):
+        validate.dense_memory(8.0 * len(x) * len(y) * np.dtype(dtype).itemsize,
+                              f"refine on the full {len(x)} x {len(y)} clouds",
+                              "use refine=0 (the subsets' fit) or voxel_downsample the clouds")
+        for _ in range(config.refine):
+            f = _refit(f, x, y, temp=params.temp_final, bend=params.bend_final,
+                       outlier_prior=params.outlier_prior, outlier_frac=params.outlier_frac,
+                       sinkhorn_iters=config.sinkhorn_iters)
+    if config.normalize:
+        c, sd = jnp.asarray(centre, dtype), jnp.asarray(side, dtype)
+        f = denormalize(f, c, sd)
+        g = None if g is None else denormalize(g, c, sd)
+    return dataclasses.replace(reg, warp=f, inverse=g, source_index=jnp.asarray(x_idx),
+                               target_index=jnp.asarray(y_idx), normalized=config.normalize)
+
+
+_refit = jax.jit(large.refit_on_full_clouds, static_argnames=("sinkhorn_iters",))
+
+
 def register(source, target, config: Optional[Config] = None, params: Optional[Params] = None,
              *, batch: Optional[str] = None, pad: bool = True, buckets=None, log_prior=None,
-             **overrides) -> Registration:
+             mesh=None, **overrides) -> Registration:
     r"""Registers ``source`` onto ``target``: validation, padding to size buckets, one ``jit``.
 
     Args:
@@ -173,9 +264,33 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
       buckets: explicit bucket sizes.
       log_prior: optional ``(n, m)`` log prior on the correspondences
         (``"tps-rpm"``, ``"tps-rpm-bij"``; one pair only).
+      mesh: a 1-D device mesh (:func:`tpsn_jax.batch_mesh`): a batched call
+        (``"sources"``, ``"targets"``, ``"pairs"``) is split across its
+        devices, with results equal to the single-device ``vmap``.
       **overrides: any :class:`Config` or :class:`Params` field by name
         (``method="tps-rpm-bij"``, ``n_iter=30``, ``temp_final=1e-3``, ...);
         other names raise ``TypeError``.
+
+    **Units.**  By default (``normalize=True``) both clouds are mapped to the
+    unit box (centre and largest side of their union's bounding box),
+    registered there with every length-valued hyper-parameter in unit-box
+    units, and the warp is rewritten exactly on the original coordinates:
+    metres, millimetres or any 2-D units give the same relative result.
+    ``normalize=False`` runs the method in the caller's units (the lfd
+    defaults are for metres); the expert functions (:func:`~tpsn_jax.tps_rpm`,
+    ...) default to it.  Clouds all at one point raise ``ValueError``; a
+    source and target whose extents differ by more than 20x, or
+    ``normalize=False`` on clouds far from metre scale, warn; so does a
+    result where almost no point found a correspondence.
+
+    **Shapes.**  With ``pad=True`` the clouds (and normal sites) are padded to
+    size buckets with masks (:func:`tpsn_jax.clouds.bucket_size`): a stream
+    of clouds of varying size compiles once per bucket and method; the result
+    equals the unpadded registration up to float rounding (``warp`` keeps the
+    padded centres, with zero weights).  Batched clouds are padded to one
+    size.  Under a JAX transform (traced inputs) nothing is padded or
+    checked by value and :func:`~tpsn_jax.solve` runs in the caller's
+    program.
 
     Returns:
       A :class:`~tpsn_jax.Registration` (batched: leading ``batch_shape`` axes).
@@ -190,6 +305,11 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
         raise ValueError(f"batch must be one of {BATCHES}, got {batch!r}")
     method = (config or Config()).method if "method" not in overrides else (
         Config(method=overrides["method"]).method)
+    if _is_traced(source, target, params, log_prior, list(overrides.values())):
+        if mesh is not None:
+            raise TypeError("mesh= places arrays on devices: call register() outside jit/vmap")
+        return _register_traced(source, target, config, params, batch, log_prior, overrides,
+                                method)
     needs = method in NORMAL_METHODS
     srcs = _as_items(source, "source", batch in ("sources", "pairs", "product"), needs)
     tgts = _as_items(target, "target", batch in ("targets", "pairs", "product"), needs)
@@ -203,18 +323,43 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
                              f"{c.points.shape[1]}-D")
     dtype = np.result_type(*(c.points.dtype for c in srcs + tgts))
     config, params = _settings(config, params, overrides, d, dtype)
+    if config.fused:
+        dtype = np.dtype(np.float32)  # the kernels compute in float32
+        params = jax.tree.map(lambda a: jnp.asarray(a, dtype), params)
+        if log_prior is not None:
+            raise ValueError("log_prior is not supported with fused=True")
+        for c in srcs + tgts:
+            if c.points.shape[0] > 256:
+                raise ValueError(f"fused=True handles clouds of at most 256 points, got "
+                                 f"{c.points.shape[0]}")
+    if config.max_points is not None and (batch is not None or log_prior is not None):
+        raise ValueError("max_points registers one pair (batch=None) without log_prior")
+    if mesh is not None and batch not in BATCH_AXES:
+        raise ValueError(f"mesh= splits batch='sources', 'targets' or 'pairs' over devices, "
+                         f"got batch={batch!r}")
     if method in KNOWN_CORRESPONDENCE:
         for s, t in zip(srcs, tgts if len(tgts) == len(srcs) else tgts * len(srcs)):
             if s.points.shape[0] != t.points.shape[0]:
                 raise ValueError(f"method={method!r} needs one target point per source point, "
                                  f"got {s.points.shape[0]} and {t.points.shape[0]}")
     for s in srcs:  # against the first target: a units mix-up shows on any pair
-        _check_extent(method, s.points, tgts[0].points, config.unit_box)
+        _check_extent(method, s.points, tgts[0].points, config.normalize)
     if log_prior is not None:
         if batch is not None or method not in ("tps-rpm", "tps-rpm-bij"):
             raise ValueError("log_prior needs one pair and method 'tps-rpm' or 'tps-rpm-bij'")
         log_prior = np.asarray(validate.log_prior(log_prior, srcs[0].points.shape[0],
                                                   tgts[0].points.shape[0], dtype))
+    if config.max_points is not None:
+        return _register_subsets(srcs[0], tgts[0], config, params, dtype)
+    if method not in KNOWN_CORRESPONDENCE:  # dense (n, m) blocks and two bordered systems
+        n_max = max(c.points.shape[0] for c in srcs)
+        m_max = max(c.points.shape[0] for c in tgts)
+        validate.dense_memory(
+            np.dtype(dtype).itemsize * (8.0 * n_max * m_max + 4.0 * (n_max + d + 1) ** 2
+                                        + 4.0 * (m_max + d + 1) ** 2),
+            f"registering {n_max} onto {m_max} points",
+            "use max_points (farthest-point subsets, method 'tps-rpm-bij') or "
+            "tpsn_jax.clouds.voxel_downsample the clouds first")
     if batch is None:
         src = _stack(srcs, pad, buckets, dtype)
         tgt = _stack(tgts, pad, buckets, dtype)
@@ -230,7 +375,10 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
             src = jax.tree.map(lambda a: a[0], src)
         if len(tgts) == 1 and batch == "sources":
             tgt = jax.tree.map(lambda a: a[0], tgt)
-    reg = _run(src, tgt, config, params, log_prior, batch)
+    if mesh is not None:
+        reg = _run_sharded(src, tgt, config, params, batch, mesh)
+    else:
+        reg = _run(src, tgt, config, params, log_prior, batch)
     if batch is None:
         n, m = srcs[0].points.shape[0], tgts[0].points.shape[0]
         k = None if srcs[0].sites is None else srcs[0].sites.shape[0]

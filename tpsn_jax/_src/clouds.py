@@ -28,21 +28,59 @@ from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from tpsn_jax._src.cloud import Cloud
+
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
 TEXT_SUFFIXES = (".xyz", ".txt", ".pts", ".csv")
 ARRAY_SUFFIXES = (".npy", ".npz")
 
 
-class Cloud(NamedTuple):
-    """A point cloud, optionally with one normal per point.
+def _io_cloud(points, normals=None) -> Cloud:
+    """A :class:`tpsn_jax.Cloud` of host arrays: every row valid, normals (if any) at the points."""
+    points = np.asarray(points)
+    mask = np.ones(points.shape[0], bool)
+    if normals is None:
+        return Cloud(points, mask)
+    return Cloud(points, mask, points, np.asarray(normals), mask.copy())
 
-    Attributes:
-      points: ``(n, d)`` coordinates (file units).
-      normals: ``(n, d)`` unit normals, or None.
+
+def with_normals(points, radius: Optional[float] = None, *, viewpoint=None) -> Cloud:
+    """A :class:`tpsn_jax.Cloud` with PCA normals at every point (for the normal methods).
+
+    Args:
+      points: ``(n, d)`` cloud, any units.
+      radius: PCA neighbourhood radius in the cloud's units (default 4 times
+        the median nearest-neighbour spacing, a radius that sees a patch).
+      viewpoint: optional ``(d,)`` point the normals face (default: away from
+        the centroid; see :func:`estimate_normals`).
+
+    Returns:
+      A cloud with ``sites`` = the points and the estimated unit ``normals``.
+      Where :func:`estimate_normals` cannot decide a sign, pass
+      ``sign_invariant=True`` to the normal methods.
     """
+    pts = np.asarray(points, float)
+    if pts.ndim != 2 or pts.shape[0] < 3:
+        raise ValueError(f"points must be (n, d) with n >= 3, got shape {pts.shape}")
+    rad = auto_normal_radius(pts) if radius is None else float(radius)
+    est = estimate_normals(pts, rad, orient="centroid" if viewpoint is None else "viewpoint",
+                           viewpoint=viewpoint)
+    dtype = np.asarray(points).dtype if np.issubdtype(np.asarray(points).dtype, np.floating) else float
+    return _io_cloud(pts.astype(dtype), est.normals.astype(dtype))
 
-    points: np.ndarray
-    normals: Optional[np.ndarray] = None
+
+def auto_normal_radius(points) -> float:
+    """4 times the median nearest-neighbour spacing of a cloud (a PCA radius that sees a patch)."""
+    pts = np.asarray(points, float)
+    best = np.full(len(pts), np.inf)
+    sq = np.sum(pts * pts, axis=1)
+    for start in range(0, len(pts), 1024):
+        blk = slice(start, start + 1024)
+        d2 = sq[blk, None] + sq[None, :] - 2.0 * pts[blk] @ pts.T
+        d2[np.arange(d2.shape[0]), np.arange(start, start + d2.shape[0])] = np.inf
+        best[blk] = np.min(d2, axis=1)
+    spacing = float(np.sqrt(np.maximum(np.median(best), 0.0)))
+    return 4.0 * spacing if spacing > 0 else 1.0
 
 
 class Normals(NamedTuple):
@@ -182,7 +220,7 @@ def sample_surface(mesh, n_points: int, *, seed: int = 0, even: bool = False) ->
         pts, faces = trimesh.sample.sample_surface_even(mesh, int(n_points), seed=seed)
     else:
         pts, faces = trimesh.sample.sample_surface(mesh, int(n_points), seed=seed)
-    return Cloud(np.asarray(pts, float), _unit(np.asarray(mesh.face_normals[faces], float)))
+    return _io_cloud(np.asarray(pts, float), _unit(np.asarray(mesh.face_normals[faces], float)))
 
 
 def _check_mesh(mesh, name) -> None:
@@ -283,7 +321,7 @@ def _load_cloud(path, n_points, seed) -> Cloud:
             loaded = loaded.to_geometry() if hasattr(loaded, "to_geometry") else loaded.dump(concatenate=True)
         if isinstance(loaded, trimesh.PointCloud):
             pts = np.asarray(loaded.vertices, float)
-            return Cloud(_points_array(pts, path), None)
+            return _io_cloud(_points_array(pts, path), None)
         if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
             raise ValueError(f"{path} holds no points")
         _check_mesh(loaded, path)
@@ -291,7 +329,7 @@ def _load_cloud(path, n_points, seed) -> Cloud:
             return sample_surface(loaded, n_points, seed=seed)
         pts = np.asarray(loaded.vertices, float)
         nrm = _unit(np.asarray(loaded.vertex_normals, float)) if len(loaded.faces) else None
-        return Cloud(_points_array(pts, path), nrm)
+        return _io_cloud(_points_array(pts, path), nrm)
     if suffix == ".npy":
         if os.path.getsize(path) == 0:
             raise ValueError(f"{path} is empty")
@@ -312,7 +350,7 @@ def _load_cloud(path, n_points, seed) -> Cloud:
                 if nrm.shape != pts.shape:
                     raise ValueError(f"{path}: normals {nrm.shape} do not match points {pts.shape}")
                 nrm = _unit(nrm)
-            return Cloud(pts, nrm)
+            return _io_cloud(pts, nrm)
     if suffix in TEXT_SUFFIXES:
         rows = []
         with open(path) as fh:
@@ -345,7 +383,7 @@ def _split_columns(arr, path) -> Cloud:
         raise ValueError(f"{path}: expected rows of 2 or 3 coordinates (4 or 6 with normals), "
                          f"got an array of shape {tuple(arr.shape)}")
     if arr.shape[1] in (2, 3):
-        return Cloud(_points_array(arr, path), None)
+        return _io_cloud(_points_array(arr, path), None)
     d = arr.shape[1] // 2
     pts = _points_array(arr[:, :d], path)
     nrm = _points_array(arr[:, d:], f"{path} (normal columns)")
@@ -357,7 +395,7 @@ def _split_columns(arr, path) -> Cloud:
     if np.any(norm == 0):
         raise ValueError(f"{path}: zero-length normals in rows "
                          f"{np.flatnonzero(norm == 0)[:5].tolist()}")
-    return Cloud(pts, _unit(nrm))
+    return _io_cloud(pts, _unit(nrm))
 
 
 def save_cloud(path, points, normals=None) -> None:
@@ -431,7 +469,7 @@ def voxel_downsample(points, voxel_size: float, *, normals=None):
     fallback = nrm[first[order]]
     norm = np.linalg.norm(summed, axis=1, keepdims=True)
     out = np.where(norm > 1e-9 * count[:, None], summed / np.where(norm > 0, norm, 1.0), _unit(fallback))
-    return Cloud(cent, out)
+    return _io_cloud(cent, out)
 
 
 def _neighbour_blocks(pts, radius, block=1024):

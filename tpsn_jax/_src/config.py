@@ -40,8 +40,10 @@ class Config:
       normalize: register in the unit box of the two clouds' union (centre
         and largest side of its bounding box) with every length-valued
         hyper-parameter in unit-box units, and rewrite the warp exactly in
-        the caller's units.  None: True for ``"auto"`` (which always works in
-        the unit box), False for the others (lfd's metre units).
+        the caller's units (the one normalisation of the package).  False
+        runs the method in the caller's units (lfd's defaults are for
+        metres; the expert functions such as :func:`~tpsn_jax.tps_rpm`
+        default to False).  ``"auto"`` always works in the unit box.
       grad_mode: how reverse mode goes through the anneal: ``"unroll"``
         (store every iteration), ``"remat"`` (recompute each outer iteration:
         memory ``O(1)`` in ``n_iter``) or ``"implicit"`` (implicit
@@ -58,13 +60,23 @@ class Config:
         anneal before the TPS annealing (0: none; None: 20).
       rigid_select: ``"auto"`` also anneals from ``init`` and keeps the run
         whose target likelihood is higher (None: True).
+      fused: run ``"tps-rpm-bij"`` on the fused Pallas kernels (float32, at
+        most 256 points a cloud; interpret mode off a GPU: correct, slow);
+        gradients go through the pure-JAX loop.
+      max_points: ``"tps-rpm-bij"`` on farthest-point subsets of at most
+        this many points of each cloud (None: the whole clouds); the warp
+        applies to any points, ``correspondence`` is between the subsets
+        (``Registration.source_index`` / ``target_index``).  Host-side: not
+        available under ``jit``.
+      refine: with ``max_points``, E/M steps of the forward warp on the full
+        clouds at the final temperature and bend (0: the subsets' fit).
     """
 
     method: str = "auto"
     n_iter: Optional[int] = None
     em_iter: int = 1
     sinkhorn_iters: int = 10
-    normalize: Optional[bool] = None
+    normalize: bool = True
     grad_mode: str = "unroll"
     implicit_iters: int = 30
     sign_invariant: bool = False
@@ -73,6 +85,9 @@ class Config:
     normal_scale: str = "point_fit"
     rigid_iter: Optional[int] = None
     rigid_select: Optional[bool] = None
+    fused: bool = False
+    max_points: Optional[int] = None
+    refine: int = 3
 
     def __post_init__(self):
         method = str(self.method).replace("_", "-")
@@ -104,10 +119,21 @@ class Config:
                              "is not available for it)")
         if self.uniform_weights and method != "tps-rpm-bij":
             raise ValueError("uniform_weights=True needs method='tps-rpm-bij'")
-        for name in ("normalize", "rigid_select"):
+        for name in ("normalize", "rigid_select", "sign_invariant", "uniform_weights", "fused"):
             value = getattr(self, name)
-            if value is not None and not isinstance(value, bool):
-                raise TypeError(f"{name} must be True, False or None, got {value!r}")
+            if not isinstance(value, bool) and not (value is None and name == "rigid_select"):
+                raise TypeError(f"{name} must be True or False, got {value!r}")
+        if (self.fused or self.max_points is not None) and method != "tps-rpm-bij":
+            raise ValueError("fused=True and max_points need method='tps-rpm-bij', got "
+                             f"method={method!r}")
+        if self.max_points is not None and (isinstance(self.max_points, bool) or not isinstance(
+                self.max_points, int) or self.max_points < 4):
+            raise ValueError(f"max_points must be None or an integer >= 4, got "
+                             f"{self.max_points!r}")
+        if isinstance(self.refine, bool) or not isinstance(self.refine, int) or self.refine < 0:
+            raise ValueError(f"refine must be an integer >= 0, got {self.refine!r}")
+        if self.fused and self.max_points is not None:
+            raise ValueError("fused=True and max_points cannot be combined")
 
     @property
     def iterations(self) -> int:
@@ -115,11 +141,6 @@ class Config:
         if self.n_iter is not None:
             return self.n_iter
         return 40 if self.method == "auto" else 20
-
-    @property
-    def unit_box(self) -> bool:
-        """``normalize`` with the method's default filled in."""
-        return self.method == "auto" if self.normalize is None else self.normalize
 
     @property
     def initial_map(self) -> str:

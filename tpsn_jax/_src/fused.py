@@ -66,7 +66,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import NamedTuple, Optional
 
 import jax
@@ -74,7 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
-from tpsn_jax._src import anneal, batch, tps, validate
+from tpsn_jax._src import anneal, batch, tps
 from tpsn_jax._src.linalg import loglinspace
 
 try:  # the Triton dialect of Pallas (CompilerParams picks the Triton lowering on jax >= 0.10)
@@ -681,7 +680,7 @@ def _exact_forward(x_nd, y_md, x_mask_n, y_mask_m, params, sys_f, sys_g, x_stats
     trace = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), trace, last)
     f = tps.ThinPlateSpline(x_nd, carry[0], carry[1])
     g = tps.ThinPlateSpline(y_md, carry[2], carry[3])
-    return anneal.RegistrationResult(f, g, corr, carry[4], trace)
+    return anneal.CoreResult(f, g, corr, carry[4], trace)
 
 
 def _uniform_forward(x_nd, y_md, x_mask_n, y_mask_m, params, sys_f, sys_g, x_stats, y_stats,
@@ -693,7 +692,7 @@ def _uniform_forward(x_nd, y_md, x_mask_n, y_mask_m, params, sys_f, sys_g, x_sta
         n_iter=n_iter, em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, config=config)
     trace = anneal.RPMTrace(loglinspace(params.temp_init, params.temp_final, n_iter),
                             loglinspace(params.bend_init, params.bend_final, n_iter), t_cost, t_err)
-    return anneal.RegistrationResult(tps.ThinPlateSpline(x_nd, w_f, aff_f),
+    return anneal.CoreResult(tps.ThinPlateSpline(x_nd, w_f, aff_f),
                                      tps.ThinPlateSpline(y_md, w_g, aff_g), corr, cost, trace)
 
 
@@ -733,7 +732,7 @@ def tps_rpm_bij_fused_core(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMPar
                            n_iter: int, em_iter: int, sinkhorn_iters: int, sys_f=None,
                            sys_g=None, x_stats=None, y_stats=None, uniform_weights: bool = False,
                            proj_f=None, proj_g=None,
-                           config: FusedConfig = FusedConfig()) -> anneal.RegistrationResult:
+                           config: FusedConfig = FusedConfig()) -> anneal.CoreResult:
     """Traceable fused bidirectional TPS-RPM; the arguments of :func:`tpsn_jax._src.anneal.tps_rpm_core`.
 
     Exact weights: the fused E-step kernel and the LU solve per iteration;
@@ -766,62 +765,12 @@ def tps_rpm_bij_fused_core(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMPar
                        params, sys_f, sys_g, x_stats, y_stats, proj_f, proj_g)
 
 
-_STATIC = ("n_iter", "em_iter", "sinkhorn_iters", "config")
-_fused_jit = jax.jit(tps_rpm_bij_fused_core, static_argnames=_STATIC + ("uniform_weights",))
-
-
-def _as_config(config, kw):
-    if config is None:
-        config = FusedConfig()
-    if not isinstance(config, FusedConfig):
-        raise TypeError(f"config must be a FusedConfig, got {type(config).__name__}")
-    if kw:
-        config = dataclasses.replace(config, **kw)
-    return config
-
-
-def tps_rpm_bij_fused(x, y, *, x_mask=None, y_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
-                      bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None,
-                      outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
-                      uniform_weights=False, config: Optional[FusedConfig] = None,
-                      interpret=None) -> anneal.RegistrationResult:
-    """:func:`tpsn_jax.tps_rpm_bij` with the fused GPU kernels (same arguments and result).
-
-    Args:
-      x: ``(n, d)`` source cloud, ``n <= 256``, ``d`` in {2, 3}, e.g. metres;
-        computed in float32.
-      y: ``(m, d)`` target cloud, ``m <= 256``, same units.
-      x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,
-        temp_final, rot_coef, outlier_prior, outlier_frac, sinkhorn_iters: as in
-        :func:`tpsn_jax.tps_rpm_bij` (no ``log_prior``, no ``normalize``).
-      uniform_weights: the uniform-weight M-step (the reference GPU path's
-        approximation, a different algorithm; the whole anneal in one kernel).
-      config: :class:`FusedConfig` (tile, warps, stages).
-      interpret: override ``config.interpret`` (None: interpret mode unless
-        on a GPU).
-
-    Returns:
-      A :class:`tpsn_jax.RegistrationResult` equal to ``tps_rpm_bij``'s up to
-      float32 rounding; ``jax.grad`` through it differentiates the pure-JAX
-      loop.
-    """
-    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
-    _check_sizes(x_nd.shape[0], y_md.shape[0], x_nd.shape[1])
-    config = _as_config(config, {} if interpret is None else {"interpret": bool(interpret)})
-    x_nd, y_md = x_nd.astype(_F32), y_md.astype(_F32)
-    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, _F32), params)
-    return _fused_jit(x_nd, y_md, x_mask_n, y_mask_m, params, uniform_weights=bool(uniform_weights),
-                      config=config, **counts)
-
-
 # ---- the demonstration bank -----------------------------------------------------------------
 
 def register_to_demos_fused_core(bank: batch.DemoBank, y_md, y_mask_m, params: anneal.RPMParams,
                                  *, n_iter: int, em_iter: int, sinkhorn_iters: int,
                                  config: FusedConfig = FusedConfig()
-                                 ) -> anneal.RegistrationResult:
+                                 ) -> anneal.CoreResult:
     """Traceable fused :func:`tpsn_jax._src.batch.register_to_demos_core` (leading ``k`` axis).
 
     A uniform-weight bank (``bank.proj_k`` set) runs the one-kernel anneal,
@@ -845,7 +794,7 @@ def register_to_demos_fused_core(bank: batch.DemoBank, y_md, y_mask_m, params: a
 
 def register_many_fused_core(bank: batch.DemoBank, y_bmd, y_mask_bm, params: anneal.RPMParams,
                              *, n_iter: int, em_iter: int, sinkhorn_iters: int,
-                             config: FusedConfig = FusedConfig()) -> anneal.RegistrationResult:
+                             config: FusedConfig = FusedConfig()) -> anneal.CoreResult:
     """Traceable fused :func:`tpsn_jax._src.batch.register_many_core` (leading ``(b, k)`` axes)."""
     def one_test(y_md, y_mask_m):
         return register_to_demos_fused_core(bank, y_md, y_mask_m, params, n_iter=n_iter,
@@ -853,66 +802,3 @@ def register_many_fused_core(bank: batch.DemoBank, y_bmd, y_mask_bm, params: ann
                                             config=config)
 
     return jax.vmap(one_test)(y_bmd, y_mask_bm)
-
-
-_to_demos_jit = jax.jit(register_to_demos_fused_core, static_argnames=_STATIC)
-_many_jit = jax.jit(register_many_fused_core, static_argnames=_STATIC)
-
-
-def _bank_call(bank, y, y_mask, kw, config, batched):
-    if not isinstance(bank, batch.DemoBank):
-        raise TypeError(f"bank must be a DemoBank (from prepare_demos), got {type(bank).__name__}")
-    if bank.x_knd.dtype != jnp.float32:
-        raise TypeError(f"the fused kernels compute in float32, got a {bank.x_knd.dtype} bank")
-    k, n, d = bank.x_knd.shape
-    arr = validate._as_array(y, "y")
-    m = arr.shape[-2] if arr.ndim >= 2 else 0
-    _check_sizes(n, m, d)
-    out = batch._validated(bank, y, y_mask, kw, batched=batched)
-    y_arr, ym, params, counts = out
-    return y_arr, ym, params, counts
-
-
-def register_to_demos_fused(bank: batch.DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1,
-                            bend_init=0.1, bend_final=1e-4, temp_init=0.01, temp_final=1e-4,
-                            outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
-                            config: Optional[FusedConfig] = None, interpret=None
-                            ) -> anneal.RegistrationResult:
-    """:func:`tpsn_jax.register_to_demos` on the fused kernels (same arguments and result).
-
-    Args:
-      bank: a float32 :class:`tpsn_jax.DemoBank` of clouds of at most 256
-        points (exact or uniform-weight).
-      y: ``(m, d)`` test cloud, ``m <= 256``.
-      y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        outlier_prior, outlier_frac, sinkhorn_iters: as in
-        :func:`tpsn_jax.register_to_demos`.
-      config, interpret: as in :func:`tps_rpm_bij_fused`.
-
-    Returns:
-      A :class:`tpsn_jax.RegistrationResult` with a leading ``k`` axis.
-    """
-    kw = dict(n_iter=n_iter, em_iter=em_iter, bend_init=bend_init, bend_final=bend_final,
-              temp_init=temp_init, temp_final=temp_final, outlier_prior=outlier_prior,
-              outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters)
-    config = _as_config(config, {} if interpret is None else {"interpret": bool(interpret)})
-    y_md, y_mask_m, params, counts = _bank_call(bank, y, y_mask, kw, config, batched=False)
-    return _to_demos_jit(bank, y_md, y_mask_m, params, config=config, **counts)
-
-
-def register_many_fused(bank: batch.DemoBank, y, *, y_mask=None, n_iter=20, em_iter=1,
-                        bend_init=0.1, bend_final=1e-4, temp_init=0.01, temp_final=1e-4,
-                        outlier_prior=0.1, outlier_frac=1e-2, sinkhorn_iters=10,
-                        config: Optional[FusedConfig] = None, interpret=None
-                        ) -> anneal.RegistrationResult:
-    """:func:`tpsn_jax.register_many` on the fused kernels: ``(b, m, d)`` -> ``(b, k)`` results.
-
-    Args and result as :func:`register_to_demos_fused`, with ``y`` a
-    ``(b, m, d)`` batch of padded test clouds and ``y_mask`` ``(b, m)``.
-    """
-    kw = dict(n_iter=n_iter, em_iter=em_iter, bend_init=bend_init, bend_final=bend_final,
-              temp_init=temp_init, temp_final=temp_final, outlier_prior=outlier_prior,
-              outlier_frac=outlier_frac, sinkhorn_iters=sinkhorn_iters)
-    config = _as_config(config, {} if interpret is None else {"interpret": bool(interpret)})
-    y_bmd, y_mask_bm, params, counts = _bank_call(bank, y, y_mask, kw, config, batched=True)
-    return _many_jit(bank, y_bmd, y_mask_bm, params, config=config, **counts)

@@ -45,15 +45,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from tpsn_jax._src import anneal, annealing, normal_anneal, tps, validate
-
-GRAD_MODES = ("unroll", "remat", "implicit")
-
-
-def _check_mode(grad_mode, allowed=GRAD_MODES):
-    if grad_mode not in allowed:
-        raise ValueError(f"grad_mode must be one of {allowed}, got {grad_mode!r}")
-
+from tpsn_jax._src import anneal, annealing, tps
 
 def final_em_step(z, theta, *, sinkhorn_iters: int):
     """One one-sided TPS-RPM E/M step at the final temperature and bend (traceable).
@@ -106,7 +98,7 @@ _fixed_point.defvjp(_fixed_point_fwd, _fixed_point_bwd)
 
 def tps_rpm_implicit_core(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMParams, *,
                           n_iter: int, em_iter: int, sinkhorn_iters: int,
-                          implicit_iters: int) -> anneal.RegistrationResult:
+                          implicit_iters: int) -> anneal.CoreResult:
     """Traceable one-sided TPS-RPM with the implicit gradient of its final fixed point."""
     stop = jax.lax.stop_gradient
     fwd = anneal.tps_rpm_core(stop(x_nd), stop(y_md), x_mask_n, y_mask_m,
@@ -118,102 +110,3 @@ def tps_rpm_implicit_core(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMPara
                                 implicit_iters)
     f = tps.ThinPlateSpline(x_nd, w_nd, aff_Dd)
     return dataclasses.replace(fwd, f=f)
-
-
-_COUNTS = ("n_iter", "em_iter", "sinkhorn_iters")
-# compiled cores, as the public entry points do (inlined under a caller's jit); eager
-# reverse mode through the un-jitted scans is slow, and crashed jaxlib's CPU runtime in x64
-_rpm_jit = jax.jit(anneal.tps_rpm_core, static_argnames=_COUNTS + ("bidirectional", "remat"))
-_implicit_jit = jax.jit(tps_rpm_implicit_core, static_argnames=_COUNTS + ("implicit_iters",))
-_tpsn_jit = jax.jit(normal_anneal.tpsn_rpm_core,
-                    static_argnames=_COUNTS + ("sign_invariant", "remat"))
-
-
-def tps_rpm_grad(x, y, *, grad_mode="remat", bidirectional=False, x_mask=None, y_mask=None,
-                 n_iter=20, em_iter=1, bend_init=0.1, bend_final=1e-4, temp_init=0.01,
-                 temp_final=1e-4, rot_coef=None, outlier_prior=0.1, outlier_frac=1e-2,
-                 sinkhorn_iters=10, implicit_iters=30) -> anneal.RegistrationResult:
-    """TPS-RPM (or bidirectional TPS-RPM) with a chosen reverse-mode strategy.
-
-    Forward values equal :func:`~tpsn_jax.tps_rpm` (``bidirectional=False``) or
-    :func:`~tpsn_jax.tps_rpm_bij`; only how ``jax.grad`` differentiates
-    through the anneal changes (see the module docstring).  Like the public
-    entry points it validates eagerly and runs a compiled core; under a
-    caller's ``jax.jit`` (counts, ``grad_mode`` and ``bidirectional`` static)
-    that core is inlined.
-
-    Args:
-      x: ``(n, d)`` source cloud (m).
-      y: ``(m, d)`` target cloud (m).
-      grad_mode: ``"unroll"``, ``"remat"`` (default) or ``"implicit"``
-        (one-sided only).
-      bidirectional: run :func:`~tpsn_jax.tps_rpm_bij` instead.
-      implicit_iters: adjoint fixed-point sweeps of ``"implicit"`` (static).
-      Others: as :func:`~tpsn_jax.tps_rpm` (``log_prior`` and ``normalize``
-        are not offered here).
-
-    Returns:
-      A :class:`~tpsn_jax.RegistrationResult`.
-
-    >>> import numpy as np
-    >>> import jax
-    >>> x = np.random.default_rng(0).uniform(size=(12, 2))
-    >>> loss = lambda t: tps_rpm_grad(x, x + 0.05, temp_final=t, n_iter=5).f(x).sum()
-    >>> bool(np.isfinite(jax.grad(loss)(1e-3)))
-    True
-    """
-    _check_mode(grad_mode)
-    if grad_mode == "implicit" and bidirectional:
-        raise ValueError("grad_mode='implicit' supports the one-sided TPS-RPM only "
-                         "(bidirectional=False)")
-    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
-    if grad_mode == "implicit":
-        return _implicit_jit(x_nd, y_md, x_mask_n, y_mask_m, params,
-                             implicit_iters=validate.count(implicit_iters, "implicit_iters"),
-                             **counts)
-    return _rpm_jit(x_nd, y_md, x_mask_n, y_mask_m, params, None,
-                    bidirectional=bool(bidirectional), remat=grad_mode == "remat", **counts)
-
-
-def tpsn_rpm_grad(x, y, x_sites, x_normals, y_sites, y_normals, *, grad_mode="remat",
-                  normal_weights=None, x_mask=None, y_mask=None, x_normal_mask=None,
-                  y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1, bend_final=1e-4,
-                  temp_init=0.01, temp_final=1e-4, normal_temp_init=0.5, normal_temp_final=0.02,
-                  beta_init=1e-4, beta_final=1e-2, rot_coef=1e-4, outlier_prior=0.1,
-                  outlier_frac=1e-2, normal_outlier_prior=0.1, normal_outlier_frac=1e-2,
-                  sinkhorn_iters=10, sign_invariant=False) -> anneal.RegistrationResult:
-    """TPSN-RPM with a reverse-mode strategy and optional per-normal weights.
-
-    Forward values equal :func:`~tpsn_jax.tpsn_rpm` when ``normal_weights`` is
-    None.  ``normal_weights`` (``(k,)``, ``>= 0``, unitless) multiplies the fit
-    weight of each source normal in every refit (1 = the paper's weighting,
-    0 = ignore that normal); it is differentiable, which is how
-    :mod:`tpsn_jax.sim.tuning` learns which normals matter.
-
-    Args:
-      grad_mode: ``"unroll"`` or ``"remat"`` (default).
-      normal_weights: optional ``(k,)`` per-source-normal weights.
-      Others: as :func:`~tpsn_jax.tpsn_rpm`.
-
-    Returns:
-      A :class:`~tpsn_jax.RegistrationResult` (``f`` a TPSN spline).
-    """
-    _check_mode(grad_mode, ("unroll", "remat"))
-    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
-    xs, xu, xm, ys, yv, ym = normal_anneal._validate_normals(
-        x_nd, y_md, x_sites, x_normals, y_sites, y_normals, x_normal_mask, y_normal_mask)
-    dt = x_nd.dtype
-    nparams = normal_anneal.validate_normal_params(normal_temp_init, normal_temp_final, beta_init,
-                                                   beta_final, normal_outlier_prior,
-                                                   normal_outlier_frac, dt)
-    wk = None
-    if normal_weights is not None:
-        wk = validate.array(normal_weights, "normal_weights", shape=(xs.shape[0],), dtype=dt,
-                            nonnegative=True)
-    return _tpsn_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, nparams,
-                     sign_invariant=bool(sign_invariant), remat=grad_mode == "remat",
-                     normal_weight_k=wk, **counts)

@@ -21,8 +21,6 @@ warp, next to the dense registration where it fits).
 
 from __future__ import annotations
 
-import dataclasses
-from typing import NamedTuple
 
 import numpy as np
 
@@ -72,22 +70,6 @@ def farthest_point_indices(points, count: int, start: int = 0) -> np.ndarray:
     return chosen
 
 
-class SubsampledRegistration(NamedTuple):
-    """Result of :func:`tps_rpm_bij_subsampled`.
-
-    Attributes:
-      result: the :class:`~tpsn_jax.RegistrationResult` of the subsets
-        (``result.f`` / ``result.g`` apply to any points; ``result.corr`` is
-        between the subsets).
-      x_index: ``(n_s,)`` indices of the source subset in ``x``.
-      y_index: ``(m_s,)`` indices of the target subset in ``y``.
-    """
-
-    result: anneal.RegistrationResult
-    x_index: np.ndarray
-    y_index: np.ndarray
-
-
 def refit_on_full_clouds(f: tps.ThinPlateSpline, x_nd, y_md, *, temp, bend, outlier_prior=0.1,
                          outlier_frac=1e-2, sinkhorn_iters=10) -> tps.ThinPlateSpline:
     """One E/M step of TPS-RPM on full clouds with the kernel centres of ``f`` kept.
@@ -129,57 +111,3 @@ def refit_on_full_clouds(f: tps.ThinPlateSpline, x_nd, y_md, *, temp, bend, outl
     # no source point has a match (every one an outlier): keep f rather than a 0 map
     matched = jnp.sum(wt_n) > 0
     return jax.tree.map(lambda a, b: jnp.where(matched, a, b), new, f)
-
-
-def tps_rpm_bij_subsampled(x, y, *, max_points: int = 1000, refine: int = 3,
-                           **kwargs) -> SubsampledRegistration:
-    """Bidirectional TPS-RPM of farthest-point subsets of two large clouds.
-
-    Args:
-      x: ``(n, d)`` source cloud (metres), any size.
-      y: ``(m, d)`` target cloud.
-      max_points: largest subset of each cloud (clouds with at most this many
-        points are used whole).
-      refine: number of E/M steps on the full clouds at the final temperature
-        and bend (:func:`refit_on_full_clouds`, each one dense ``n x m``
-        E-step; 0 keeps the subsets' fit); the inverse ``g`` stays the
-        subsets' fit.
-      **kwargs: any keyword of :func:`tpsn_jax.tps_rpm_bij` except the masks.
-
-    Returns:
-      :class:`SubsampledRegistration`; ``.result.f(x)`` warps the full source.
-      With ``refine=0``, or clouds no larger than ``max_points``, the
-      result equals :func:`tpsn_jax.tps_rpm_bij` of the subsets.
-    """
-    for key in ("x_mask", "y_mask", "log_prior"):
-        if key in kwargs:
-            raise TypeError(f"tps_rpm_bij_subsampled does not take {key!r} (it picks the points)")
-    x_nd = validate.cloud(x, "x")
-    y_md = validate.cloud(y, "y", dtype=x_nd.dtype)
-    if x_nd.shape[1] != y_md.shape[1]:
-        raise ValueError(f"x and y must have the same dimension, got {x_nd.shape} and {y_md.shape}")
-    d = x_nd.shape[1]
-    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) \
-            or max_points < d + 1:
-        raise ValueError(f"max_points must be an int >= {d + 1}, got {max_points!r}")
-    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
-        raise ValueError(f"refine must be an int >= 0, got {refine!r}")
-    if refine:
-        validate.dense_memory(8.0 * x_nd.shape[0] * y_md.shape[0] * x_nd.dtype.itemsize,
-                              f"refine on the full {x_nd.shape[0]} x {y_md.shape[0]} clouds",
-                              "use refine=0 (the subsets' fit) or voxel_downsample the clouds")
-    x_np, y_np = np.asarray(x_nd), np.asarray(y_md)
-    x_idx = farthest_point_indices(x_np, int(max_points))
-    y_idx = farthest_point_indices(y_np, int(max_points))
-    res = anneal.tps_rpm_bij(x_np[x_idx], y_np[y_idx], **kwargs)
-    if refine and (len(x_idx) < len(x_np) or len(y_idx) < len(y_np)):
-        f = res.f
-        for _ in range(int(refine)):
-            f = refit_on_full_clouds(
-                f, x_nd, y_md, temp=kwargs.get("temp_final", 1e-4),
-                bend=kwargs.get("bend_final", 1e-4),
-                outlier_prior=kwargs.get("outlier_prior", 0.1),
-                outlier_frac=kwargs.get("outlier_frac", 1e-2),
-                sinkhorn_iters=kwargs.get("sinkhorn_iters", 10))
-        res = dataclasses.replace(res, f=f)
-    return SubsampledRegistration(res, x_idx, y_idx)

@@ -201,7 +201,7 @@ def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
                   y_nmask_l, params: anneal.RPMParams, nparams: NormalParams, *, n_iter: int,
                   em_iter: int, sinkhorn_iters: int, sign_invariant: bool,
                   remat: bool = False, normal_weight_k=None,
-                  normal_scale: str = "point_fit") -> anneal.RegistrationResult:
+                  normal_scale: str = "point_fit") -> anneal.CoreResult:
     """Traceable TPSN-RPM; arguments already validated.
 
     ``remat=True`` wraps each outer iteration in ``jax.checkpoint``;
@@ -266,7 +266,7 @@ def tpsn_rpm_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
     (f, corr, q, cost, _, _), trace = annealing.anneal(
         em_step, init, (bends_t, temps_t, ntemps_t, betas_t), em_iter=em_iter, record=record,
         remat=remat)
-    return anneal.RegistrationResult(f, None, corr, cost, trace, q)
+    return anneal.CoreResult(f, None, corr, cost, trace, q)
 
 
 def _nearest_valid(p_kd, cloud_nd, mask_n):
@@ -278,7 +278,7 @@ def _nearest_valid(p_kd, cloud_nd, mask_n):
 def tps_rpm_then_tpsn_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_nmask_k,
                            y_nmask_l, params: anneal.RPMParams, beta, normal_gate, *, n_iter: int,
                            em_iter: int, sinkhorn_iters: int,
-                           sign_invariant: bool) -> anneal.RegistrationResult:
+                           sign_invariant: bool) -> anneal.CoreResult:
     """Traceable "TPS-RPM then TPSN" baseline."""
     rpm = anneal.tps_rpm_core(x_nd, y_md, x_mask_n, y_mask_m, params, None, n_iter=n_iter,
                               em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, bidirectional=False)
@@ -303,12 +303,12 @@ def tps_rpm_then_tpsn_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_m
     f = normals.solve_tpsn(system, x_nd, xs_kd, xu_kd, targ_nd, wt_n, vt_kd, nwt_k,
                            params.bend_final)
     cost = _tpsn_cost(system, f, targ_nd, wt_n, vt_kd, nwt_k, params.bend_final, params.rot_d)
-    return anneal.RegistrationResult(f, None, corr_nm, cost, rpm.trace, q_kl)
+    return anneal.CoreResult(f, None, corr_nm, cost, rpm.trace, q_kl)
 
 
 def tps_rpma_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_nmask_k,
                   y_nmask_l, params: anneal.RPMParams, eps, *, n_iter: int, em_iter: int,
-                  sinkhorn_iters: int) -> anneal.RegistrationResult:
+                  sinkhorn_iters: int) -> anneal.CoreResult:
     """Traceable TPS-RPMA baseline (artificial points along the normals)."""
     n, m = x_nd.shape[0], y_md.shape[0]
     x_aug = jnp.concatenate([x_nd, xs_kd + eps * xu_kd])
@@ -316,46 +316,8 @@ def tps_rpma_core(x_nd, y_md, xs_kd, xu_kd, ys_ld, yv_ld, x_mask_n, y_mask_m, x_
     rpm = anneal.tps_rpm_core(x_aug, y_aug, jnp.concatenate([x_mask_n, x_nmask_k]),
                               jnp.concatenate([y_mask_m, y_nmask_l]), params, None, n_iter=n_iter,
                               em_iter=em_iter, sinkhorn_iters=sinkhorn_iters, bidirectional=False)
-    return anneal.RegistrationResult(rpm.f, None, rpm.corr[:n, :m], rpm.cost, rpm.trace,
+    return anneal.CoreResult(rpm.f, None, rpm.corr[:n, :m], rpm.cost, rpm.trace,
                                      rpm.corr[n:, m:])
-
-
-_tpsn_rpm_jit = jax.jit(tpsn_rpm_core,
-                        static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "sign_invariant",
-                                         "normal_scale"))
-_then_jit = jax.jit(tps_rpm_then_tpsn_core,
-                    static_argnames=("n_iter", "em_iter", "sinkhorn_iters", "sign_invariant"))
-_rpma_jit = jax.jit(tps_rpma_core, static_argnames=("n_iter", "em_iter", "sinkhorn_iters"))
-
-
-def _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals, x_normal_mask,
-                      y_normal_mask):
-    d = x_nd.shape[1]
-    dt = x_nd.dtype
-    out = []
-    for sites, dirs, nmask, side in ((x_sites, x_normals, x_normal_mask, "x"),
-                                     (y_sites, y_normals, y_normal_mask, "y")):
-        s = validate.cloud(sites, f"{side}_sites", dtype=dt)
-        if s.shape[1] != d:
-            raise ValueError(f"{side}_sites must be (k, {d}) like x, got {tuple(s.shape)}")
-        u = validate.directions(dirs, s.shape, dt, f"{side}_normals")
-        mk = validate.mask(nmask, s.shape[0], f"{side}_normal_mask")
-        out += [s, u, mk]
-    return out
-
-
-_NORMAL_ARGS = r"""
-    Args:
-      x: ``(n, d)`` source (demonstration) points, ``d`` in {2, 3}.
-      y: ``(m, d)`` target (test) points.
-      x_sites: ``(k, d)`` source normal sites ``s_k``.
-      x_normals: ``(k, d)`` source normals ``u_k`` (unit length expected).
-      y_sites: ``(k', d)`` target normal sites ``t_l``.
-      y_normals: ``(k', d)`` target normals ``v_l``.
-      x_mask, y_mask, x_normal_mask, y_normal_mask: bool masks (False = padding).
-      n_iter, em_iter, sinkhorn_iters: static counts, as in :func:`~tpsn_jax.tps_rpm`.
-      bend_init, bend_final, temp_init, temp_final, rot_coef, outlier_prior,
-        outlier_frac: point hyper-parameters, as in :func:`~tpsn_jax.tps_rpm`."""
 
 
 def validate_normal_params(normal_temp_init, normal_temp_final, beta_init, beta_final,
@@ -372,85 +334,3 @@ def validate_normal_params(normal_temp_init, normal_temp_final, beta_init, beta_
     return NormalParams(ntemp_init, ntemp_final, beta_init, beta_final,
                         validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt),
                         validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt))
-
-
-def tpsn_rpm(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mask=None,
-             x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
-             bend_final=1e-4, temp_init=0.01, temp_final=1e-4, normal_temp_init=0.5,
-             normal_temp_final=0.02, beta_init=1e-4, beta_final=1e-2, rot_coef=1e-4,
-             outlier_prior=0.1, outlier_frac=1e-2, normal_outlier_prior=0.1,
-             normal_outlier_frac=1e-2, sinkhorn_iters=10,
-             sign_invariant=False) -> anneal.RegistrationResult:
-    """TPSN-RPM: joint registration of points and normals (paper Algorithm 2).
-
-    See the module docstring for every step.  ``result.f`` is a
-    :class:`~tpsn_jax.TPSNSpline`, ``result.corr`` the ``(n, m)`` point and
-    ``result.normal_corr`` the ``(k, k')`` normal correspondences,
-    ``result.cost`` = [point residual, beta * normal residual, bend term,
-    rotation term] of the last refit, ``result.trace`` a :class:`TPSNTrace`.
-    The default ``rot_coef`` is a uniform 1e-4: the stiff z coefficient of the
-    TPS-RPM default would resist exactly the tilts that normals reveal.
-    Normal temperatures are in units of ``|v - u|^2`` (unitless, at most 4
-    for unit normals); ``beta`` in length^2 (see the module docstring).
-    """
-    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
-    xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
-                                               x_normal_mask, y_normal_mask)
-    nparams = validate_normal_params(normal_temp_init, normal_temp_final, beta_init, beta_final,
-                                     normal_outlier_prior, normal_outlier_frac, x_nd.dtype)
-    return _tpsn_rpm_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, nparams,
-                         sign_invariant=bool(sign_invariant), **counts)
-
-
-def tps_rpm_then_tpsn(x, y, x_sites, x_normals, y_sites, y_normals, *, x_mask=None, y_mask=None,
-                      x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
-                      bend_final=1e-4, temp_init=0.01, temp_final=1e-4, beta=1e-3,
-                      normal_gate=0.5, rot_coef=None, outlier_prior=0.1, outlier_frac=1e-2,
-                      sinkhorn_iters=10, sign_invariant=False) -> anneal.RegistrationResult:
-    """Baseline "TPS-RPM and TPSN": TPS-RPM's correspondences reused for one TPSN fit.
-
-    ``beta`` (length^2) weighs the normal term of the final fit as in
-    :func:`tpsn_rpm`; ``result.trace`` is the TPS-RPM trace and
-    ``result.cost`` the TPSN fit's four terms.  Where a site carries several
-    normals (the corners of a box), the reused correspondence of two sites is
-    given to the pairs of their normals whose directions agree,
-    ``u_k . v_l >= normal_gate`` (``|u . v|`` with ``sign_invariant``), in the
-    scene frame; ``normal_gate=-1`` reuses it for every pair (which averages
-    orthogonal normals into one target).
-    """
-    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
-    xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
-                                               x_normal_mask, y_normal_mask)
-    beta = validate.positive_scalar(beta, "beta", x_nd.dtype)
-    gate = validate.scalar(normal_gate, "normal_gate", x_nd.dtype, positive=False)
-    return _then_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, beta, gate,
-                     sign_invariant=bool(sign_invariant), **counts)
-
-
-def tps_rpma(x, y, x_sites, x_normals, y_sites, y_normals, *, eps, x_mask=None, y_mask=None,
-             x_normal_mask=None, y_normal_mask=None, n_iter=20, em_iter=1, bend_init=0.1,
-             bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef=None, outlier_prior=0.1,
-             outlier_frac=1e-2, sinkhorn_iters=10) -> anneal.RegistrationResult:
-    """Baseline TPS-RPMA: TPS-RPM on clouds augmented with points ``s + eps u``.
-
-    ``eps > 0`` is the offset of the artificial points along the normals
-    (length units).  ``result.f`` is a :class:`~tpsn_jax.ThinPlateSpline`
-    centred at the ``n + k`` augmented source points; ``result.corr`` is the
-    ``(n, m)`` block between original points and ``result.normal_corr`` the
-    ``(k, k')`` block between artificial points.
-    """
-    x_nd, y_md, x_mask_n, y_mask_m, params, counts = anneal.validate_rpm_args(
-        x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init, temp_final,
-        rot_coef, outlier_prior, outlier_frac, sinkhorn_iters)
-    xs, xu, xm, ys, yv, ym = _validate_normals(x_nd, y_md, x_sites, x_normals, y_sites, y_normals,
-                                               x_normal_mask, y_normal_mask)
-    eps = validate.positive_scalar(eps, "eps", x_nd.dtype)
-    return _rpma_jit(x_nd, y_md, xs, xu, ys, yv, x_mask_n, y_mask_m, xm, ym, params, eps, **counts)
-
-
-for _fn in (tpsn_rpm, tps_rpm_then_tpsn, tps_rpma):
-    _fn.__doc__ += _NORMAL_ARGS

@@ -71,7 +71,7 @@ def solve(source: Cloud, target: Cloud, config: Config, params: Params,
     ys, yv, ym_k = target.sites, target.normals, target.normal_mask
     counts = dict(n_iter=config.iterations, em_iter=config.em_iter,
                   sinkhorn_iters=config.sinkhorn_iters)
-    box = config.unit_box and method != "auto"  # "auto" works in the unit box itself
+    box = config.normalize and method != "auto"  # "auto" works in the unit box itself
     if box:
         centre, side = anneal.unit_box(x, y, xm, ym)
         unit = lambda p: None if p is None else (p - centre) / side  # noqa: E731
@@ -91,7 +91,12 @@ def solve(source: Cloud, target: Cloud, config: Config, params: Params,
         f, g, corr, ncorr, cost, trace = res.f, res.g, res.corr, None, res.cost, res.trace
     elif method in ("tps-rpm", "tps-rpm-bij"):
         rpm = _rpm_params(params)
-        if config.grad_mode == "implicit":
+        if config.fused:
+            from tpsn_jax._src import fused  # noqa: PLC0415 (Pallas only when asked for)
+
+            res = fused.tps_rpm_bij_fused_core(x, y, xm, ym, rpm,
+                                               uniform_weights=config.uniform_weights, **counts)
+        elif config.grad_mode == "implicit":
             res = implicit.tps_rpm_implicit_core(x, y, xm, ym, rpm,
                                                  implicit_iters=config.implicit_iters, **counts)
         else:
@@ -120,7 +125,7 @@ def solve(source: Cloud, target: Cloud, config: Config, params: Params,
         g = None if g is None else denormalize(g, centre, side)
     return Registration(warp=f, inverse=g, correspondence=corr, normal_correspondence=ncorr,
                         cost=cost, trace=trace, source_mask=source.mask, method=method,
-                        normalized=config.unit_box)
+                        normalized=config.normalize)
 
 
 def solve_batch(source: Cloud, target: Cloud, config: Config, params: Params,

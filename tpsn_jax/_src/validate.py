@@ -464,38 +464,3 @@ def dense_memory(nbytes: float, what: str, hint: str) -> None:
     if nbytes > limit:
         raise MemoryError(f"{what} needs about {nbytes / 2**30:.3g} GiB of dense arrays, more "
                           f"than the {limit / 2**30:.3g} GiB available; {hint}")
-
-
-def normalized_params(x_nd, y_md, x_mask_n, y_mask_m, params) -> None:
-    """The range rule for ``normalize=True``: the unit-box hyper-parameters.
-
-    In the unit box temperatures and rotation coefficients are divided by ``s^2``
-    and the bend by ``s`` (3-D) or ``s^2`` (2-D), ``s`` the clouds' RMS radius;
-    each must lie in ``[floor, limit**2]`` (float32: ``[1e-18, 1e16]``), where unit-size
-    coordinates keep every product finite.
-    """
-    leaves = (x_nd, y_md, x_mask_n, y_mask_m, params.temp_init, params.temp_final,
-              params.bend_init, params.bend_final, params.rot_d)
-    if not all(is_concrete(v) for v in leaves):
-        return
-    pts = np.concatenate([np.asarray(x_nd, np.float64), np.asarray(y_md, np.float64)])
-    keep = np.concatenate([np.asarray(x_mask_n), np.asarray(y_mask_m)])
-    pts = pts[keep]
-    s = float(np.sqrt(np.mean(np.sum((pts - pts.mean(axis=0)) ** 2, axis=1))))
-    if not s > 0:
-        return  # a single point: the unit box is the identity (s = 1)
-    d = x_nd.shape[1]
-    limit, floor = safe_range(x_nd.dtype)
-    bend_power = 1 if d == 3 else 2
-    scaled = [("temp_init", float(params.temp_init), 2), ("temp_final", float(params.temp_final), 2),
-              ("bend_init", float(params.bend_init), bend_power),
-              ("bend_final", float(params.bend_final), bend_power)]
-    scaled += [(f"rot_coef[{i}]", float(v), 2) for i, v in enumerate(np.asarray(params.rot_d))]
-    for name, value, power in scaled:
-        unit = value / s ** power
-        if value != 0 and not floor <= unit <= limit ** 2:
-            raise ValueError(
-                f"normalize=True: the clouds' RMS radius s={s:.3g} maps {name}={value:.3g} to "
-                f"{name}/s^{power}={unit:.3g} in the unit box, outside the safe range "
-                f"[{floor:.0e}, {limit ** 2:.0e}] of {jnp.dtype(x_nd.dtype).name}; give "
-                f"{name} in the clouds' units (about s^{power} times its metre value) or rescale")

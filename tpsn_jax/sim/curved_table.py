@@ -48,9 +48,9 @@ of seed 000 §V-C, or the physical reason, it comes from):
   corner grasp per stage (1.5 cm inside the corner on its bisector).
 * Demonstration selection: "a quality score for the non-rigid registration
   is used to determine the best matching training scene" (§I): bidirectional
-  TPS-RPM of the test cloud against every demonstration through
-  :func:`tpsn_jax.prepare_demos` / :func:`tpsn_jax.register_to_demos`, lowest
-  total cost wins; the same selection for every method.
+  TPS-RPM of the test cloud against every demonstration in one batched call
+  (:func:`tpsn_jax.tps_rpm_bij` with ``batch="sources"``), lowest total cost
+  wins; the same selection for every method.
 * Observation: "The points were those of the object" (colour filtered: here
   the object's own visible surface), "The normal sites were table points that
   were within 5cm of any object point", "The surface normal at each of those
@@ -254,7 +254,7 @@ def select_demos(demo_obs, test_obs, rot_coef=ROT_PRIORS["isotropic"], bend_fina
 
     Returns:
       dict: ``index`` ``(b,)`` chosen demonstrations, ``cost`` ``(b, k)`` total
-      costs, ``prepare_s`` (bank preparation, compile included), ``compile_s``
+      costs, ``prepare_s`` (placing the padded demonstration batch), ``compile_s``
       (first registration's compile), ``select_s`` ``(b,)`` seconds per test
       scene after compilation, ``machine``.
     """
@@ -262,20 +262,21 @@ def select_demos(demo_obs, test_obs, rot_coef=ROT_PRIORS["isotropic"], bend_fina
                                      max(len(o.points) for o in test_obs)))
     pad = tj.clouds.pad_clouds([o.points for o in demo_obs], size=size)
     t0 = time.perf_counter()
-    bank = tj.prepare_demos(pad.points, pad.mask, rot_coef=rot_coef)
-    jax.block_until_ready(bank.x_knd)
+    demos = tj.Cloud(jnp.asarray(pad.points), jnp.asarray(pad.mask))
+    jax.block_until_ready(demos.points)
     prepare_s = time.perf_counter() - t0
     kw = dict(temp_init=POINT["temp_init"], temp_final=POINT["temp_final"],
               bend_init=POINT["bend_init"], bend_final=bend_final,
-              outlier_prior=POINT["outlier_prior"])
+              outlier_prior=POINT["outlier_prior"], rot_coef=rot_coef)
     tpad = tj.clouds.pad_clouds([o.points for o in test_obs], size=size)
+    select = lambda y, ym: tj.tps_rpm_bij(demos, tj.Cloud(y, ym), batch="sources", **kw)  # noqa: E731
     t0 = time.perf_counter()
-    jax.block_until_ready(tj.register_to_demos(bank, tpad.points[0], y_mask=tpad.mask[0], **kw).cost)
+    jax.block_until_ready(select(tpad.points[0], tpad.mask[0]).cost)
     compile_s = time.perf_counter() - t0
     costs, secs = [], []
     for y, ym in zip(tpad.points, tpad.mask):
         t0 = time.perf_counter()
-        res = tj.register_to_demos(bank, y, y_mask=ym, **kw)
+        res = select(y, ym)
         cost = np.asarray(jax.block_until_ready(jnp.sum(res.cost, axis=-1)))
         secs.append(time.perf_counter() - t0)
         costs.append(cost)

@@ -43,47 +43,73 @@ def check(method: str) -> str:
 
 
 def register(method: str, x, y, x_sites=None, x_normals=None, y_sites=None, y_normals=None, *,
+             x_mask=None, y_mask=None, x_normal_mask=None, y_normal_mask=None,
              grad_mode: str | None = None, normal_weights=None, **kw):
-    """Registers ``x`` onto ``y`` with ``method``; returns the forward warp (a spline).
+    """Registers ``x`` onto ``y`` with ``method`` in metre units; returns the forward warp.
 
     Args:
       method: one of :data:`METHODS`.
-      x, y: ``(n, 3)`` / ``(m, 3)`` source and target points.
+      x, y: ``(n, 3)`` / ``(m, 3)`` source and target points (metres).
       x_sites, x_normals, y_sites, y_normals: normal sites and unit normals
         (``(k, 3)`` / ``(l, 3)``); ignored by ``"tps-rpm"``.
+      x_mask, y_mask, x_normal_mask, y_normal_mask: optional bool masks
+        (False on padding) of the points and normal sites.
       grad_mode: ``None`` for the plain anneal; ``"unroll"``, ``"remat"`` or
-        ``"implicit"`` for the differentiable twin of ``"tps-rpm"`` /
-        ``"tpsn-rpm"`` (:mod:`tpsn_jax._src.implicit`; the other two methods
-        are differentiated through their plain anneal).
+        ``"implicit"`` (:class:`tpsn_jax.Config`) for ``"tps-rpm"`` /
+        ``"tpsn-rpm"`` (the other two methods are differentiated through their
+        plain anneal).
       normal_weights: optional ``(k,)`` fit weights of the source normals
-        (``"tpsn-rpm"`` with a ``grad_mode`` only).
-      **kw: the method's keyword arguments as the core takes them (no
-        defaults are added here: see :data:`DEFAULTS`), masks included.
+        (``"tpsn-rpm"`` with a ``grad_mode`` only; 1 = the paper's weighting).
+      **kw: any :class:`tpsn_jax.Config` / :class:`tpsn_jax.Params` field (no
+        defaults are added here: see :data:`DEFAULTS`).
 
     Returns:
-      The forward warp ``f`` of the result.
+      The forward warp (``Registration.warp``).
     """
     import tpsn_jax as tj
-    from tpsn_jax._src import implicit
 
     check(method)
     if normal_weights is not None and (method != "tpsn-rpm" or grad_mode is None):
         raise ValueError("normal_weights needs method='tpsn-rpm' and a grad_mode")
-    normals = (x_sites, x_normals, y_sites, y_normals)
-    if method == "tps-rpm":
-        if grad_mode is not None:
-            return implicit.tps_rpm_grad(x, y, grad_mode=grad_mode, **kw).f
-        return tj.tps_rpm(x, y, **kw).f
-    if any(a is None for a in normals):
-        raise ValueError(f"method {method!r} needs x_sites, x_normals, y_sites and y_normals")
-    if method == "tpsn-rpm":
-        if grad_mode is not None:
-            return implicit.tpsn_rpm_grad(x, y, *normals, grad_mode=grad_mode,
-                                          normal_weights=normal_weights, **kw).f
-        return tj.tpsn_rpm(x, y, *normals, **kw).f
-    if method == "tps-rpm-then-tpsn":
-        return tj.tps_rpm_then_tpsn(x, y, *normals, **kw).f
-    return tj.tps_rpma(x, y, *normals, **kw).f
+    source = tj.Cloud.create(x, mask=x_mask)
+    target = tj.Cloud.create(y, mask=y_mask)
+    if method != "tps-rpm":
+        if any(a is None for a in (x_sites, x_normals, y_sites, y_normals)):
+            raise ValueError(f"method {method!r} needs x_sites, x_normals, y_sites and y_normals")
+        source = tj.Cloud.create(x, x_normals, sites=x_sites, mask=x_mask,
+                                 normal_mask=x_normal_mask)
+        target = tj.Cloud.create(y, y_normals, sites=y_sites, mask=y_mask,
+                                 normal_mask=y_normal_mask)
+    mode = grad_mode if method in ("tps-rpm", "tpsn-rpm") and grad_mode is not None else "unroll"
+    if normal_weights is not None:
+        return _weighted_tpsn_rpm(source, target, mode, normal_weights, kw)
+    return tj.register(source, target, method=method, normalize=False, pad=False,
+                       grad_mode=mode, **kw).warp
+
+
+def _weighted_tpsn_rpm(source, target, grad_mode, normal_weights, kw):
+    """TPSN-RPM with per-source-normal fit weights (differentiable in them), in metres."""
+    import jax.numpy as jnp
+
+    import tpsn_jax as tj
+    from tpsn_jax._src import normal_anneal, solve
+
+    fields = {f for f in tj.Config.__dataclass_fields__}
+    config = tj.Config(method="tpsn-rpm", normalize=False, grad_mode=grad_mode,
+                       **{k: v for k, v in kw.items() if k in fields})
+    params = tj.Params.default("tpsn-rpm", source.dim, source.points.dtype).replace(
+        **{k: v for k, v in kw.items() if k not in fields})
+    weights = jnp.asarray(normal_weights, source.points.dtype)
+    if weights.shape != source.sites.shape[:1]:
+        raise ValueError(f"normal_weights must be ({source.sites.shape[0]},), got {weights.shape}")
+    res = normal_anneal.tpsn_rpm_core(
+        source.points, target.points, source.sites, source.normals, target.sites, target.normals,
+        source.mask, target.mask, source.normal_mask, target.normal_mask,
+        solve._rpm_params(params), solve._normal_params(params),
+        n_iter=config.iterations, em_iter=config.em_iter, sinkhorn_iters=config.sinkhorn_iters,
+        sign_invariant=config.sign_invariant, remat=grad_mode == "remat",
+        normal_scale=config.normal_scale, normal_weight_k=weights)
+    return res.f
 
 
 def canonical_names(data):
