@@ -15,8 +15,8 @@ import jax  # noqa: E402
 
 def one(x_nd, mask_n, y_md):
     """One demo cloud (padded, masked) registered to the test cloud."""
-    res = tj.tps_rpm_bij(x_nd, y_md, x_mask=mask_n, n_iter=6)
-    return res.f(x_nd), res.cost
+    res = tj.tps_rpm_bij(tj.Cloud.create(x_nd, mask=mask_n), y_md, n_iter=6)
+    return res.warp(x_nd), res.cost
 
 
 def main():
@@ -50,19 +50,21 @@ def main():
                                 for u, v in zip(jax.tree.leaves(odd), jax.tree.leaves(plain)))
     # the high-level batched form: several sources against one target
     sources = [demos[i, :int(masks[i].sum())] for i in range(5)]
-    reg_plain = tj.register_batch(sources, test, n_iter=6)
-    reg_shard = tj.register_batch(sources, test, n_iter=6, mesh=tj.batch_mesh())
-    checks["register_batch_max_abs"] = float(np.max(np.abs(
+    reg_plain = tj.register(sources, test, batch="sources", n_iter=6)
+    reg_shard = tj.register(sources, test, batch="sources", n_iter=6, mesh=tj.batch_mesh())
+    checks["register_sources_max_abs"] = float(np.max(np.abs(
         np.asarray(reg_plain.transform(test)) - np.asarray(reg_shard.transform(test)))))
-    # the demonstration bank: demos split over devices / test clouds split over devices
-    bank = tj.prepare_demos(demos[:6], masks[:6])
-    kw = dict(n_iter=6)
-    a, c = tj.register_to_demos(bank, test, **kw), tj.register_to_demos(bank, test, mesh=tj.batch_mesh(), **kw)
-    checks["bank_to_demos_max_abs"] = float(np.max(np.abs(np.asarray(a.cost) - np.asarray(c.cost))))
+    # bidirectional TPS-RPM: masked sources split over devices / source x target products
+    srcs = tj.Cloud.create(demos[:6], mask=masks[:6])
+    kw = dict(method="tps-rpm-bij", normalize=False, n_iter=6)
+    a = tj.register(srcs, test, batch="sources", **kw)
+    c = tj.register(srcs, test, batch="sources", mesh=tj.batch_mesh(), **kw)
+    checks["sources_max_abs"] = float(np.max(np.abs(np.asarray(a.cost) - np.asarray(c.cost))))
     tests_b = np.stack([test, test[::-1], test + 0.01, test - 0.01, test * 1.01])
-    a, c = tj.register_many(bank, tests_b, **kw), tj.register_many(bank, tests_b, mesh=tj.batch_mesh(), **kw)
-    checks["bank_many_max_abs"] = float(np.max(np.abs(np.asarray(a.cost) - np.asarray(c.cost))))
-    checks["bank_many_shape"] = list(c.cost.shape)
+    a = tj.register(srcs, tests_b, batch="product", **kw)
+    c = tj.register(srcs, tests_b, batch="product", mesh=tj.batch_mesh(), **kw)
+    checks["product_max_abs"] = float(np.max(np.abs(np.asarray(a.cost) - np.asarray(c.cost))))
+    checks["product_shape"] = list(c.cost.shape)
     errors = []
     for bad in (lambda: mapped(demos, masks[:5], test), lambda: tj.batch_mesh(99),
                 lambda: tj.sharded_vmap(one, tj.batch_mesh(), in_axes=(0, 1, None))(demos, masks, test)):

@@ -71,9 +71,6 @@ def prepare_demos_core(x_knd, mask_kn, rot_d, bends_t=None) -> DemoBank:
     return DemoBank(x_knd, mask_kn, sys_k, ext_kd, med_kd, rot_d, bends_t, proj_k)
 
 
-_prepare_jit = jax.jit(prepare_demos_core)
-
-
 def register_to_demos_core(bank: DemoBank, y_md, y_mask_m, params: anneal.RPMParams, *,
                            n_iter: int, em_iter: int, sinkhorn_iters: int
                            ) -> anneal.CoreResult:

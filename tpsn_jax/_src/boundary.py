@@ -152,19 +152,21 @@ def _run(source, target, config, params, log_prior, batch):
 
 
 @functools.lru_cache(maxsize=64)
-def _pair_solver(config: Config):
-    """``(source, target, params) -> Registration`` of one pair (cached: one per config)."""
+def _pair_solver(config: Config, product: bool = False):
+    """``(source, target, params) -> Registration`` of one pair, or of one source against a
+    batch of targets (``product``); cached, one function per setting."""
+    if product:
+        return lambda s, t, p: jax.vmap(lambda tt: solve(s, tt, config, p))(t)
     return lambda s, t, p: solve(s, t, config, p)
 
 
 def _run_sharded(source, target, config, params, batch, mesh):
+    """The batch split over ``mesh`` (``"product"``: the sources' axis)."""
     from tpsn_jax._src import sharding  # noqa: PLC0415 (device meshes only when asked for)
 
-    if batch not in BATCH_AXES:
-        raise ValueError(f"mesh= splits batch='sources', 'targets' or 'pairs' over devices, "
-                         f"got batch={batch!r}")
-    axes = BATCH_AXES[batch] + (None,)
-    return sharding.sharded_vmap(_pair_solver(config), mesh, in_axes=axes)(source, target, params)
+    axes = (0, None, None) if batch == "product" else BATCH_AXES[batch] + (None,)
+    fn = _pair_solver(config, batch == "product")
+    return sharding.sharded_vmap(fn, mesh, in_axes=axes)(source, target, params)
 
 
 def _is_traced(*trees) -> bool:
@@ -265,8 +267,8 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
       log_prior: optional ``(n, m)`` log prior on the correspondences
         (``"tps-rpm"``, ``"tps-rpm-bij"``; one pair only).
       mesh: a 1-D device mesh (:func:`tpsn_jax.batch_mesh`): a batched call
-        (``"sources"``, ``"targets"``, ``"pairs"``) is split across its
-        devices, with results equal to the single-device ``vmap``.
+        is split across its devices (``"product"``: along the sources), with
+        results equal to the single-device ``vmap``.
       **overrides: any :class:`Config` or :class:`Params` field by name
         (``method="tps-rpm-bij"``, ``n_iter=30``, ``temp_final=1e-3``, ...);
         other names raise ``TypeError``.
@@ -317,10 +319,12 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
         raise ValueError(f"batch='pairs' needs as many sources as targets, got {len(srcs)} and "
                          f"{len(tgts)}")
     d = srcs[0].points.shape[1]
-    for i, c in enumerate(srcs + tgts):
+    labels = ([f"source[{i}]" for i in range(len(srcs))] if len(srcs) > 1 else ["source"]) + (
+        [f"target[{i}]" for i in range(len(tgts))] if len(tgts) > 1 else ["target"])
+    for label, c in zip(labels, srcs + tgts):
         if c.points.shape[1] != d:
-            raise ValueError(f"every cloud must be {d}-D like the first source; cloud {i} is "
-                             f"{c.points.shape[1]}-D")
+            raise ValueError(f"{label} is {c.points.shape[1]}-D but the source is {d}-D: source "
+                             "and target must have the same dimension")
     dtype = np.result_type(*(c.points.dtype for c in srcs + tgts))
     config, params = _settings(config, params, overrides, d, dtype)
     if config.fused:
@@ -334,9 +338,9 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
                                  f"{c.points.shape[0]}")
     if config.max_points is not None and (batch is not None or log_prior is not None):
         raise ValueError("max_points registers one pair (batch=None) without log_prior")
-    if mesh is not None and batch not in BATCH_AXES:
-        raise ValueError(f"mesh= splits batch='sources', 'targets' or 'pairs' over devices, "
-                         f"got batch={batch!r}")
+    if mesh is not None and batch is None:
+        raise ValueError("mesh= splits a batch over devices: pass batch='sources', 'targets', "
+                         "'pairs' or 'product'")
     if method in KNOWN_CORRESPONDENCE:
         for s, t in zip(srcs, tgts if len(tgts) == len(srcs) else tgts * len(srcs)):
             if s.points.shape[0] != t.points.shape[0]:
@@ -392,4 +396,28 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
         return reg
     shape = {"sources": (len(srcs),), "targets": (len(tgts),), "pairs": (len(srcs),),
              "product": (len(srcs), len(tgts))}[batch]
-    return dataclasses.replace(reg, batch_shape=shape)
+    reg = dataclasses.replace(reg, batch_shape=shape)
+    if batch == "sources":  # the one target's padding columns go (the sources share one size)
+        reg = _trim(reg, None, tgts[0].points.shape[0], None,
+                    None if tgts[0].sites is None else tgts[0].sites.shape[0], method)
+    elif batch == "targets":
+        reg = _trim(reg, srcs[0].points.shape[0], None,
+                    None if srcs[0].sites is None else srcs[0].sites.shape[0], None, method)
+    return reg
+
+
+def _trim(reg: Registration, n, m, k, l, method) -> Registration:
+    """A batched result with the unbatched side's padding rows (``n``, ``k``) or columns
+    (``m``, ``l``) removed (None keeps that side)."""
+    rows, cols = slice(None) if n is None else slice(0, n), slice(None) if m is None else slice(0, m)
+    corr = reg.correspondence[..., rows, cols]
+    ncorr = reg.normal_correspondence
+    if ncorr is not None:
+        if method == "tpsn":  # one target normal per source normal
+            k = k if k is not None else l
+            l = k
+        ncorr = ncorr[..., slice(None) if k is None else slice(0, k),
+                      slice(None) if l is None else slice(0, l)]
+    mask = reg.source_mask if n is None else reg.source_mask[..., :n]
+    return dataclasses.replace(reg, correspondence=corr, normal_correspondence=ncorr,
+                               source_mask=mask)

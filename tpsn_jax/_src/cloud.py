@@ -7,6 +7,7 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 @jax.tree_util.register_dataclass
@@ -35,28 +36,32 @@ class Cloud:
     def create(cls, points, normals=None, *, sites=None, mask=None, normal_mask=None) -> "Cloud":
         """A cloud from arrays; ``normals`` without ``sites`` are one per point.
 
-        No value checks happen here (``tpsn_jax.register`` validates); the
-        arrays are converted with ``jnp.asarray`` and default masks filled in.
+        Host inputs stay NumPy arrays with their dtypes (``tpsn_jax.register``
+        validates and converts them once); JAX inputs (also traced ones)
+        stay JAX.  Only the default masks (all True) and ``sites`` (the
+        points) are filled in.
         """
-        points = jnp.asarray(points)
-        if not jnp.issubdtype(points.dtype, jnp.floating):
-            points = points.astype(jnp.zeros(()).dtype)
+        xp = jnp if any(isinstance(a, jax.Array) for a in (points, normals, sites, mask,
+                                                            normal_mask)) else np
+        points = _array(xp, points, "points")
+        if points.ndim < 2:
+            raise ValueError(f"points must be (n, d) (or batched (..., n, d)), got shape "
+                             f"{tuple(points.shape)}")
         n = points.shape[-2]
-        mask = (jnp.ones(points.shape[:-1], bool) if mask is None
-                else jnp.asarray(mask, bool))
+        mask = xp.ones(points.shape[:-1], bool) if mask is None else _array(xp, mask, "mask")
         if normals is None:
             if sites is not None or normal_mask is not None:
                 raise ValueError("sites and normal_mask need normals")
             return cls(points, mask)
-        normals = jnp.asarray(normals, points.dtype)
+        normals = _array(xp, normals, "normals")
         if sites is None:
-            if normals.shape[-2] != n:
-                raise ValueError(f"normals without sites must be one per point ({n}), got "
-                                 f"shape {tuple(normals.shape)}")
+            if normals.shape[-2:] != points.shape[-2:]:
+                raise ValueError(f"normals without sites must be one per point, shape "
+                                 f"{tuple(points.shape)}, got {tuple(normals.shape)}")
             sites = points
-        sites = jnp.asarray(sites, points.dtype)
-        normal_mask = (jnp.ones(sites.shape[:-1], bool) if normal_mask is None
-                       else jnp.asarray(normal_mask, bool))
+        sites = _array(xp, sites, "sites")
+        normal_mask = (xp.ones(sites.shape[:-1], bool) if normal_mask is None
+                       else _array(xp, normal_mask, "normal_mask"))
         return cls(points, mask, sites, normals, normal_mask)
 
     @property
@@ -68,3 +73,10 @@ class Cloud:
     def has_normals(self) -> bool:
         """True when the cloud carries normal sites."""
         return self.normals is not None
+
+
+def _array(xp, value, name: str):
+    try:
+        return xp.asarray(value)
+    except Exception as err:  # ragged lists, objects, strings for JAX
+        raise TypeError(f"{name} must be an array, got {type(value).__name__}") from err

@@ -101,7 +101,9 @@ class Config:
             value = getattr(self, name)
             if value is None and name == "n_iter":
                 continue
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"{name} must be a Python int, got {type(value).__name__}")
+            if value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         for name, options in (("grad_mode", GRAD_MODES), ("normal_scale", NORMAL_SCALES)):
             if getattr(self, name) not in options:
@@ -237,11 +239,22 @@ class Params:
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
             raise TypeError(f"Params has no field(s) {sorted(unknown)}")
+        from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
+
         out = {}
         for key, value in changes.items():
             old = getattr(self, key)
-            value = jnp.asarray(value, old.dtype)
-            out[key] = jnp.broadcast_to(value, old.shape) if key == "rot_coef" else value
+            arr = validate._as_array(value, key)  # kind checks before any cast
+            validate.float_dtype(arr, key)
+            if key == "rot_coef":
+                if arr.ndim != 0 and tuple(arr.shape) != tuple(old.shape):
+                    raise ValueError(f"rot_coef must be a scalar or have shape {tuple(old.shape)},"
+                                     f" got {tuple(arr.shape)}")
+                out[key] = jnp.broadcast_to(jnp.asarray(arr, old.dtype), old.shape)
+            else:
+                if arr.ndim != 0:
+                    raise ValueError(f"{key} must be a scalar, got shape {tuple(arr.shape)}")
+                out[key] = jnp.asarray(arr, old.dtype)
         return dataclasses.replace(self, **out)
 
 
