@@ -81,7 +81,7 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
         label = name
     pts = validate.cloud(points, label)
     n, d = pts.shape
-    mask = validate.mask(None if mask is None else np.asarray(mask), n, f"{name}.mask")
+    mask = _host_mask(mask, n, f"{name}.mask")
     if normals is None:
         if normals_needed:
             raise ValueError(f"this method needs normals on {name}: pass "
@@ -92,10 +92,25 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     if sites.shape[1] != d:
         raise ValueError(f"{name}.sites must be (k, {d}), got {tuple(sites.shape)}")
     normals = validate.directions(normals, sites.shape, pts.dtype, f"{name}.normals")
-    normal_mask = validate.mask(None if normal_mask is None else np.asarray(normal_mask),
-                                sites.shape[0], f"{name}.normal_mask", allow_all_false=True)
+    normal_mask = _host_mask(normal_mask, sites.shape[0], f"{name}.normal_mask",
+                             allow_all_false=True)
     return Cloud(np.asarray(pts), np.asarray(mask), np.asarray(sites), np.asarray(normals),
                  np.asarray(normal_mask))
+
+
+def _host_mask(value, n: int, name: str, allow_all_false: bool = False) -> np.ndarray:
+    """An ``(n,)`` boolean NumPy mask (None: all True); the checks of ``validate.mask``."""
+    if value is None:
+        return np.ones(n, bool)
+    arr = np.asarray(validate._as_array(value, name))
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {tuple(arr.shape)}")
+    if not (arr.dtype == np.bool_ or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be boolean, got dtype {arr.dtype}")
+    arr = arr.astype(bool)
+    if not allow_all_false and n > 0 and not arr.any():
+        raise ValueError(f"{name} is all False: at least one point must be kept")
+    return arr
 
 
 def _pad_mask(mask, size):
@@ -113,13 +128,18 @@ def _padded(cloud: Cloud, n_size: int, k_size: Optional[int], dtype) -> Cloud:
                  _pad_mask(cloud.normal_mask, k_size))
 
 
-def _size(count, pad, buckets):
-    return clouds.bucket_size(int(count), buckets) if pad else int(count)
+def _size(count, pad, buckets, source=False):
+    """The padded size: ``buckets``, else the source's finer buckets or the target's."""
+    if not pad:
+        return int(count)
+    if source and buckets is None:
+        return clouds.source_bucket_size(int(count))
+    return clouds.bucket_size(int(count), buckets)
 
 
-def _stack(items: list, pad: bool, buckets, dtype) -> Cloud:
+def _stack(items: list, pad: bool, buckets, dtype, source: bool = False) -> Cloud:
     """One cloud with a leading batch axis: every item padded to one size."""
-    n_size = _size(max(c.points.shape[0] for c in items), pad, buckets)
+    n_size = _size(max(c.points.shape[0] for c in items), pad, buckets, source)
     k_size = None
     if items[0].normals is not None:
         k_size = _size(max(c.sites.shape[0] for c in items), pad, buckets)
@@ -192,6 +212,12 @@ def _register_traced(source, target, config, params, batch, log_prior, overrides
     needs = method in NORMAL_METHODS
     src = _traced_cloud(source, "source", needs, int(batch in ("sources", "pairs", "product")))
     tgt = _traced_cloud(target, "target", needs, int(batch in ("targets", "pairs", "product")))
+    if src.points.shape[-1] != tgt.points.shape[-1]:
+        raise ValueError(f"source and target must have the same dimension d, got points of "
+                         f"shape {tuple(src.points.shape)} and {tuple(tgt.points.shape)}")
+    if method in KNOWN_CORRESPONDENCE and src.points.shape[-2] != tgt.points.shape[-2]:
+        raise ValueError(f"method={method!r} needs one target point per source point, got "
+                         f"{src.points.shape[-2]} and {tgt.points.shape[-2]}")
     dtype = jnp.result_type(src.points.dtype, tgt.points.dtype)
     config, params = _settings(config, params, overrides, src.points.shape[-1], dtype)
     if config.max_points is not None:
@@ -209,8 +235,8 @@ def _register_traced(source, target, config, params, batch, log_prior, overrides
 
 def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dtype):
     """``max_points``: farthest-point subsets registered, the forward warp refined on the full clouds."""
-    x = np.asarray(src.points)[np.asarray(src.mask)]
-    y = np.asarray(tgt.points)[np.asarray(tgt.mask)]
+    x_rows, y_rows = np.flatnonzero(src.mask), np.flatnonzero(tgt.mask)
+    x, y = np.asarray(src.points)[x_rows], np.asarray(tgt.points)[y_rows]
     if config.normalize:  # the unit box of the full clouds, so every stage shares its units
         lo, hi = np.minimum(x.min(0), y.min(0)), np.maximum(x.max(0), y.max(0))
         centre, side = (lo + hi) / 2.0, float(np.max(hi - lo))
@@ -235,8 +261,9 @@ def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dt
         c, sd = jnp.asarray(centre, dtype), jnp.asarray(side, dtype)
         f = denormalize(f, c, sd)
         g = None if g is None else denormalize(g, c, sd)
-    return dataclasses.replace(reg, warp=f, inverse=g, source_index=jnp.asarray(x_idx),
-                               target_index=jnp.asarray(y_idx), normalized=config.normalize)
+    return dataclasses.replace(reg, warp=f, inverse=g, source_index=jnp.asarray(x_rows[x_idx]),
+                               target_index=jnp.asarray(y_rows[y_idx]),
+                               normalized=config.normalize)
 
 
 _refit = jax.jit(large.refit_on_full_clouds, static_argnames=("sinkhorn_iters",))
@@ -355,6 +382,8 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
                                                   tgts[0].points.shape[0], dtype))
     if config.max_points is not None:
         return _register_subsets(srcs[0], tgts[0], config, params, dtype)
+    if method in KNOWN_CORRESPONDENCE:
+        pad = False  # one target row per source row: a single solve, nothing to bucket
     if method not in KNOWN_CORRESPONDENCE:  # dense (n, m) blocks and two bordered systems
         n_max = max(c.points.shape[0] for c in srcs)
         m_max = max(c.points.shape[0] for c in tgts)
@@ -365,7 +394,7 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
             "use max_points (farthest-point subsets, method 'tps-rpm-bij') or "
             "tpsn_jax.clouds.voxel_downsample the clouds first")
     if batch is None:
-        src = _stack(srcs, pad, buckets, dtype)
+        src = _stack(srcs, pad, buckets, dtype, source=True)
         tgt = _stack(tgts, pad, buckets, dtype)
         src, tgt = jax.tree.map(lambda a: a[0], src), jax.tree.map(lambda a: a[0], tgt)
         if log_prior is not None:
@@ -373,7 +402,7 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
             lp[:log_prior.shape[0], :log_prior.shape[1]] = log_prior
             log_prior = lp
     else:
-        src = _stack(srcs, pad, buckets, dtype)
+        src = _stack(srcs, pad, buckets, dtype, source=True)
         tgt = _stack(tgts, pad, buckets, dtype)
         if len(srcs) == 1 and batch == "targets":
             src = jax.tree.map(lambda a: a[0], src)
@@ -387,12 +416,8 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
         n, m = srcs[0].points.shape[0], tgts[0].points.shape[0]
         k = None if srcs[0].sites is None else srcs[0].sites.shape[0]
         l = None if tgts[0].sites is None else tgts[0].sites.shape[0]
-        ncorr = reg.normal_correspondence
-        if ncorr is not None:
-            ncorr = ncorr[:k, :(k if method == "tpsn" else l)]
-        reg = dataclasses.replace(reg, correspondence=reg.correspondence[:n, :m],
-                                  normal_correspondence=ncorr, source_mask=reg.source_mask[:n])
-        _check_matched(reg, n, m)
+        reg = _trim(reg, n, m, k, l, method)
+        _check_matched(reg, int(srcs[0].mask.sum()), int(tgts[0].mask.sum()))
         return reg
     shape = {"sources": (len(srcs),), "targets": (len(tgts),), "pairs": (len(srcs),),
              "product": (len(srcs), len(tgts))}[batch]
@@ -409,15 +434,15 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
 def _trim(reg: Registration, n, m, k, l, method) -> Registration:
     """A batched result with the unbatched side's padding rows (``n``, ``k``) or columns
     (``m``, ``l``) removed (None keeps that side)."""
-    rows, cols = slice(None) if n is None else slice(0, n), slice(None) if m is None else slice(0, m)
-    corr = reg.correspondence[..., rows, cols]
+    # sliced on the host: a new size inside a compiled bucket compiles nothing
+    cut = lambda a, r, c: jnp.asarray(np.asarray(a)[..., :r, :c])  # noqa: E731
+    corr = cut(reg.correspondence, n, m)
     ncorr = reg.normal_correspondence
     if ncorr is not None:
         if method == "tpsn":  # one target normal per source normal
             k = k if k is not None else l
             l = k
-        ncorr = ncorr[..., slice(None) if k is None else slice(0, k),
-                      slice(None) if l is None else slice(0, l)]
-    mask = reg.source_mask if n is None else reg.source_mask[..., :n]
+        ncorr = cut(ncorr, k, l)
+    mask = reg.source_mask if n is None else jnp.asarray(np.asarray(reg.source_mask)[..., :n])
     return dataclasses.replace(reg, correspondence=corr, normal_correspondence=ncorr,
                                source_mask=mask)

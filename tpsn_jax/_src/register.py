@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 import warnings
 from typing import Any, Optional
 
@@ -376,6 +377,15 @@ def _pad_cloud(arr, size):
     return out
 
 
+def _user_stacklevel() -> int:
+    """The ``warnings.warn`` stacklevel of the first frame outside this package (the caller)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    frame, level = sys._getframe(1), 1
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(root):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
 def _check_extent(method, x_nd, y_md, normalize):
     """Errors and warnings for clouds whose extent makes the defaults meaningless."""
     if not (validate.is_concrete(x_nd) and validate.is_concrete(y_md)):
@@ -389,12 +399,12 @@ def _check_extent(method, x_nd, y_md, normalize):
     small, big = min(ext_x, ext_y), max(ext_x, ext_y)
     if big > 0 and small < big / 20.0:
         warnings.warn(f"the source spans {ext_x:.3g} and the target {ext_y:.3g} (largest side): "
-                      "a factor of more than 20; are they in the same units?", stacklevel=3)
+                      "a factor of more than 20; are they in the same units?", stacklevel=_user_stacklevel())
     if not normalize and method != "auto" and not (1e-2 <= both <= 1e2):
         warnings.warn(f"normalize=False: the clouds span {both:.3g} units but the defaults of "
                       f"method={method!r} are for metre-scale scenes (temperatures in m^2); "
                       "use normalize=True (the default) or scale the hyper-parameters",
-                      stacklevel=3)
+                      stacklevel=_user_stacklevel())
 
 
 def _check_matched(reg, n, m):
@@ -403,9 +413,9 @@ def _check_matched(reg, n, m):
         return
     mass = float(np.sum(np.asarray(reg.correspondence, float)))
     if not np.isfinite(mass):
-        warnings.warn("the registration produced non-finite correspondences", stacklevel=3)
+        warnings.warn("the registration produced non-finite correspondences", stacklevel=_user_stacklevel())
     elif mass < 0.1 * min(n, m):
         warnings.warn(f"only {mass:.3g} of min(n, m) = {min(n, m)} points were matched (the rest "
                       "went to the outliers): the warp stays near its initial affine map; the "
                       "temperature schedule or outlier prior does not fit these clouds",
-                      stacklevel=3)
+                      stacklevel=_user_stacklevel())

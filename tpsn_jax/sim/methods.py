@@ -89,6 +89,7 @@ def register(method: str, x, y, x_sites=None, x_normals=None, y_sites=None, y_no
 
 def _weighted_tpsn_rpm(source, target, grad_mode, normal_weights, kw):
     """TPSN-RPM with per-source-normal fit weights (differentiable in them), in metres."""
+    import jax
     import jax.numpy as jnp
 
     import tpsn_jax as tj
@@ -102,6 +103,8 @@ def _weighted_tpsn_rpm(source, target, grad_mode, normal_weights, kw):
     weights = jnp.asarray(normal_weights, source.points.dtype)
     if weights.shape != source.sites.shape[:1]:
         raise ValueError(f"normal_weights must be ({source.sites.shape[0]},), got {weights.shape}")
+    if not isinstance(weights, jax.core.Tracer) and bool(jnp.any(weights < 0)):
+        raise ValueError("normal_weights must be >= 0")
     res = normal_anneal.tpsn_rpm_core(
         source.points, target.points, source.sites, source.normals, target.sites, target.normals,
         source.mask, target.mask, source.normal_mask, target.normal_mask,
