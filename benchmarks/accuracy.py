@@ -37,7 +37,7 @@ Protocol (fixed before any score was looked at; the tuning set and the test set 
 
 ``python benchmarks/accuracy.py [--set test|tune] [--cpd-python PY] [--quick]`` prints a table
 and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/accuracy``).
-``--tune`` runs the tuning sweep over ``tps_rpm_auto``'s hyper-parameters on the tuning set
+``--tune`` runs the tuning sweep over ``register()``'s ``"auto"`` hyper-parameters on the tuning set
 (``--refine``, ``--v2``: later rounds; ``--v3 [--candidates i,j]``: the designed list
 ``V3_CANDIDATES`` on tuning set v2; ``--v4``: ``V4_CANDIDATES``, the rigid first stage);
 ``--buckets`` counts compiles over a stream of sizes (``--bucket-rule coarse``: the source
@@ -50,6 +50,7 @@ table; :func:`model_floors` gives the oracle TPS and Gaussian-kernel fits.
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import os
@@ -224,10 +225,7 @@ def run_ours(case, method, **kw):
         warp = lambda r: r.transform(x)
     elif method == "tps_rpm_bij":
         fn = lambda: tj.tps_rpm_bij(x, y, **kw)
-        warp = lambda r: r.f(x)
-    elif method == "auto":
-        fn = lambda: tj.tps_rpm_auto(x, y, **kw)
-        warp = lambda r: r.f(x)
+        warp = lambda r: r.transform(x)
     else:
         raise ValueError(method)
     t0 = time.perf_counter()
@@ -244,7 +242,7 @@ def floor(case):
     y = case["noisy_truth"][vis].astype(np.float32)
     best = np.inf
     for bend in (1e-5, 1e-4, 1e-3, 1e-2, 0.1, 1.0):
-        reg = tj.register(x, y, method="tps", bend_coef=bend)
+        reg = tj.register(x, y, method="tps", bend_final=bend)
         best = min(best, rmse_pct(reg.transform(case["x"].astype(np.float32)), case))
     return best
 
@@ -382,7 +380,7 @@ def key_of(spec):
     return "_".join(str(s) for s in spec)
 
 
-# ---- tuning: coordinate search over tps_rpm_auto's hyper-parameters on the tuning set ---------
+# ---- tuning: coordinate search over the "auto" method's hyper-parameters on the tuning set -----
 TUNE_GRID = (
     ("temp_spacing", (0.03, 0.1, 0.3)),
     ("bend_final", (1e-4, 1e-3, 1e-2)),
@@ -447,13 +445,13 @@ V3_CANDIDATES = (
 
 
 # fourth round (--tune --v4), written down before any was scored: a rigid first stage
-# (RIGID_DEFAULTS of tpsn_jax._src.anneal), as CPD users run rigid then deformable CPD: the
-# remaining tuning-set failure (contour 600, seed 101) and its test-set twin (contour 500,
-# seed 1) fail with every TPS setting and only rigid + CPD registers them.  Base: the v3
-# choice (V3_CANDIDATES[9], score 0.257 in tuning_v3_9.json; the same code path when
-# rigid_iter = 0).  Candidates: 20 rigid iterations from T = 0.1 (about CPD's initial sigma^2
-# in the unit box) to the TPS stage's first temperature (rigid_temp_end = 1), or one decade
-# below it (0.1).  Rule: the lowest geometric mean; a rigid stage is adopted only if it beats
+# (Config.rigid_iter / rigid_select, Params.rigid_temp_init / rigid_temp_end), as CPD users
+# run rigid then deformable CPD: the remaining tuning-set failure (contour 600, seed 101) and
+# its test-set twin (contour 500, seed 1) fail with every TPS setting and only rigid + CPD
+# registers them.  Base: the v3 choice (V3_CANDIDATES[9], score 0.257 in tuning_v3_9.json;
+# the same code path when rigid_iter = 0).  Candidates: 20 rigid iterations from T = 0.1
+# (about CPD's initial sigma^2 in the unit box) to the TPS stage's first temperature
+# (rigid_temp_end = 1), or one decade below it (0.1).  Rule: the lowest geometric mean; a rigid stage is adopted only if it beats
 # the base.
 V3_CHOICE = dict(V1_CHOICE, **V3_CANDIDATES[9])
 V4_CANDIDATES = (
@@ -469,21 +467,54 @@ RIGID_KEYS = ("rigid_iter", "rigid_temp_init", "rigid_temp_end", "rigid_select")
 
 
 def run_auto(x, y, mx=None, my=None, **setting):
-    """``tps_rpm_auto`` with the rigid stage's settings (``RIGID_KEYS``, default
-    ``RIGID_DEFAULTS``) as well."""
+    """``register()``'s default method (``"auto"``) with ``setting`` as its overrides (Config
+    and Params fields: the rigid stage's ``RIGID_KEYS`` among them), on the clouds as given
+    (``pad=False``: already padded, or exact sizes)."""
+    import tpsn_jax as tj
+
+    setting = dict(setting)
+    if setting.pop("bidirectional", False):
+        return _auto_bidirectional(x, y, mx, my, **setting)
+    return tj.register(tj.Cloud.create(x, mask=mx), tj.Cloud.create(y, mask=my), pad=False,
+                       **setting)
+
+
+def _auto_bidirectional(x, y, mx, my, **setting):
+    """The ``"auto"`` method with its backward fit as well (``bidirectional=True``: a tuning
+    candidate only; ``register`` runs "auto" one-sided, so this calls its traceable core)."""
+    import jax.numpy as jnp
+
+    import tpsn_jax as tj
     from tpsn_jax._src import anneal
 
-    rigid = dict(anneal.RIGID_DEFAULTS, **{k: setting.pop(k) for k in RIGID_KEYS if k in setting})
-    kw = dict({k: v for k, v in anneal.AUTO_DEFAULTS.items()}, **setting)
-    x_nd, y_md, x_mask_n, y_mask_m, hp, counts = anneal.validate_auto_args(
-        x, y, mx, my, kw["n_iter"], kw["em_iter"], kw["bend_init"], kw["bend_final"],
-        kw["temp_init"], kw["temp_spacing"], kw["rot_coef"], kw["outlier_prior"],
-        kw["prior_power"], kw["outlier_frac"], kw["sinkhorn_iters"], kw["init"],
-        kw["temp_ratio"], rigid.get("rigid_temp_init"), rigid.get("rigid_temp_end"))
-    return anneal._auto_jit(x_nd, y_md, x_mask_n, y_mask_m, hp,
-                            bidirectional=bool(kw["bidirectional"]), init=kw["init"],
-                            rigid_iter=int(rigid.get("rigid_iter", 0)),
-                            rigid_select=bool(rigid.get("rigid_select", False)), **counts)
+    fields = set(tj.Config.__dataclass_fields__)
+    config = tj.Config().replace(**{k: v for k, v in setting.items() if k in fields})
+    p = tj.Params.default("auto", x.shape[1], x.dtype).replace(
+        **{k: v for k, v in setting.items() if k not in fields})
+    hp = anneal.AutoParams(p.bend_init, p.bend_final, p.temp_init, p.temp_spacing, p.rot_coef,
+                           p.outlier_prior, p.prior_power, p.outlier_frac, p.temp_ratio,
+                           p.rigid_temp_init, p.rigid_temp_end)
+    mx, my = (jnp.ones(len(a), bool) if m is None else jnp.asarray(m)
+              for a, m in ((x, mx), (y, my)))
+    rigid_iter, rigid_select = config.rigid_stage
+    res = _auto_bidirectional_jit()(
+        jnp.asarray(x), jnp.asarray(y), mx, my, hp, init=config.initial_map,
+        rigid_iter=rigid_iter, rigid_select=rigid_select, n_iter=config.iterations,
+        em_iter=config.em_iter, sinkhorn_iters=config.sinkhorn_iters)
+    return tj.Registration(warp=res.f, inverse=res.g, correspondence=res.corr,
+                           normal_correspondence=None, cost=res.cost, trace=res.trace,
+                           source_mask=mx, method="auto", normalized=True)
+
+
+@functools.lru_cache(maxsize=None)
+def _auto_bidirectional_jit():
+    import jax
+
+    from tpsn_jax._src import anneal
+
+    return jax.jit(functools.partial(anneal.tps_rpm_auto_core, bidirectional=True),
+                   static_argnames=("init", "rigid_iter", "rigid_select", "n_iter", "em_iter",
+                                    "sinkhorn_iters"))
 
 
 def _tune_round(out_dir, quick, only, candidates, base, stem, choose):
@@ -535,20 +566,30 @@ def _padded(case):
 
 
 def score_setting(cases, setting):
-    """Geometric mean RMSE (% of the diagonal) of ``tps_rpm_auto(**setting)`` and per-case values."""
+    """Geometric mean RMSE (% of the diagonal) of ``run_auto(**setting)`` and per-case values."""
     import jax
-
-    import tpsn_jax as tj
 
     errs = []
     for case, (x, y, mx, my) in cases:
-        if any(k in setting for k in RIGID_KEYS):
-            res = run_auto(x, y, mx, my, **setting)
-        else:
-            res = tj.tps_rpm_auto(x, y, x_mask=mx, y_mask=my, **setting)
-        errs.append(rmse_pct(np.asarray(jax.block_until_ready(res.f(x)))[mx], case))
+        res = run_auto(x, y, mx, my, **setting)
+        errs.append(rmse_pct(np.asarray(jax.block_until_ready(res.transform(x)))[mx], case))
     errs = np.asarray(errs)
     return float(np.exp(np.mean(np.log(errs)))), errs.tolist()
+
+
+def auto_defaults():
+    """The ``"auto"`` method's defaults of the tuned names (``tj.Config()`` and
+    ``tj.Params.default("auto")``; it is one-sided)."""
+    import tpsn_jax as tj
+
+    config, params = tj.Config(), tj.Params.default("auto", 3)
+    # the shortest decimal of each float32 value (0.1, not 0.10000000149), as the grids write it
+    value = lambda a: float(str(np.float32(a)))  # noqa: E731
+    names = ("bend_init", "bend_final", "temp_init", "temp_spacing", "temp_ratio",
+             "outlier_prior", "prior_power", "outlier_frac")
+    out = {k: value(getattr(params, k)) for k in names}
+    out.update(rot_coef=value(params.rot_coef[0]), bidirectional=False, init=config.initial_map)
+    return out
 
 
 def tune(out_dir, passes=1, quick=False, refine=False, v2=False):
@@ -557,12 +598,9 @@ def tune(out_dir, passes=1, quick=False, refine=False, v2=False):
     Pass 1 starts from ``TUNE_START`` over ``TUNE_GRID`` (``tuning_pass1.json``); ``refine``
     starts from its choice over ``TUNE_GRID_REFINE`` (``tuning.json``).
     """
-    import tpsn_jax as tj
-
     specs = case_grid("tune2" if v2 else "tune", quick)
     cases = [(c, _padded(c)) for c in (build(s) for s in specs)]
-    setting = {k: v for k, v in tj.AUTO_DEFAULTS.items() if k not in ("n_iter", "em_iter",
-                                                                       "sinkhorn_iters")}
+    setting = auto_defaults()
     setting.update(TUNE_START)
     grid = TUNE_GRID
     if refine:
@@ -892,11 +930,11 @@ def default_cost(out_dir, n=500, repeats=3, tag=""):
         runs = {"default": {}, "v3": dict(rigid_iter=0, rigid_select=False)}
         best = {k: [np.inf, np.inf] for k in runs}
         for kw in runs.values():
-            jax.block_until_ready(run_auto(x, y, **kw).f.w_nd)  # compile
+            jax.block_until_ready(run_auto(x, y, **kw).warp.w_nd)  # compile
         for _ in range(repeats):
             for name, kw in runs.items():
                 t0, c0 = time.perf_counter(), time.process_time()
-                jax.block_until_ready(run_auto(x, y, **kw).f.w_nd)
+                jax.block_until_ready(run_auto(x, y, **kw).warp.w_nd)
                 best[name] = [min(best[name][0], time.perf_counter() - t0),
                               min(best[name][1], time.process_time() - c0)]
         row = dict(family=fam, n=n, m=len(y), load_avg=os.getloadavg(),

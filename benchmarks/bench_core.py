@@ -67,12 +67,13 @@ def bench_batch(n, batch, repeat):
     for i, s in enumerate(scenes):
         y_b[i, : len(s[1])] = s[1]
         ym_b[i, : len(s[1])] = True
-    fn = jax.jit(jax.vmap(lambda a, b, mb: tj.tps_rpm_bij(a, b, y_mask=mb).total_cost))
+    sources, targets = tj.Cloud.create(x_b), tj.Cloud.create(y_b, mask=ym_b)
+    fn = jax.jit(jax.vmap(lambda a, b: tj.tps_rpm_bij(a, b).total_cost))
     t0 = time.perf_counter()
-    compiled = fn.lower(x_b, y_b, ym_b).compile()
+    compiled = fn.lower(sources, targets).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(x_b, y_b, ym_b))
-    med, best = _median_time(lambda: compiled(x_b, y_b, ym_b), repeat)
+    jax.block_until_ready(compiled(sources, targets))
+    med, best = _median_time(lambda: compiled(sources, targets), repeat)
     return dict(n=n, batch=batch, compile_s=compile_s, run_median_s=med,
                 registrations_per_s=batch / med)
 
@@ -94,10 +95,10 @@ def agreement(seeds):
     out = []
     for s in seeds:
         x, y, _ = _scene(150, s)
-        w32 = np.asarray(tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32)).f(
+        w32 = np.asarray(tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32)).transform(
             x.astype(np.float32)))
         with jax.enable_x64(True):
-            w64 = np.asarray(tj.tps_rpm_bij(x, y).f(jnp.asarray(x)))
+            w64 = np.asarray(tj.tps_rpm_bij(x, y).transform(jnp.asarray(x)))
         out.append(float(np.max(np.abs(w32 - w64)) / np.max(x.max(0) - x.min(0))))
     return out
 

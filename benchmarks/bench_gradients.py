@@ -28,7 +28,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tpsn_jax._src import implicit  # noqa: E402
+import tpsn_jax as tj  # noqa: E402
 from tpsn_jax.sim import experiment  # noqa: E402
 
 
@@ -71,6 +71,7 @@ def main(argv=None):
     for n in args.sizes:
         for n_iter in args.n_iter:
             x, y, xs, xu, ys, yv = scene(n, max(n // 4, 4))
+            source = tj.Cloud.create(x, xu, sites=xs)
             probe = x[: min(n, 20)]
             kw = dict(n_iter=n_iter, temp_init=0.01, sinkhorn_iters=10)
             for method in ("tps_rpm", "tpsn_rpm"):
@@ -80,11 +81,11 @@ def main(argv=None):
                     def warp(y, tf, mode=mode, method=method):
                         gm = "unroll" if mode == "forward" else mode
                         if method == "tps_rpm":
-                            f = implicit.tps_rpm_grad(x, y, grad_mode=gm, temp_final=tf, **kw).f
+                            reg = tj.tps_rpm(x, y, grad_mode=gm, temp_final=tf, **kw)
                         else:
-                            f = implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, grad_mode=gm,
-                                                       temp_final=tf, **kw).f
-                        return jnp.sum(f(probe) ** 2)
+                            target = tj.Cloud.create(y, yv, sites=ys)
+                            reg = tj.tpsn_rpm(source, target, grad_mode=gm, temp_final=tf, **kw)
+                        return jnp.sum(reg.transform(probe) ** 2)
                     fn = warp if mode == "forward" else jax.grad(warp, argnums=(0, 1))
                     r = measure(fn, (y, np.float32(1e-4)), args.repeat)
                     r.update(method=method, mode=mode, n=n, n_iter=n_iter)

@@ -2,9 +2,9 @@
 
 For source clouds of ``--sizes`` points (the benchmark scene of ``benchmarks/run.py``: a
 smooth known warp, 10 % missing points, 10 % outliers), registers farthest-point subsets of
-``--max-points`` points with ``tj.tps_rpm_bij_subsampled`` and reports the time and the RMSE
-of the *full* warped source against the known warp; the dense ``tps_rpm_bij`` runs next to
-it where it fits in ``--dense-up-to`` points. Prints a table and writes JSON.
+``--max-points`` points with ``tj.tps_rpm_bij(x, y, max_points=k)`` and reports the time and
+the RMSE of the *full* warped source against the known warp; the dense ``tps_rpm_bij`` runs
+next to it where it fits in ``--dense-up-to`` points. Prints a table and writes JSON.
 
 Usage: ``python benchmarks/bench_large.py [--sizes 1000,5000,10000] [--max-points 250,500,1000]``
 """
@@ -62,17 +62,17 @@ def main(argv=None):
         if n <= args.dense_up_to:
             res, first, med = timed(lambda: tj.tps_rpm_bij(x, y), args.repeat)
             rows.append(dict(base, variant="dense tps_rpm_bij", points=n, first_call_s=first,
-                             run_s=med, rmse_mm=1e3 * rmse(res.f(x), truth)))
+                             run_s=med, rmse_mm=1e3 * rmse(res.transform(x), truth)))
         for k in [int(s) for s in args.max_points.split(",")]:
             if k >= n:
                 continue
             t0 = time.perf_counter()
-            sub = tj.tps_rpm_bij_subsampled(x, y, max_points=k)
-            jax.block_until_ready(sub.result.f.w_nd)
+            sub = tj.tps_rpm_bij(x, y, max_points=k)
+            jax.block_until_ready(sub.warp.w_nd)
             first = time.perf_counter() - t0
             t0 = time.perf_counter()
-            sub = tj.tps_rpm_bij_subsampled(x, y, max_points=k)
-            warped = np.asarray(jax.block_until_ready(sub.result.f(x)))
+            sub = tj.tps_rpm_bij(x, y, max_points=k)
+            warped = np.asarray(jax.block_until_ready(sub.transform(x)))
             run = time.perf_counter() - t0
             rows.append(dict(base, variant="farthest-point subsets", points=k, first_call_s=first,
                              run_s=run, rmse_mm=1e3 * rmse(warped, truth)))

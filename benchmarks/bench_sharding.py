@@ -7,9 +7,9 @@ first k local devices (``tpsn_jax.batch_mesh(k)``):
   against a library of ``--demos`` padded demo clouds of ``--n`` points, split
   over the devices with ``tpsn_jax.sharded_vmap``; compile time, median/min of
   ``--repeat`` runs, fits/s and efficiency ``thr_k / (k thr_1)``;
-* **bank**: the same with the demonstration bank (``tj.prepare_demos`` once,
-  ``tj.register_to_demos(bank, test, mesh=...)``), demos split over devices
-  (first-call time includes compilation);
+* **batch**: the same through the batch axis of the call,
+  ``tj.tps_rpm_bij(demos, test, batch="sources", mesh=...)`` (validation and padding
+  included), demos split over devices (first-call time includes compilation);
 * **grid** (``--grid quick|full``): wall time of ``tpsn-jax insertion``'s grid
   with every batch of episodes split over the mesh.
 
@@ -48,7 +48,7 @@ def library(n_demos, n, seed=0):
 
 
 def _one(x_nd, mask_n, y_md):
-    res = tj.tps_rpm_bij(x_nd, y_md, x_mask=mask_n)
+    res = tj.tps_rpm_bij(tj.Cloud.create(x_nd, mask=mask_n), y_md)
     return res.cost
 
 
@@ -69,16 +69,20 @@ def bench_library(k, demos, masks, test, repeat):
 
 
 def bench_bank(k, demos, masks, test, repeat):
-    """The demonstration bank (per-demo precomputation) with its demos split over k devices."""
+    """``register(..., batch="sources", mesh=...)``: the demos split over k devices."""
     mesh = tj.batch_mesh(k)
-    bank = jax.block_until_ready(tj.prepare_demos(demos, masks))
+    sources = tj.Cloud.create(demos, mask=masks)
+
+    def run():
+        return tj.tps_rpm_bij(sources, test, batch="sources", mesh=mesh).cost
+
     t0 = time.perf_counter()
-    jax.block_until_ready(tj.register_to_demos(bank, test, mesh=mesh).cost)
+    jax.block_until_ready(run())
     first_s = time.perf_counter() - t0
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        jax.block_until_ready(tj.register_to_demos(bank, test, mesh=mesh).cost)
+        jax.block_until_ready(run())
         times.append(time.perf_counter() - t0)
     b = demos.shape[0]
     return dict(devices=k, demos=int(b), first_call_s=first_s, run_median_s=float(np.median(times)),
@@ -128,7 +132,7 @@ def main(argv=None):
     for r in rows:
         print(f"{r['devices']:>8} {r['compile_s']:>10.2f} {r['run_median_s'] * 1e3:>10.1f} "
               f"{r['fits_per_s']:>12.0f} {r['efficiency']:>11.2f}")
-    print("demonstration bank (tj.prepare_demos + tj.register_to_demos(..., mesh=...)):")
+    print('batch axis (tj.tps_rpm_bij(..., batch="sources", mesh=...)):')
     for r in banks:
         print(f"{r['devices']:>8} {r['first_call_s']:>10.2f} {r['run_median_s'] * 1e3:>10.1f} "
               f"{r['fits_per_s']:>12.0f} {r['efficiency']:>11.2f}")

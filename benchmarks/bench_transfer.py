@@ -54,7 +54,7 @@ def main():
     def warp_fn(f, p, u):
         return jax.vmap(lambda f, p, u: (tj.warp_poses(f, p), tj.warp_vectors(f, p[:, :3, 3], u)))(
             f, p, u)
-    (wposes, wforces), c_s, r_s = timed(warp_fn, regs.f, poses, forces)
+    (wposes, wforces), c_s, r_s = timed(warp_fn, regs.warp, poses, forces)
     rows.append(("warp poses and forces", c_s, r_s))
 
     def align_fn(wp, wf):

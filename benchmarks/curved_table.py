@@ -237,7 +237,8 @@ def markdown(summary):
                   f"normal sites on average; {s['ambiguous_normals']} ambiguous normal signs. "
                   f"Demonstration selection: {sel['demos']} demonstrations, "
                   f"{1000 * sel['mean_s']:.0f} +- {1000 * sel['std_s']:.0f} ms per test scene "
-                  f"(bank of `tj.prepare_demos`, `tj.register_to_demos`, bucket {sel['bucket']}; "
+                  f"(bidirectional TPS-RPM batched over the demonstrations, "
+                  f"bucket {sel['bucket']}; "
                   f"compile {sel['compile_s']:.1f} s once), "
                   + (f"the chosen towel demonstration is the test scene's stage in "
                      f"{_pct(sel['stage_match'])} of the scenes. " if task == "towel" else "")

@@ -74,31 +74,34 @@ def fixed_beta_grid(tpsn_grid, beta):
     return out
 
 
+def _clouds(src, tgt):
+    """The toy outlines as (source, target) Clouds: points plus normals at their sites."""
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    return (tj.Cloud.create(f32(src.points), f32(src.normals), sites=f32(src.sites)),
+            tj.Cloud.create(f32(tgt.points), f32(tgt.normals), sites=f32(tgt.sites)))
+
+
+def _solver(method):
+    """``(source, target, hp) -> Registration`` of one method with the shared ``FINAL`` settings."""
+    if method == "TPS-RPM":
+        return lambda a, b, hp: tj.tps_rpm(a.points, b.points, **FINAL, **hp)
+    return lambda a, b, hp: tj.tpsn_rpm(a, b, normal_temp_final=0.05, **FINAL, **hp)
+
+
 def run_method(method, src, tgt, grid):
     """Runs every grid setting in one vmap; returns (best setting, energies)."""
-    x, y = src.points.astype(np.float32), tgt.points.astype(np.float32)
-    xs, xu = src.sites.astype(np.float32), src.normals.astype(np.float32)
-    ys, yv = tgt.sites.astype(np.float32), tgt.normals.astype(np.float32)
-    if method == "TPS-RPM":
-        fn = lambda hp: tj.tps_rpm(x, y, **FINAL, **hp).total_cost
-    else:
-        fn = lambda hp: tj.tpsn_rpm(x, y, xs, xu, ys, yv, normal_temp_final=0.05, **FINAL,
-                                    **hp).total_cost
+    source, target = _clouds(src, tgt)
+    solve = _solver(method)
+    fn = lambda hp: solve(source, target, hp).total_cost  # noqa: E731
     energies = np.asarray(jax.jit(jax.vmap(fn))(_stack(grid)))
     energies = np.where(np.isfinite(energies), energies, np.inf)
     return grid[int(np.argmin(energies))], energies
 
 
 def register(method, src, tgt, hp):
-    x, y = src.points.astype(np.float32), tgt.points.astype(np.float32)
-    args = (x, y, src.sites.astype(np.float32), src.normals.astype(np.float32),
-            tgt.sites.astype(np.float32), tgt.normals.astype(np.float32))
-    if method == "TPS-RPM":
-        call = jax.jit(lambda x, y: tj.tps_rpm(x, y, **FINAL, **hp))
-        call_args = args[:2]
-    else:
-        call = jax.jit(lambda *a: tj.tpsn_rpm(*a, normal_temp_final=0.05, **FINAL, **hp))
-        call_args = args
+    call_args = _clouds(src, tgt)
+    solve = _solver(method)
+    call = jax.jit(lambda a, b: solve(a, b, hp))
     t0 = time.perf_counter()
     compiled = call.lower(*call_args).compile()
     compile_s = time.perf_counter() - t0
@@ -216,9 +219,9 @@ def main():
             best, energies = run_method(method, src, tgt, grid)
             grid_s = time.perf_counter() - t0
             res, compile_s, run_s = register(method, src, tgt, best)
-            met = metrics(res.f, src, tgt)
+            met = metrics(res.warp, src, tgt)
             own_bend = float(res.cost[1] if method == "TPS-RPM" else res.cost[2])
-            results[name][label] = dict(f=res.f, metrics=met)
+            results[name][label] = dict(f=res.warp, metrics=met)
             table.append(dict(scene=name, method=label, n_source=len(src.points),
                               n_target=len(tgt.points), best=best, grid_size=len(grid),
                               grid_seconds=grid_s, compile_s=compile_s, run_s=run_s,
@@ -226,7 +229,7 @@ def main():
         for beta in (BETA_SWEEP if not args.quick else ()):
             best, _ = run_method("TPSN-RPM", src, tgt, fixed_beta_grid(tpsn_grid, beta))
             res, _, _ = register("TPSN-RPM", src, tgt, best)
-            sweep.append(dict(scene=name, beta_final=beta, **metrics(res.f, src, tgt)))
+            sweep.append(dict(scene=name, beta_final=beta, **metrics(res.warp, src, tgt)))
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     figure(scenes, results, os.path.join(HERE, "results", "fig2_toys.png"))
     lines = ["| scene | method | points src/tgt | corner error (units) | normal error (deg) | "

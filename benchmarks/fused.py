@@ -7,10 +7,11 @@ Usage::
 
 Also run by ``python -m benchmarks.run`` (case ``fused``).  Cases, each timed
 for the pure-JAX path and the fused kernels in the same process on the same
-clouds (scene and bank of ``benchmarks/run.py``; lfd defaults, 20 iterations):
+clouds (scene and demonstration clouds of ``benchmarks/run.py``; lfd defaults, 20 iterations):
 
 * one ``tps_rpm_bij``, N = 150 (exact weights);
-* 1 test vs 148 demonstrations, exact and uniform-weight banks;
+* 1 test vs 148 demonstrations (``tps_rpm_bij(..., batch="sources")``), exact and
+  uniform weights;
 * 512 tests x 148 demonstrations, exact and uniform-weight, test clouds in
   chunks (``lax.map``) to bound memory;
 * float32 (fused) vs float64 (pure JAX) on 3 scenes: max error of the warped
@@ -44,7 +45,8 @@ import jax.numpy as jnp
 
 import tpsn_jax as tj
 from tpsn_jax import clouds
-from tpsn_jax._src import anneal, batch, fused
+from tpsn_jax._src import fused  # the kernel options (FusedConfig) and the fused core
+from tpsn_jax._src.solve import _rpm_params
 
 from benchmarks.run import (HERE, bench_ceilings, device_info, rmse, scene, time_compiled)
 
@@ -111,18 +113,32 @@ def _cfg_label(cfg):
     return f"fused (tile {cfg.tile}, {cfg.num_warps} warps)"
 
 
-def _params(x0, y0, m0):
-    _, _, _, _, params, counts = anneal.validate_rpm_args(
-        x0, y0, m0, None, 20, 1, 0.1, 1e-4, 0.01, 1e-4, anneal.default_rot(3), 0.1, 1e-2, 10)
-    return params, counts
+def _fused_fn(cfg, uniform):
+    """``(source, target) -> result`` of bidirectional TPS-RPM on the fused kernels with the
+    kernel options ``cfg`` (traceable; lfd defaults, float32).
+
+    ``tj.tps_rpm_bij(..., fused=True)`` runs this core with the default ``FusedConfig``; the
+    kernel options (tile, warps) are not public, so the benchmark calls the core itself.
+    """
+    params = _rpm_params(tj.Params.default("tps-rpm-bij", 3, jnp.float32))
+    config = tj.Config(method="tps-rpm-bij", normalize=False)
+    counts = dict(n_iter=config.iterations, em_iter=config.em_iter,
+                  sinkhorn_iters=config.sinkhorn_iters)
+
+    def run(source, target):
+        return fused.tps_rpm_bij_fused_core(source.points, target.points, source.mask,
+                                            target.mask, params, uniform_weights=uniform,
+                                            config=cfg, **counts)
+    return run
 
 
 def _bank_inputs(n_demos, n, seed=0):
+    """``n_demos`` demonstration clouds of ``n - 20 .. n`` points, padded: one batched Cloud."""
     rng = np.random.default_rng(seed)
     lo = max(4, n - 20)
     demos = [scene(int(rng.integers(lo, n + 1)), seed=100 + k)[0] for k in range(n_demos)]
     x_knd, mask_kn, _ = clouds.pad_clouds(demos, size=n)
-    return x_knd.astype(np.float32), mask_kn
+    return tj.Cloud.create(x_knd.astype(np.float32), mask=mask_kn)
 
 
 def _rel(a, b):
@@ -133,59 +149,54 @@ def _rel(a, b):
 def case_single(n, repeat, configs):
     x, y, truth = scene(n)
     xa, ya = x.astype(np.float32), y.astype(np.float32)
-    params, counts = _params(xa, ya, np.ones(len(xa), bool))
-    xm, ym = jnp.ones(len(xa), bool), jnp.ones(len(ya), bool)
+    source, target = tj.Cloud.create(xa), tj.Cloud.create(ya)
     ext = float(np.max(np.ptp(x, axis=0)))
     rows = []
 
     def pure(a, b):
-        return anneal.tps_rpm_core(a, b, xm, ym, params, None, bidirectional=True, **counts)
+        return tj.tps_rpm_bij(a, b)
 
-    stats, ref = time_compiled(pure, (xa, ya), repeat)
+    stats, ref = time_compiled(pure, (source, target), repeat)
     stats.update(case=f"tps_rpm_bij N={n}", variant="pure JAX", n=n, m=len(ya),
-                 fits_per_s=1.0 / stats["median_s"], rmse_m=rmse(ref.f(xa), truth))
+                 fits_per_s=1.0 / stats["median_s"], rmse_m=rmse(ref.transform(xa), truth))
     rows.append(stats)
     for cfg in configs:
         for uniform in (False, True):
-            def fast(a, b, cfg=cfg, uniform=uniform):
-                return fused.tps_rpm_bij_fused_core(a, b, xm, ym, params, config=cfg,
-                                                    uniform_weights=uniform, **counts)
-            stats, res = time_compiled(fast, (xa, ya), repeat)
+            stats, res = time_compiled(_fused_fn(cfg, uniform), (source, target), repeat)
             stats.update(case=f"tps_rpm_bij N={n}",
                          variant=_cfg_label(cfg) + (", uniform weights" if uniform else ""),
                          n=n, m=len(ya), uniform=uniform, fits_per_s=1.0 / stats["median_s"],
                          rmse_m=rmse(res.f(xa), truth), tile=cfg.tile, warps=cfg.num_warps)
             if not uniform:
                 stats["max_warp_diff_vs_pure_over_extent"] = float(
-                    jnp.max(jnp.abs(res.f(xa) - ref.f(xa)))) / ext
+                    jnp.max(jnp.abs(res.f(xa) - ref.transform(xa)))) / ext
                 stats["max_rel_cost_diff_vs_pure"] = _rel(res.total_cost, ref.total_cost)
             rows.append(stats)
     return rows
 
 
 def case_bank(n_demos, n, repeat, configs, uniform):
-    x_knd, mask_kn = _bank_inputs(n_demos, n)
-    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform)
+    """1 test vs ``n_demos`` demonstrations: ``tps_rpm_bij(batch="sources")`` and its fused twin."""
+    sources = _bank_inputs(n_demos, n)
     _, y, _ = scene(max(4, n - 10), seed=7)
-    y = y.astype(np.float32)
-    params, counts = _params(x_knd[0], y, mask_kn[0])
-    ym = np.ones(len(y), bool)
+    target = tj.Cloud.create(y.astype(np.float32))
     tag = ", uniform weights" if uniform else ", exact"
     case = f"1 test vs {n_demos} demos{tag}"
 
-    def pure(bank, y, ym):
-        return batch.register_to_demos_core(bank, y, ym, params, **counts).total_cost
+    def pure(src, tgt):
+        return tj.tps_rpm_bij(src, tgt, batch="sources", uniform_weights=uniform).total_cost
 
     rows = []
-    stats, ref = time_compiled(pure, (bank, y, ym), repeat)
-    stats.update(case=case, variant="pure JAX (register_to_demos)", n=n, m=len(y), demos=n_demos,
-                 uniform=uniform, fits_per_s=n_demos / stats["median_s"])
+    stats, ref = time_compiled(pure, (sources, target), repeat)
+    stats.update(case=case, variant='pure JAX (tps_rpm_bij, batch="sources")', n=n, m=len(y),
+                 demos=n_demos, uniform=uniform, fits_per_s=n_demos / stats["median_s"])
     rows.append(stats)
     for cfg in configs:
-        def fast(bank, y, ym, cfg=cfg):
-            return fused.register_to_demos_fused_core(bank, y, ym, params, config=cfg,
-                                                      **counts).total_cost
-        stats, cost = time_compiled(fast, (bank, y, ym), repeat)
+        one = _fused_fn(cfg, uniform)
+
+        def fast(src, tgt, one=one):
+            return jax.vmap(one, in_axes=(0, None))(src, tgt).total_cost
+        stats, cost = time_compiled(fast, (sources, target), repeat)
         stats.update(case=case, variant=_cfg_label(cfg), n=n, m=len(y), demos=n_demos,
                      uniform=uniform,
                      fits_per_s=n_demos / stats["median_s"], tile=cfg.tile,
@@ -195,32 +206,37 @@ def case_bank(n_demos, n, repeat, configs, uniform):
 
 
 def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, with_pure=True):
-    x_knd, mask_kn = _bank_inputs(n_demos, n)
-    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform)
+    """``n_tests`` tests x ``n_demos`` demonstrations, the tests in chunks (``lax.map``), each
+    chunk batched over tests x demonstrations."""
+    sources = _bank_inputs(n_demos, n)
     tests = [scene(max(4, n - 10), seed=200 + b)[1] for b in range(n_tests)]
     y_bmd, ym_bm, _ = clouds.pad_clouds(tests, size=n)
-    y_bmd = y_bmd.astype(np.float32)
-    params, counts = _params(x_knd[0], y_bmd[0], mask_kn[0])
+    targets = tj.Cloud.create(y_bmd.astype(np.float32), mask=ym_bm)
     tag = ", uniform weights" if uniform else ", exact"
     case = f"{n_tests} tests x {n_demos} demos{tag}"
     chunk = min(chunk, n_tests)
 
-    def chunked(core, **kw):
-        def fn(bank, y, ym):
-            return jax.lax.map(lambda a: core(bank, a[0], a[1], params, **counts,
-                                              **kw).total_cost, (y, ym), batch_size=chunk)
+    def chunked(per_test):
+        def fn(src, tgt):
+            return jax.lax.map(lambda t: per_test(src, t), tgt, batch_size=chunk)
         return fn
+
+    def pure_test(src, t):
+        return tj.tps_rpm_bij(src, t, batch="sources", uniform_weights=uniform).total_cost
+
+    one = _fused_fn(cfg, uniform)
+
+    def fused_test(src, t):
+        return jax.vmap(one, in_axes=(0, None))(src, t).total_cost
 
     rows, ref = [], None
     if with_pure:
-        stats, ref = time_compiled(chunked(batch.register_to_demos_core), (bank, y_bmd, ym_bm),
-                                   repeat)
+        stats, ref = time_compiled(chunked(pure_test), (sources, targets), repeat)
         stats.update(case=case, variant=f"pure JAX, chunks of {chunk} tests", n=n,
                      demos=n_demos, tests=n_tests, uniform=uniform,
                      fits_per_s=n_demos * n_tests / stats["median_s"])
         rows.append(stats)
-    stats, cost = time_compiled(chunked(fused.register_to_demos_fused_core, config=cfg),
-                                (bank, y_bmd, ym_bm), repeat)
+    stats, cost = time_compiled(chunked(fused_test), (sources, targets), repeat)
     stats.update(case=case, variant=_cfg_label(cfg) + f", chunks of {chunk} tests", n=n,
                  demos=n_demos, tests=n_tests, uniform=uniform, tile=cfg.tile,
                  warps=cfg.num_warps, fits_per_s=n_demos * n_tests / stats["median_s"])
@@ -233,14 +249,15 @@ def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, with_pure=True):
 def case_accuracy(n, cfg, seeds=(0, 1, 2)):
     """Fused float32 vs pure-JAX float64: warped points max error / extent, cost rel error."""
     warp, cost = [], []
+    run32 = jax.jit(_fused_fn(cfg, False))
     for s in seeds:
         x, y, _ = scene(n, seed=s)
-        r32 = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32), fused=True,
-                             fused_config=cfg)
-        w32, c32 = np.asarray(r32.f(x.astype(np.float32))), float(r32.total_cost)
+        x32, y32 = x.astype(np.float32), y.astype(np.float32)
+        r32 = run32(tj.Cloud.create(x32), tj.Cloud.create(y32))
+        w32, c32 = np.asarray(r32.f(x32)), float(r32.total_cost)
         with jax.enable_x64(True):
             r64 = tj.tps_rpm_bij(x, y)
-            w64, c64 = np.asarray(r64.f(jnp.asarray(x))), float(r64.total_cost)
+            w64, c64 = np.asarray(r64.transform(jnp.asarray(x))), float(r64.total_cost)
         warp.append(float(np.max(np.abs(w32 - w64)) / np.max(np.ptp(x, axis=0))))
         cost.append(abs(c32 - c64) / abs(c64))
     return dict(warp_rel=warp, cost_rel=cost, n=n, tile=cfg.tile, warps=cfg.num_warps)

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import tpsn_jax as tj
 from tpsn_jax import clouds
 from tpsn_jax import datasets as synthetic
-from tpsn_jax._src import anneal, assign, batch, tps
+from tpsn_jax._src import assign, tps  # patched by plain_path() only
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -124,7 +124,7 @@ def bench_single(n, repeat, with_plain=True, dtype=np.float32):
             stats, res = time_compiled(fn, (xa, ya), repeat)
         stats.update(case="tps_rpm_bij", variant=label, n=n, m=len(y),
                      dtype=np.dtype(dtype).name, fits_per_s=1.0 / stats["median_s"],
-                     rmse_m=rmse(res.f(xa), truth))
+                     rmse_m=rmse(res.transform(xa), truth))
         rows.append(stats)
     return rows
 
@@ -184,80 +184,70 @@ def bench_tpsn(n, n_normals, repeat):
     rng = np.random.default_rng(1)
     u = rng.normal(size=(n_normals, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    xs, ys = x[:n_normals], y[:n_normals]
-    args = tuple(a.astype(np.float32) for a in (x, y, xs, u, ys, u))
-    stats, res = time_compiled(lambda *a: tj.tpsn_rpm(*a), args, repeat)
+    f32 = lambda a: a.astype(np.float32)  # noqa: E731
+    source = tj.Cloud.create(f32(x), f32(u), sites=f32(x[:n_normals]))
+    target = tj.Cloud.create(f32(y), f32(u), sites=f32(y[:n_normals]))
+    stats, res = time_compiled(lambda a, b: tj.tpsn_rpm(a, b), (source, target), repeat)
     stats.update(case="tpsn_rpm", variant="tpsn_jax", n=n, m=len(y), normals=n_normals,
                  dtype="float32", fits_per_s=1.0 / stats["median_s"])
     return [stats]
 
 
 def _bank_inputs(n_demos, n, seed=0):
+    """``n_demos`` demonstration clouds of ``n - 20 .. n`` points, padded: one batched Cloud."""
     rng = np.random.default_rng(seed)
     demos = [scene(int(rng.integers(n - 20, n + 1)), seed=100 + k)[0] for k in range(n_demos)]
     x_knd, mask_kn, _ = clouds.pad_clouds(demos, size=n)
-    return x_knd.astype(np.float32), mask_kn
-
-
-def _params(x0, y0, m0):
-    _, _, _, _, params, counts = anneal.validate_rpm_args(
-        x0, y0, m0, None, 20, 1, 0.1, 1e-4, 0.01, 1e-4, anneal.default_rot(3), 0.1, 1e-2, 10)
-    return params, counts
+    return tj.Cloud.create(x_knd.astype(np.float32), mask=mask_kn)
 
 
 def bench_bank(n_demos, n, repeat, with_plain_vmap=True, uniform=False):
-    """One test cloud against ``n_demos`` demonstrations, test preprocessing included."""
-    x_knd, mask_kn = _bank_inputs(n_demos, n)
-    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform)
+    """One test cloud against ``n_demos`` demonstrations: ``tps_rpm_bij(batch="sources")``."""
+    sources = _bank_inputs(n_demos, n)
     tag = " uniform weights" if uniform else ""
     _, y, _ = scene(n - 10, seed=7)
-    y = y.astype(np.float32)
-    params, counts = _params(x_knd[0], y, mask_kn[0])
-    ym = np.ones(len(y), bool)
+    target = tj.Cloud.create(y.astype(np.float32))
 
-    def fast(bank, y, ym):
-        return batch.register_to_demos_core(bank, y, ym, params, **counts).total_cost
+    def batched(src, tgt):
+        return tj.tps_rpm_bij(src, tgt, batch="sources", uniform_weights=uniform).total_cost
 
     rows = []
-    stats, cost = time_compiled(fast, (bank, y, ym), repeat)
-    stats.update(case=f"1 test vs {n_demos} demos", variant="register_to_demos (bank)" + tag, n=n,
-                 demos=n_demos, fits_per_s=n_demos / stats["median_s"])
+    stats, cost = time_compiled(batched, (sources, target), repeat)
+    stats.update(case=f"1 test vs {n_demos} demos", variant='tps_rpm_bij(batch="sources")' + tag,
+                 n=n, demos=n_demos, fits_per_s=n_demos / stats["median_s"])
     rows.append(stats)
     if with_plain_vmap:
-        def plain(x, xm, y):
-            return jax.vmap(lambda a, am: tj.tps_rpm_bij(a, y, x_mask=am).total_cost)(x, xm)
-        stats2, cost2 = time_compiled(plain, (x_knd, mask_kn, y), max(2, repeat // 2))
+        def plain(src, tgt):
+            return jax.vmap(lambda s: tj.tps_rpm_bij(s, tgt).total_cost)(src)
+        stats2, cost2 = time_compiled(plain, (sources, target), max(2, repeat // 2))
         stats2.update(case=f"1 test vs {n_demos} demos", variant="vmap(tps_rpm_bij)", n=n,
                       demos=n_demos, fits_per_s=n_demos / stats2["median_s"],
                       max_rel_cost_diff=float(np.max(np.abs(np.asarray(cost2) - np.asarray(cost))
                                                      / np.abs(np.asarray(cost2)))))
         rows.append(stats2)
-    prep = time_compiled(lambda x, m: tj.prepare_demos(x, m, uniform_weights=uniform),
-                         (x_knd, mask_kn), repeat)[0]
-    prep.update(case=f"prepare {n_demos} demos (once)", variant="prepare_demos" + tag, n=n,
-                demos=n_demos)
-    rows.append(prep)
     return rows
 
 
 def bench_many(n_demos, n_tests, n, repeat, chunk=None, uniform=False):
-    x_knd, mask_kn = _bank_inputs(n_demos, n)
-    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform)
+    """``n_tests`` test clouds x ``n_demos`` demonstrations: ``tps_rpm_bij(batch="product")``,
+    or with ``chunk``, ``batch="sources"`` over the tests in chunks (``lax.map``)."""
+    sources = _bank_inputs(n_demos, n)
     tests = [scene(n - 10, seed=200 + b)[1] for b in range(n_tests)]
     y_bmd, ym_bm, _ = clouds.pad_clouds(tests, size=n)
-    y_bmd = y_bmd.astype(np.float32)
-    params, counts = _params(x_knd[0], y_bmd[0], mask_kn[0])
+    targets = tj.Cloud.create(y_bmd.astype(np.float32), mask=ym_bm)
 
-    def fast(bank, y, ym):
+    def fast(src, tgt):
         if chunk is None or chunk >= n_tests:
-            return batch.register_many_core(bank, y, ym, params, **counts).total_cost
+            return tj.tps_rpm_bij(src, tgt, batch="product", uniform_weights=uniform).total_cost
         # bounded memory: test clouds in chunks, each chunk batched over tests x demos
-        return jax.lax.map(lambda a: batch.register_to_demos_core(
-            bank, a[0], a[1], params, **counts).total_cost, (y, ym), batch_size=chunk)
+        return jax.lax.map(lambda t: tj.tps_rpm_bij(
+            src, t, batch="sources", uniform_weights=uniform).total_cost, tgt, batch_size=chunk)
 
-    stats, cost = time_compiled(fast, (bank, y_bmd, ym_bm), repeat)
-    stats.update(case=f"{n_tests} tests x {n_demos} demos", variant="register_many (bank)"
-                 + (" uniform weights" if uniform else "") + ("" if chunk is None else f", chunks of {chunk} tests"), n=n,
+    stats, cost = time_compiled(fast, (sources, targets), repeat)
+    variant = ('tps_rpm_bij(batch="product")' if chunk is None or chunk >= n_tests else
+               f'tps_rpm_bij(batch="sources"), chunks of {chunk} tests')
+    stats.update(case=f"{n_tests} tests x {n_demos} demos",
+                 variant=variant + (" uniform weights" if uniform else ""), n=n,
                  demos=n_demos, tests=n_tests,
                  fits_per_s=n_demos * n_tests / stats["median_s"])
     return [stats]
@@ -269,10 +259,10 @@ def f32_vs_f64(n=150, seeds=(0, 1, 2)):
     for s in seeds:
         x, y, _ = scene(n, seed=s)
         r32 = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32))
-        w32, c32 = np.asarray(r32.f(x.astype(np.float32))), np.asarray(r32.total_cost)
+        w32, c32 = np.asarray(r32.transform(x.astype(np.float32))), np.asarray(r32.total_cost)
         with jax.enable_x64(True):
             r64 = tj.tps_rpm_bij(x, y)
-            w64, c64 = np.asarray(r64.f(jnp.asarray(x))), np.asarray(r64.total_cost)
+            w64, c64 = np.asarray(r64.transform(jnp.asarray(x))), np.asarray(r64.total_cost)
         warp.append(float(np.max(np.abs(w32 - w64)) / np.max(np.ptp(x, axis=0))))
         cost.append(float(abs(c32 - c64) / abs(c64)))
     return dict(warp_rel=warp, cost_rel=cost)
@@ -291,7 +281,7 @@ def bench_scaling(sizes, repeat):
             continue
         dense = 4 * (n + 4) * (n + 4) * 2 + 4 * (n + 1) * (len(y) + 1) * 4
         stats.update(case="scaling", variant="tps_rpm_bij", n=n, m=len(y),
-                     fits_per_s=1.0 / stats["median_s"], rmse_m=rmse(res.f(xa), truth),
+                     fits_per_s=1.0 / stats["median_s"], rmse_m=rmse(res.transform(xa), truth),
                      dense_block_bytes=dense)
         rows.append(stats)
     return rows

@@ -91,7 +91,7 @@ def test_default_register_beats_lfd_defaults_on_hard_clouds():
         case = accuracy.make_case(family, 100, 0.1, 0.1, seed=5)
         x, y = np.float32(case["x"]), np.float32(case["y"])
         ours = _err(tj.register(x, y), case)
-        lfd = accuracy.rmse_pct(np.asarray(tj.tps_rpm_bij(x, y).f(x)), case)
+        lfd = accuracy.rmse_pct(np.asarray(tj.tps_rpm_bij(x, y).warp(x)), case)
         assert ours < 0.7 * lfd, (family, ours, lfd)
 
 
@@ -116,8 +116,8 @@ def test_per_iteration_prior_equal_to_the_constant_is_bit_identical():
                                                          "bidirectional"))
     alt = core(x_nd, y_md, xm, ym, params, None, bidirectional=True,
                prior_t=np.full(5, 0.1, np.float32), **counts)
-    np.testing.assert_array_equal(alt.f.w_nd, res.f.w_nd)
-    np.testing.assert_array_equal(alt.corr, res.corr)
+    np.testing.assert_array_equal(alt.f.w_nd, res.warp.w_nd)  # alt: the core's internal result
+    np.testing.assert_array_equal(alt.corr, res.correspondence)
 
 
 def _stream(sizes, source_n=80, n_iter=2):
@@ -170,9 +170,7 @@ def test_a_stream_of_50_to_1000_points_compiles_once_per_bucket_and_runs_near_ex
 
 @pytest.mark.parametrize("units", [1.0, 1000.0])  # metres and millimetres
 def test_default_register_is_the_identity_on_itself_and_recovers_a_rigid_motion(units):
-    from tpsn_jax._src import synthetic
-
-    x = synthetic.rope_on_table(n_rope=40, n_table=25, seed=0).astype(np.float32) * units
+    x = tj.datasets.rope_on_table(n_rope=40, n_table=25, seed=0).astype(np.float32) * units
     diag = float(np.linalg.norm(x.max(0) - x.min(0)))
     same = tj.register(x, x)
     assert np.abs(np.asarray(same.transform(x)) - x).max() < 2e-3 * diag

@@ -24,13 +24,13 @@ def test_float64_reproduces_the_reference_algorithm(bidirectional):
     fn = tj.tps_rpm_bij if bidirectional else tj.tps_rpm
     with jax.enable_x64(True):
         res = fn(x, y)
-        warped = np.asarray(res.f(jnp.asarray(x)))
+        warped = np.asarray(res.warp(jnp.asarray(x)))
         np.testing.assert_allclose(warped, reference.tps_eval(x, x, *ref["f"]), atol=1e-6)
-        np.testing.assert_allclose(res.corr, ref["corr"], atol=1e-6)
+        np.testing.assert_allclose(res.correspondence, ref["corr"], atol=1e-6)
         np.testing.assert_allclose(res.cost, ref["cost"], rtol=1e-5, atol=1e-10)
         if bidirectional:
-            np.testing.assert_allclose(res.g(jnp.asarray(y)), reference.tps_eval(y, y, *ref["g"]),
-                                       atol=1e-6)
+            np.testing.assert_allclose(res.inverse(jnp.asarray(y)),
+                                       reference.tps_eval(y, y, *ref["g"]), atol=1e-6)
 
 
 def test_em_iterations_and_short_schedules_match_the_reference():
@@ -40,8 +40,8 @@ def test_em_iterations_and_short_schedules_match_the_reference():
     ref = reference.tps_rpm_reference(x, y, bidirectional=True, rot=(1e-3, 1e-3, 1e-2), **kw)
     with jax.enable_x64(True):
         res = tj.tps_rpm_bij(x, y, rot_coef=(1e-3, 1e-3, 1e-2), **kw)
-        np.testing.assert_allclose(res.f(jnp.asarray(x)), reference.tps_eval(x, x, *ref["f"]),
-                                   atol=1e-8)
+        np.testing.assert_allclose(res.warp(jnp.asarray(x)),
+                                   reference.tps_eval(x, x, *ref["f"]), atol=1e-8)
 
 
 def test_float32_agrees_with_float64_on_metre_scale_clouds():
@@ -49,8 +49,8 @@ def test_float32_agrees_with_float64_on_metre_scale_clouds():
     res32 = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32))
     with jax.enable_x64(True):
         res64 = tj.tps_rpm_bij(x, y)
-        w64 = np.asarray(res64.f(jnp.asarray(x)))
-    w32 = np.asarray(res32.f(x.astype(np.float32)))
+        w64 = np.asarray(res64.warp(jnp.asarray(x)))
+    w32 = np.asarray(res32.warp(x.astype(np.float32)))
     extent = np.max(x.max(0) - x.min(0))
     assert np.max(np.abs(w32 - w64)) / extent < 1e-4
 
@@ -59,7 +59,8 @@ def test_float32_agrees_with_float64_on_metre_scale_clouds():
 def test_recovers_a_known_smooth_warp(outlier_frac, missing_frac):
     x, y, _, truth = _scene(outlier_frac=outlier_frac, missing_frac=missing_frac)
     res = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32))
-    rmse = np.sqrt(np.mean(np.sum((np.asarray(res.f(x.astype(np.float32))) - truth) ** 2, 1)))
+    rmse = np.sqrt(np.mean(np.sum((np.asarray(res.warp(x.astype(np.float32))) - truth) ** 2,
+                                  1)))
     spacing = np.median(cKDTree(x).query(x, k=2)[0][:, 1])
     initial = np.sqrt(np.mean(np.sum((x - truth) ** 2, 1)))
     assert rmse < spacing / 3, (rmse, spacing)
@@ -72,8 +73,9 @@ def test_result_is_invariant_to_permutations_of_either_cloud():
     with jax.enable_x64(True):
         a = tj.tps_rpm_bij(x, y)
         b = tj.tps_rpm_bij(x[px], y[py])
-        np.testing.assert_allclose(b.f(jnp.asarray(x)), a.f(jnp.asarray(x)), atol=1e-9)
-        np.testing.assert_allclose(b.corr, np.asarray(a.corr)[px][:, py], atol=1e-10)
+        np.testing.assert_allclose(b.warp(jnp.asarray(x)), a.warp(jnp.asarray(x)), atol=1e-9)
+        np.testing.assert_allclose(b.correspondence, np.asarray(a.correspondence)[px][:, py],
+                                   atol=1e-10)
         np.testing.assert_allclose(b.cost, a.cost, rtol=1e-8, atol=1e-14)
 
 
@@ -83,7 +85,7 @@ def test_trace_records_the_schedules():
                      temp_final=1e-4)
     np.testing.assert_allclose(res.trace.temp, np.geomspace(1e-2, 1e-4, 6), rtol=1e-5)
     np.testing.assert_allclose(res.trace.bend, np.geomspace(1.0, 1e-2, 6), rtol=1e-5)
-    assert res.trace.cost.shape == (6, 3) and res.g is None
+    assert res.trace.cost.shape == (6, 3) and res.inverse is None
     np.testing.assert_allclose(res.trace.cost[-1], res.cost)
     assert np.all(np.isfinite(res.trace.sinkhorn_error))
     one = tj.tps_rpm(x, y, n_iter=1, bend_final=1e-2, temp_final=1e-3)
@@ -96,7 +98,34 @@ def test_two_dimensional_clouds():
     y = x @ np.array([[1.1, 0.1], [-0.1, 0.9]]) + 0.05 * np.sin(4 * x)
     res = tj.tps_rpm_bij(x, y, temp_init=0.05, temp_final=1e-4)
     assert res.cost.shape == (6,)
-    assert np.sqrt(np.mean(np.sum((np.asarray(res.f(x.astype(np.float32))) - y) ** 2, 1))) < 0.02
+    assert np.sqrt(np.mean(np.sum((np.asarray(res.warp(x.astype(np.float32))) - y) ** 2,
+                                  1))) < 0.02
+
+
+@pytest.mark.parametrize("bidirectional", [False, True])
+def test_unit_box_result_is_the_same_in_millimetres_and_metres(bidirectional):
+    """normalize=True: the unit box of the union, hyper-parameters in unit-box units, so
+    the registration of a cloud pair is the same whatever the length unit."""
+    x, y, _, _ = _scene(n=60, outlier_frac=0.1)
+    fn = tj.tps_rpm_bij if bidirectional else tj.tps_rpm
+    kw = dict(normalize=True, n_iter=8, temp_init=0.1, temp_final=1e-3)
+    with jax.enable_x64(True):
+        metres = fn(x, y, **kw)
+        mm = fn(1000.0 * x, 1000.0 * y, **kw)
+        assert metres.normalized and mm.normalized
+        np.testing.assert_allclose(np.asarray(mm.warp(jnp.asarray(1000.0 * x))) / 1000.0,
+                                   metres.warp(jnp.asarray(x)), rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(mm.jacobian(1000.0 * x[:5]), metres.jacobian(x[:5]),
+                                   rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(mm.correspondence, metres.correspondence, atol=1e-10)
+        if bidirectional:
+            np.testing.assert_allclose(np.asarray(mm.inverse(jnp.asarray(1000.0 * y))) / 1000.0,
+                                       metres.inverse(jnp.asarray(y)), rtol=1e-9, atol=1e-11)
+        # and the metre result registers in the box, not in metres: the lfd defaults in
+        # metres (temp_final 1e-3 m^2 is 32 mm wide) give another correspondence
+        plain = fn(x, y, n_iter=8, temp_init=0.1, temp_final=1e-3)
+        assert not plain.normalized
+        assert not np.allclose(plain.correspondence, metres.correspondence, atol=1e-3)
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -105,11 +134,14 @@ def test_two_dimensional_clouds():
     (dict(temp_init=1e-5, temp_final=1e-3), "temp_init must be >= temp_final"),
     (dict(bend_final=-1.0), "bend_final"),
     (dict(outlier_prior=0.0), "outlier_prior"),
-    (dict(x_mask=np.ones(3, bool)), "x_mask"),
+    (dict(mask=np.ones(3, bool)), "mask"),  # a source cloud mask of the wrong length
     (dict(rot_coef=(1.0, 1.0)), "rot_coef"),
     (dict(log_prior=np.zeros((2, 2))), "log_prior"),
+    (dict(x_mask=np.ones(10, bool)), "x_mask"),  # the removed keyword: masks are in the Cloud
 ])
 def test_bad_input(kwargs, match):
     x = np.random.default_rng(0).uniform(size=(10, 3))
+    kwargs = dict(kwargs)
+    source = tj.Cloud.create(x, mask=kwargs.pop("mask")) if "mask" in kwargs else x
     with pytest.raises((ValueError, TypeError), match=match):
-        tj.tps_rpm_bij(x, x, **kwargs)
+        tj.tps_rpm_bij(source, x, **kwargs)

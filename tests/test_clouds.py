@@ -5,6 +5,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+import tpsn_jax as tj
 from tpsn_jax import clouds
 from tpsn_jax.cli import sample_path
 
@@ -19,6 +20,7 @@ def test_save_and_load_round_trip(tmp_path, suffix, with_normals):
     path = tmp_path / f"cloud{suffix}"
     clouds.save_cloud(path, pts, nrm if with_normals else None)
     got = clouds.load_cloud(path)
+    assert isinstance(got, tj.Cloud) and np.asarray(got.mask).all()
     np.testing.assert_allclose(got.points, pts, rtol=1e-8, atol=1e-8)
     if with_normals:
         np.testing.assert_allclose(got.normals, nrm, rtol=1e-7, atol=1e-7)
@@ -82,7 +84,7 @@ def test_voxel_downsample_matches_a_dictionary_reference():
 
 def test_pca_normals_on_a_sphere_point_away_from_the_centroid():
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
-    pts, _ = clouds.sample_surface(mesh, 600, seed=0)
+    pts = clouds.sample_surface(mesh, 600, seed=0).points
     est = clouds.estimate_normals(pts, radius=0.03)
     radial = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     cos = np.sum(est.normals * radial, axis=1)

@@ -7,13 +7,23 @@ promotion, and x64 with strict dtype promotion and rank promotion errors."""
 import contextlib
 
 import jax
+import jax.monitoring
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
 
 import tpsn_jax as tj
-from tpsn_jax._src import anneal, assign, tps
+
+_TRACES = [0]  # programs traced for compilation (a jit cache miss traces once)
+
+
+def _count_trace(event, duration, **kwargs):
+    if event == "/jax/core/compile/jaxpr_trace_duration":
+        _TRACES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_trace)
 
 
 @contextlib.contextmanager
@@ -65,9 +75,10 @@ def rpm_stage(bidirectional):
     fn = tj.tps_rpm_bij if bidirectional else tj.tps_rpm
 
     def stage(x, y, x_mask=None, y_mask=None, temp_init=0.02, bend_init=0.1, prior=0.1):
-        res = fn(x, y, x_mask=x_mask, y_mask=y_mask, n_iter=5, temp_init=temp_init,
-                 temp_final=1e-3, bend_init=bend_init, bend_final=1e-2, outlier_prior=prior)
-        return res.f(x[:5]), res.cost
+        res = fn(tj.Cloud.create(x, mask=x_mask), tj.Cloud.create(y, mask=y_mask), n_iter=5,
+                 temp_init=temp_init, temp_final=1e-3, bend_init=bend_init, bend_final=1e-2,
+                 outlier_prior=prior)
+        return res.warp(x[:5]), res.cost
     return stage
 
 
@@ -156,14 +167,15 @@ def test_rpm_padding_is_invisible(bidirectional, mode):
     x, y = _clouds(mode)
     kw = dict(n_iter=5, temp_init=0.02, temp_final=1e-3, bend_final=1e-2)
     plain = fn(x, y, **kw)
-    pad = fn(_pad(x, 19), _pad(y, 16, 0.41), x_mask=np.arange(19) < 14,
-             y_mask=np.arange(16) < 12, **kw)
-    assert np.all(np.asarray(pad.corr)[14:] == 0) and np.all(np.asarray(pad.corr)[:, 12:] == 0)
-    assert np.all(np.asarray(pad.f.w_nd)[14:] == 0)
+    pad = fn(tj.Cloud.create(_pad(x, 19), mask=np.arange(19) < 14),
+             tj.Cloud.create(_pad(y, 16, 0.41), mask=np.arange(16) < 12), **kw)
+    corr = np.asarray(pad.correspondence)
+    assert np.all(corr[14:] == 0) and np.all(corr[:, 12:] == 0)
+    assert np.all(np.asarray(pad.warp.w_nd)[14:] == 0)
     if bidirectional:
-        assert np.all(np.asarray(pad.g.w_nd)[12:] == 0)
-    _close(pad.f(x), plain.f(x), mode, scale=10)
-    _close(pad.corr[:14, :12], plain.corr, mode, scale=10)
+        assert np.all(np.asarray(pad.inverse.w_nd)[12:] == 0)
+    _close(pad.warp(x), plain.warp(x), mode, scale=10)
+    _close(pad.correspondence[:14, :12], plain.correspondence, mode, scale=10)
     _close(pad.cost, plain.cost, mode, scale=10)
 
 
@@ -171,8 +183,10 @@ def test_a_single_point_among_padding_stays_finite(mode):
     x, y = _clouds(mode)
     mask = np.zeros(14, bool)
     mask[3] = True
-    res = tj.tps_rpm_bij(x, y, x_mask=mask, n_iter=3, temp_final=1e-3, bend_final=1e-2)
-    assert np.all(np.isfinite(np.asarray(res.f(x)))) and np.all(np.isfinite(np.asarray(res.cost)))
+    res = tj.tps_rpm_bij(tj.Cloud.create(x, mask=mask), y, n_iter=3, temp_final=1e-3,
+                         bend_final=1e-2)
+    assert np.all(np.isfinite(np.asarray(res.warp(x))))
+    assert np.all(np.isfinite(np.asarray(res.cost)))
 
 
 # ---- gradients (finite differences need x64) ------------------------------------------
@@ -224,17 +238,21 @@ def test_rpm_gradients_are_zero_on_padded_rows(bidirectional, mode):
 def test_new_values_of_the_same_shapes_do_not_recompile(mode):
     x, y = _clouds(mode)
     kw = dict(n_iter=4, temp_final=1e-3, bend_final=1e-2)
-    tj.tps_rpm_bij(x, y, **kw)
-    tj.fit_tps(x, x, bend_coef=0.1)
-    tj.outlier_sinkhorn(np.zeros((3, 4), mode), row_prior=0.1, col_prior=0.1, outlier_frac=0.1)
-    sizes = (anneal._tps_rpm_jit._cache_size(), tps._fit_tps_jit._cache_size(),
-             assign._sinkhorn_jit._cache_size())
-    tj.tps_rpm_bij(x + 0.01, y * 1.1, temp_init=0.05, bend_init=0.3, rot_coef=0.2,
-                   outlier_prior=0.2, outlier_frac=0.02, **kw)
-    tj.fit_tps(x + 0.2, x, bend_coef=0.3, rot_coef=0.5)
-    tj.outlier_sinkhorn(np.ones((3, 4), mode), row_prior=0.2, col_prior=0.3, outlier_frac=0.2)
-    assert (anneal._tps_rpm_jit._cache_size(), tps._fit_tps_jit._cache_size(),
-            assign._sinkhorn_jit._cache_size()) == sizes
+
+    def calls(x, y, scale):
+        tj.tps_rpm_bij(x, y, **kw)  # the defaults of the other hyper-parameters
+        tj.tps_rpm_bij(x + 0.01 * scale, y * (1 + 0.1 * scale), temp_init=0.05 * scale,
+                       bend_init=0.3 * scale, rot_coef=0.2 * scale, outlier_prior=0.2 * scale,
+                       outlier_frac=0.02 * scale, **kw)
+        tj.fit_tps(x, x, bend_coef=0.1 * scale)
+        tj.fit_tps(x + 0.2 * scale, x, bend_coef=0.3 * scale, rot_coef=0.5 * scale)
+        tj.outlier_sinkhorn(np.full((3, 4), scale, mode), row_prior=0.2 * scale,
+                            col_prior=0.3 * scale, outlier_frac=0.2 * scale)
+
+    calls(x, y, 1.0)
+    before = _TRACES[0]
+    calls(x * 1.01, y + 0.02, 0.7)  # new values of every argument, the same shapes
+    assert _TRACES[0] == before
 
 
 # ---- the normal-aware stages ----------------------------------------------------------
@@ -253,15 +271,16 @@ def _normals(dt, k=6, kk=5, d=3, seed=1):
 def normal_stage(name):
     def stage(x, y, xs, xu, ys, yv, masks=(None, None, None, None), temp_init=0.02, beta=1e-3):
         xm, ym, xnm, ynm = masks
-        common = dict(x_mask=xm, y_mask=ym, x_normal_mask=xnm, y_normal_mask=ynm, n_iter=4,
-                      temp_init=temp_init, temp_final=1e-3, bend_final=1e-2)
+        source = tj.Cloud.create(x, xu, sites=xs, mask=xm, normal_mask=xnm)
+        target = tj.Cloud.create(y, yv, sites=ys, mask=ym, normal_mask=ynm)
+        common = dict(n_iter=4, temp_init=temp_init, temp_final=1e-3, bend_final=1e-2)
         if name == "tpsn_rpm":
-            res = tj.tpsn_rpm(x, y, xs, xu, ys, yv, beta_init=beta / 10, beta_final=beta, **common)
+            res = tj.tpsn_rpm(source, target, beta_init=beta / 10, beta_final=beta, **common)
         elif name == "tps_rpm_then_tpsn":
-            res = tj.tps_rpm_then_tpsn(x, y, xs, xu, ys, yv, beta=beta, **common)
+            res = tj.tps_rpm_then_tpsn(source, target, beta=beta, **common)
         else:
-            res = tj.tps_rpma(x, y, xs, xu, ys, yv, eps=beta * 20, **common)
-        return res.f(x[:5]), res.cost, res.normal_corr
+            res = tj.tps_rpma(source, target, eps=beta * 20, **common)
+        return res.warp(x[:5]), res.cost, res.normal_correspondence
     return stage
 
 
@@ -326,17 +345,14 @@ def test_fit_tpsn_gradients_and_padding(x64):
 
 
 def test_normal_stages_do_not_recompile_for_new_values(mode):
-    from tpsn_jax._src import normal_anneal, normals
     x, y = _clouds(mode)
     nrm = _normals(mode)
     for name in NORMAL_STAGES:
         normal_stage(name)(x, y, *nrm)
-    tj.fit_tpsn(x, x, nrm[0], nrm[1], nrm[1], bend_coef=0.1)
-    jits = (normal_anneal._tpsn_rpm_jit, normal_anneal._then_jit, normal_anneal._rpma_jit,
-            normals._fit_tpsn_jit)
-    sizes = [j._cache_size() for j in jits]
+    tj.fit_tpsn(x, x, nrm[0], nrm[1], nrm[1], bend_coef=0.1, normal_coef=0.5)
+    before = _TRACES[0]
     for name in NORMAL_STAGES:
         normal_stage(name)(x * 1.01, y, *nrm, temp_init=0.05, beta=3e-3)
     tj.fit_tpsn(x, x * 1.1, nrm[0], nrm[1], nrm[3][:1].repeat(6, 0), bend_coef=0.3,
                 normal_coef=0.2)
-    assert [j._cache_size() for j in jits] == sizes
+    assert _TRACES[0] == before

@@ -26,9 +26,15 @@ def sheared_table(seed=0, side=8, shear=(0.4, 0.3)):
     return x, y, u, v, warp
 
 
-def _normal_error_deg(f, sites, u, v):
-    ju = np.asarray(f.transform_normals(sites, u, normalize=True)) if hasattr(
-        f, "transform_normals") else _unit(np.einsum("kga,ka->kg", np.asarray(f.jacobian(sites)), u))
+def _clouds(x, y, xs, xu, ys, yv):
+    """The old positional normal arguments as the two clouds (create inside x64 blocks)."""
+    return tj.Cloud.create(x, xu, sites=xs), tj.Cloud.create(y, yv, sites=ys)
+
+
+def _normal_error_deg(reg, sites, u, v):
+    ju = np.asarray(reg.transform_normals(sites, u, unit_length=True))
+    ref = _unit(np.einsum("kga,ka->kg", np.asarray(reg.jacobian(sites)), u))
+    np.testing.assert_allclose(ju, ref, atol=1e-5)  # the unit image J u / |J u|
     return np.degrees(np.arccos(np.clip(np.sum(ju * v, axis=1), -1, 1))).mean()
 
 
@@ -36,13 +42,13 @@ def test_tpsn_rpm_recovers_a_shear_that_points_cannot_reveal():
     x, y, u, v, warp = sheared_table()
     args = [a.astype(np.float32) for a in (x, y, x, u, y, v)]
     rpm = tj.tps_rpm(args[0], args[1])
-    tpsn = tj.tpsn_rpm(*args, beta_init=1e-3, beta_final=1e-1)
-    err_rpm = _normal_error_deg(rpm.f, args[0], args[3], v)
-    err_tpsn = _normal_error_deg(tpsn.f, args[0], args[3], v)
+    tpsn = tj.tpsn_rpm(*_clouds(*args), beta_init=1e-3, beta_final=1e-1)
+    err_rpm = _normal_error_deg(rpm, args[0], args[3], v)
+    err_tpsn = _normal_error_deg(tpsn, args[0], args[3], v)
     assert err_rpm > 20.0  # TPS-RPM keeps the table's normals vertical
     assert err_tpsn < 1.0 and err_tpsn < err_rpm / 20
-    np.testing.assert_allclose(np.asarray(tpsn.f(args[0])), warp(x), atol=2e-3)
-    assert isinstance(tpsn.f, tj.TPSNSpline) and tpsn.normal_corr.shape == (64, 64)
+    np.testing.assert_allclose(np.asarray(tpsn.warp(args[0])), warp(x), atol=2e-3)
+    assert isinstance(tpsn.warp, tj.TPSNSpline) and tpsn.normal_correspondence.shape == (64, 64)
     assert tpsn.trace.cost.shape == (20, 4)
     np.testing.assert_allclose(np.asarray(tpsn.trace.beta)[[0, -1]], [1e-3, 1e-1], rtol=1e-5)
 
@@ -58,11 +64,12 @@ def test_tpsn_rpm_float64_matches_an_independent_numpy_implementation():
     ref = reference.tpsn_rpm_reference(x, y, xs, xu, ys, yv, **kw)
     p = rng.uniform(0, 0.3, (6, 3)) + 0.5
     with jax.enable_x64(True):
-        res = tj.tpsn_rpm(x, y, xs, xu, ys, yv, rot_coef=0.0, **kw)
-        np.testing.assert_allclose(res.f(jnp.asarray(p)), ref["evaluate"](p), atol=1e-8)
-        np.testing.assert_allclose(res.f.jacobian(jnp.asarray(p)), ref["jacobian"](p), atol=1e-6)
-        np.testing.assert_allclose(res.corr, ref["corr"], atol=1e-8)
-        np.testing.assert_allclose(res.normal_corr, ref["normal_corr"], atol=1e-8)
+        res = tj.tpsn_rpm(*_clouds(x, y, xs, xu, ys, yv), rot_coef=0.0, **kw)
+        np.testing.assert_allclose(res.warp(jnp.asarray(p)), ref["evaluate"](p), atol=1e-8)
+        np.testing.assert_allclose(res.warp.jacobian(jnp.asarray(p)), ref["jacobian"](p),
+                                   atol=1e-6)
+        np.testing.assert_allclose(res.correspondence, ref["corr"], atol=1e-8)
+        np.testing.assert_allclose(res.normal_correspondence, ref["normal_corr"], atol=1e-8)
 
 
 def test_sign_invariant_option_ignores_the_sign_of_target_normals():
@@ -70,35 +77,39 @@ def test_sign_invariant_option_ignores_the_sign_of_target_normals():
     flip = np.where(np.arange(len(v)) % 3 == 0, -1.0, 1.0)[:, None]
     kw = dict(sign_invariant=True, n_iter=8)
     with jax.enable_x64(True):
-        a = tj.tpsn_rpm(x, y, x, u, y, v, **kw)
-        b = tj.tpsn_rpm(x, y, x, u, y, v * flip, **kw)
-        np.testing.assert_allclose(b.f(jnp.asarray(x)), a.f(jnp.asarray(x)), atol=1e-10)
-        np.testing.assert_allclose(b.normal_corr, a.normal_corr, atol=1e-12)
-        c = tj.tpsn_rpm(x, y, x, u, y, v * flip, n_iter=8)  # oriented default sees the flips
-        assert not np.allclose(c.normal_corr, a.normal_corr, atol=1e-3)
+        a = tj.tpsn_rpm(*_clouds(x, y, x, u, y, v), **kw)
+        b = tj.tpsn_rpm(*_clouds(x, y, x, u, y, v * flip), **kw)
+        np.testing.assert_allclose(b.warp(jnp.asarray(x)), a.warp(jnp.asarray(x)), atol=1e-10)
+        np.testing.assert_allclose(b.normal_correspondence, a.normal_correspondence, atol=1e-12)
+        # the oriented default sees the flips
+        c = tj.tpsn_rpm(*_clouds(x, y, x, u, y, v * flip), n_iter=8)
+        assert not np.allclose(c.normal_correspondence, a.normal_correspondence, atol=1e-3)
 
 
 def test_tps_rpm_then_tpsn_reuses_the_point_correspondences():
     x, y, u, v, _ = sheared_table(side=6)
     with jax.enable_x64(True):
-        res = tj.tps_rpm_then_tpsn(x, y, x, u, y, v, n_iter=10, beta=1e-2)
+        res = tj.tps_rpm_then_tpsn(*_clouds(x, y, x, u, y, v), n_iter=10, beta=1e-2)
         rpm = tj.tps_rpm(x, y, n_iter=10)
-        np.testing.assert_allclose(res.corr, rpm.corr, atol=1e-12)
-        np.testing.assert_allclose(res.normal_corr, rpm.corr, atol=1e-12)  # sites == points
-        assert isinstance(res.f, tj.TPSNSpline) and res.cost.shape == (4,)
+        np.testing.assert_allclose(res.correspondence, rpm.correspondence, atol=1e-12)
+        np.testing.assert_allclose(res.normal_correspondence, rpm.correspondence,
+                                   atol=1e-12)  # sites == points
+        assert isinstance(res.warp, tj.TPSNSpline) and res.cost.shape == (4,)
 
 
 def test_tps_rpma_registers_the_augmented_clouds():
     x, y, u, v, _ = sheared_table(side=6)
     with jax.enable_x64(True):
-        res = tj.tps_rpma(x, y, x, u, y, v, eps=0.03, n_iter=10)
+        res = tj.tps_rpma(*_clouds(x, y, x, u, y, v), eps=0.03, n_iter=10)
         aug_x = np.concatenate([x, x + 0.03 * u])
         aug_y = np.concatenate([y, y + 0.03 * v])
         plain = tj.tps_rpm(aug_x, aug_y, n_iter=10)
-        np.testing.assert_allclose(res.f(jnp.asarray(x)), plain.f(jnp.asarray(x)), atol=1e-12)
-        np.testing.assert_allclose(res.corr, np.asarray(plain.corr)[:36, :36], atol=1e-14)
-        np.testing.assert_allclose(res.normal_corr, np.asarray(plain.corr)[36:, 36:], atol=1e-14)
-        assert res.f.ctrl_nd.shape == (72, 3)
+        np.testing.assert_allclose(res.warp(jnp.asarray(x)), plain.warp(jnp.asarray(x)),
+                                   atol=1e-12)
+        pc = np.asarray(plain.correspondence)
+        np.testing.assert_allclose(res.correspondence, pc[:36, :36], atol=1e-14)
+        np.testing.assert_allclose(res.normal_correspondence, pc[36:, 36:], atol=1e-14)
+        assert res.warp.ctrl_nd.shape == (72, 3)
 
 
 @pytest.mark.parametrize("fn, kwargs, match", [
@@ -107,22 +118,22 @@ def test_tps_rpma_registers_the_augmented_clouds():
     (tj.tpsn_rpm, dict(normal_outlier_frac=0.0), "normal_outlier_frac"),
     (tj.tps_rpma, dict(eps=0.0), "eps"),
     (tj.tps_rpm_then_tpsn, dict(beta=-1.0), "beta"),
-    (tj.tpsn_rpm, dict(x_normal_mask=np.ones(3, bool)), "x_normal_mask"),
+    (tj.tpsn_rpm, dict(normal_mask=np.ones(3, bool)), "normal_mask"),  # in the source cloud
 ])
 def test_bad_input(fn, kwargs, match):
     x, y, u, v, _ = sheared_table(side=4)
-    if fn is tj.tps_rpma and "eps" not in kwargs:
-        kwargs["eps"] = 0.01
+    kwargs = dict(kwargs)
+    source = tj.Cloud.create(x, u, normal_mask=kwargs.pop("normal_mask", None))
     with pytest.raises(ValueError, match=match):
-        fn(x, y, x, u, y, v, **kwargs)
+        fn(source, tj.Cloud.create(y, v), **kwargs)
 
 
 def test_normals_must_match_sites():
     x, y, u, v, _ = sheared_table(side=4)
-    with pytest.raises(ValueError, match="x_normals must have shape"):
-        tj.tpsn_rpm(x, y, x, u[:5], y, v)
-    with pytest.raises(ValueError, match="y_sites must be"):
-        tj.tpsn_rpm(x, y, x, u, y[:, :2], v)
+    with pytest.raises(ValueError, match="normals"):
+        tj.tpsn_rpm(tj.Cloud.create(x, u[:5], sites=x), tj.Cloud.create(y, v))
+    with pytest.raises(ValueError, match="sites"):
+        tj.tpsn_rpm(tj.Cloud.create(x, u), tj.Cloud.create(y, v, sites=y[:, :2]))
 
 
 # ---- invariants: identity, rigid motion, no shrinking, the ratchet ablation ---------------------
@@ -145,8 +156,12 @@ def _grid_self_registration(method):
 
     def one(hp):
         _, xs, xu = obs
-        f = methods.register(method, x, x, xs, xu, xs, xu,
-                             **dict(methods.DEFAULTS[method], rot_coef=0.0, **hp))
+        kw = dict(methods.DEFAULTS[method], rot_coef=0.0, **hp)
+        if method == "tps-rpm":
+            f = tj.tps_rpm(x, x, **kw).warp
+        else:
+            cloud = tj.Cloud.create(x, xu, sites=xs)
+            f = tj.tpsn_rpm(cloud, cloud, **kw).warp
         return f(x), f.jacobian(x)
 
     fx, jac = jax.jit(jax.vmap(one))(hyper)
@@ -185,13 +200,13 @@ def test_rigidly_moved_scene_gives_that_rigid_motion():
     centre = x.mean(axis=0)
     move = lambda p: (p - centre) @ rot.T + centre + [0.03, -0.02, 0.01]
     kw = dict(temp_init=1e-2, temp_final=1e-5, bend_init=0.1, bend_final=1e-3, rot_coef=0.0)
-    for res in (tj.tpsn_rpm(x, move(x), s, u, move(s), u @ rot.T, beta_init=1e-3,
-                            beta_final=0.1, **kw),
-                tj.tps_rpm_then_tpsn(x, move(x), s, u, move(s), u @ rot.T, beta=0.1, **kw)):
-        np.testing.assert_allclose(np.asarray(res.f(x)), move(x), atol=1e-3)
-        jac = np.asarray(res.f.jacobian(x))
+    clouds = _clouds(x, move(x), s, u, move(s), u @ rot.T)
+    for res in (tj.tpsn_rpm(*clouds, beta_init=1e-3, beta_final=0.1, **kw),
+                tj.tps_rpm_then_tpsn(*clouds, beta=0.1, **kw)):
+        np.testing.assert_allclose(np.asarray(res.warp(x)), move(x), atol=1e-3)
+        jac = np.asarray(res.warp.jacobian(x))
         np.testing.assert_allclose(jac, np.broadcast_to(rot, jac.shape), atol=0.02)
-        ju = np.einsum("kga,ka->kg", np.asarray(res.f.jacobian(s)), u)
+        ju = np.einsum("kga,ka->kg", np.asarray(res.warp.jacobian(s)), u)
         cos = np.sum(ju / np.linalg.norm(ju, axis=1, keepdims=True) * (u @ rot.T), axis=1)
         assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 1.0
 
@@ -203,35 +218,31 @@ def test_normal_lengths_stay_near_one_along_the_anneal_when_the_points_resolve()
     s = np.repeat(x, 3, axis=0)
     u = np.concatenate([np.diag(sg) for sg in signs])
     for beta in (1e-3, 1e-1):
-        res = tj.tpsn_rpm(x, x, s, u, s, u, temp_init=1e-3, temp_final=1e-5, beta_init=beta / 100,
-                          beta_final=beta, rot_coef=0.0)
+        res = tj.tpsn_rpm(*_clouds(x, x, s, u, s, u), temp_init=1e-3, temp_final=1e-5,
+                          beta_init=beta / 100, beta_final=beta, rot_coef=0.0)
         lengths = np.asarray(res.trace.normal_length)
         assert lengths.shape == (20, 2)
         assert lengths[:, 0].min() > 0.97 and lengths[:, 1].max() < 1.03, lengths
-        np.testing.assert_allclose(np.asarray(res.f(x)), x, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(res.warp(x)), x, atol=1e-4)
 
 
 def test_previous_warp_normalisation_locks_in_the_hot_phase_shrink():
     """Ablation (module docstring): alpha from the previous warp vs from the point-only fit."""
-    from tpsn_jax._src import anneal, normal_anneal
-
     x, s, u = _insertion_scene()
-    xnd, ymd, xm, ym, params, counts = anneal.validate_rpm_args(
-        x, x, None, None, 20, 1, 0.1, 1e-4, 3e-2, 1e-5, 0.0, 0.1, 1e-2, 10)
-    xs, xu, xnm, ys, yv, ynm = normal_anneal._validate_normals(xnd, ymd, s, u, s, u, None, None)
-    npar = normal_anneal.validate_normal_params(0.5, 0.05, 1e-3, 1e-1, 0.1, 1e-2, xnd.dtype)
+    cloud = tj.Cloud.create(x, u, sites=s)
+    kw = dict(n_iter=20, em_iter=1, sinkhorn_iters=10, bend_init=0.1, bend_final=1e-4,
+              temp_init=3e-2, temp_final=1e-5, rot_coef=0.0, outlier_prior=0.1, outlier_frac=1e-2,
+              normal_temp_init=0.5, normal_temp_final=0.05, beta_init=1e-3, beta_final=1e-1,
+              normal_outlier_prior=0.1, normal_outlier_frac=1e-2, sign_invariant=False)
     out = {}
     for scale in ("point_fit", "previous_warp"):
-        res = normal_anneal._tpsn_rpm_jit(xnd, ymd, xs, xu, ys, yv, xm, ym, xnm, ynm, params,
-                                          npar, sign_invariant=False, normal_scale=scale,
-                                          **counts)
-        out[scale] = (np.abs(np.asarray(res.f(x)) - x).max(),
-                      np.linalg.det(np.asarray(res.f.jacobian(x))).min())
+        res = tj.tpsn_rpm(cloud, cloud, normal_scale=scale, **kw)
+        out[scale] = (np.abs(np.asarray(res.warp(x)) - x).max(),
+                      np.linalg.det(np.asarray(res.warp.jacobian(x))).min())
     assert out["point_fit"][0] < 1e-3 and out["point_fit"][1] > 0.95
     assert out["previous_warp"][0] > 5e-3 and out["previous_warp"][1] < 0.5
     with pytest.raises(ValueError, match="normal_scale"):
-        normal_anneal.tpsn_rpm_core(xnd, ymd, xs, xu, ys, yv, xm, ym, xnm, ynm, params, npar,
-                                    sign_invariant=False, normal_scale="bad", **counts)
+        tj.tpsn_rpm(cloud, cloud, normal_scale="bad", **kw)
 
 
 def test_unit_targets_are_the_normalised_resultant_weighted_by_its_length():

@@ -54,10 +54,14 @@ def test_jacobian_matches_jacfwd_finite_differences_and_transform_normals(d, rng
             fd = (np.asarray(f(jnp.asarray(p + e))) - np.asarray(f(jnp.asarray(p - e)))) / (2 * h)
             np.testing.assert_allclose(jac[:, :, a], fd, rtol=1e-6, atol=1e-7)
         dirs = _unit(rng.normal(size=(4, d)))
-        np.testing.assert_allclose(f.transform_normals(jnp.asarray(p), jnp.asarray(dirs)),
+        np.testing.assert_allclose(f.transform_normals(jnp.asarray(p), jnp.asarray(dirs),
+                                                       unit_length=False),
                                    np.einsum("mga,ma->mg", jac, dirs), rtol=1e-12, atol=1e-14)
-        unit = f.transform_normals(jnp.asarray(p), jnp.asarray(dirs), normalize=True)
+        unit = f.transform_normals(jnp.asarray(p), jnp.asarray(dirs))  # unit_length=True
         np.testing.assert_allclose(np.linalg.norm(unit, axis=1), 1.0, rtol=1e-12)
+        ju = np.einsum("mga,ma->mg", jac, dirs)
+        np.testing.assert_allclose(unit, ju / np.linalg.norm(ju, axis=1, keepdims=True),
+                                   rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("d", [2, 3])
@@ -69,7 +73,8 @@ def test_affine_maps_of_points_and_normals_are_exact(d, rng):
     with jax.enable_x64(True):
         f = tj.fit_tpsn(x, x @ lin.T + t, s, u, u @ lin.T, bend_coef=0.3)
         np.testing.assert_allclose(f(jnp.asarray(p)), p @ lin.T + t, atol=1e-10)
-        np.testing.assert_allclose(f.transform_normals(jnp.asarray(p), jnp.asarray(u[:5])),
+        np.testing.assert_allclose(f.transform_normals(jnp.asarray(p), jnp.asarray(u[:5]),
+                                                       unit_length=False),
                                    u[:5] @ lin.T, atol=1e-10)
         np.testing.assert_allclose(f.v_kd, 0.0, atol=1e-9)
 
@@ -80,7 +85,8 @@ def test_interpolates_points_and_normals_as_bend_goes_to_zero(d, rng):
     with jax.enable_x64(True):
         f = tj.fit_tpsn(x, y, s, u, v, bend_coef=1e-12)
         np.testing.assert_allclose(f(jnp.asarray(x)), y, atol=1e-8)
-        np.testing.assert_allclose(f.transform_normals(jnp.asarray(s), jnp.asarray(u)), v,
+        np.testing.assert_allclose(f.transform_normals(jnp.asarray(s), jnp.asarray(u),
+                                                       unit_length=False), v,
                                    atol=1e-7)
 
 

@@ -78,14 +78,17 @@ def test_tps_rpm_bij_padded_equals_unpadded_and_outputs_are_finite(seed, warp_sc
     kw = dict(RPM_KW, temp_final=temp_final, outlier_prior=outlier_prior)
     with jax.enable_x64(True):
         plain = tj.tps_rpm_bij(x, y, **kw)
-        padded = tj.tps_rpm_bij(xp, yp, x_mask=x_mask, y_mask=y_mask, **kw)
-        fp, fq = np.asarray(plain.f(jnp.asarray(p))), np.asarray(padded.f(jnp.asarray(p)))
+        padded = tj.tps_rpm_bij(tj.Cloud.create(xp, mask=x_mask),
+                                tj.Cloud.create(yp, mask=y_mask), **kw)
+        fp = np.asarray(plain.warp(jnp.asarray(p)))
+        fq = np.asarray(padded.warp(jnp.asarray(p)))
         assert np.all(np.isfinite(fp)) and np.all(np.isfinite(np.asarray(plain.cost)))
         np.testing.assert_allclose(fq, fp, atol=1e-8)
-        np.testing.assert_allclose(padded.g(jnp.asarray(p)), plain.g(jnp.asarray(p)), atol=1e-8)
-        np.testing.assert_allclose(np.asarray(padded.corr)[:N_REAL, :N_REAL],
-                                   np.asarray(plain.corr)[:N_REAL, :N_REAL], atol=1e-10)
-        assert np.all(np.asarray(padded.corr)[N_REAL:N_PAD, :] == 0.0)
+        np.testing.assert_allclose(padded.inverse(jnp.asarray(p)), plain.inverse(jnp.asarray(p)),
+                                   atol=1e-8)
+        np.testing.assert_allclose(np.asarray(padded.correspondence)[:N_REAL, :N_REAL],
+                                   np.asarray(plain.correspondence)[:N_REAL, :N_REAL], atol=1e-10)
+        assert np.all(np.asarray(padded.correspondence)[N_REAL:N_PAD, :] == 0.0)
 
 
 @settings(max_examples=8, deadline=None)
@@ -100,9 +103,9 @@ def test_tps_rpm_is_invariant_to_the_order_of_points(seed, warp_scale, bend_fina
         for fn in (tj.tps_rpm, tj.tps_rpm_bij):
             a = fn(x, y, **kw)
             b = fn(x[px], y[py], **kw)
-            np.testing.assert_allclose(b.f(jnp.asarray(p)), a.f(jnp.asarray(p)), atol=1e-8)
-            np.testing.assert_allclose(np.asarray(b.corr)[:N_REAL, :N_REAL],
-                                       np.asarray(a.corr)[np.ix_(px, py)], atol=1e-10)
+            np.testing.assert_allclose(b.warp(jnp.asarray(p)), a.warp(jnp.asarray(p)), atol=1e-8)
+            np.testing.assert_allclose(np.asarray(b.correspondence)[:N_REAL, :N_REAL],
+                                       np.asarray(a.correspondence)[np.ix_(px, py)], atol=1e-10)
 
 
 @settings(max_examples=10, deadline=None)

@@ -23,42 +23,42 @@ U = np.tile(np.float32([[0.0, 0.0, 1.0]]), (24, 1))
 V = U[:20]
 P = (RNG.uniform(0.0, 0.4, (7, 3)) + [0.45, -0.05, -0.05]).astype(np.float32)  # new points
 IT = dict(n_iter=4)
+SRC_N, TGT_N = tj.Cloud.create(X, U), tj.Cloud.create(Y, V)  # normals at the points
 
 CASES = {
     "tps": (dict(), lambda: tj.fit_tps(X, YT, bend_coef=1e-4)),
     "tps-rpm": (IT, lambda: tj.tps_rpm(X, Y, **IT)),
     "tps-rpm-bij": (IT, lambda: tj.tps_rpm_bij(X, Y, **IT)),
     "tpsn": (dict(), lambda: tj.fit_tpsn(X, YT, X, U, U, bend_coef=1e-4)),
-    "tpsn-rpm": (IT, lambda: tj.tpsn_rpm(X, Y, X, U, Y, V, **IT)),
-    "tps-rpm-then-tpsn": (IT, lambda: tj.tps_rpm_then_tpsn(X, Y, X, U, Y, V, **IT)),
-    "tps-rpma": (IT, lambda: tj.tps_rpma(X, Y, X, U, Y, V, eps=0.01, **IT)),
+    "tpsn-rpm": (IT, lambda: tj.tpsn_rpm(SRC_N, TGT_N, **IT)),
+    "tps-rpm-then-tpsn": (IT, lambda: tj.tps_rpm_then_tpsn(SRC_N, TGT_N, **IT)),
+    "tps-rpma": (IT, lambda: tj.tps_rpma(SRC_N, TGT_N, eps=0.01, **IT)),
 }
 
 
 def _reg(method, **kw):
     opts, _ = CASES[method]
-    target = YT if method in ("tps", "tpsn") else Y
-    normals = {}
+    source, target = X, (YT if method in ("tps", "tpsn") else Y)
     if method in ("tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma"):
-        normals = dict(source_normals=U, target_normals=V)
+        source, target = SRC_N, TGT_N
     elif method == "tpsn":
-        normals = dict(source_normals=U, target_normals=U)
+        source, target = SRC_N, tj.Cloud.create(YT, U)
     kw.setdefault("normalize", False)  # the functional API's (lfd's) units
     kw.setdefault("pad", False)  # exact shapes: equal to the functional API to rounding
-    return tj.register(X, target, method=method, **normals, **dict(opts, **kw))
+    return tj.register(source, target, method=method, **dict(opts, **kw))
 
 
 @pytest.mark.parametrize("method", list(CASES))
 def test_register_equals_the_functional_api(method):
     reg = _reg(method)
     ref = CASES[method][1]()
-    ref_f = ref if isinstance(ref, (tj.ThinPlateSpline, tj.TPSNSpline)) else ref.f
+    ref_f = ref if isinstance(ref, (tj.ThinPlateSpline, tj.TPSNSpline)) else ref.warp
     np.testing.assert_allclose(reg.transform(P), ref_f(P), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(reg.jacobian(P), ref_f.jacobian(P), rtol=1e-5, atol=1e-5)
     if not isinstance(ref, (tj.ThinPlateSpline, tj.TPSNSpline)):
-        np.testing.assert_allclose(reg.correspondence, ref.corr, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(reg.correspondence, ref.correspondence, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(reg.cost, ref.cost, rtol=1e-6, atol=1e-9)
-        assert reg.method == method and (reg.inverse is None) == (ref.g is None)
+        assert reg.method == method and (reg.inverse is None) == (ref.inverse is None)
     else:
         np.testing.assert_array_equal(reg.correspondence, np.eye(24))
         assert reg.trace is None
@@ -93,7 +93,7 @@ def test_warp_applies_to_new_points_poses_vectors_and_normals():
     # finite-difference Jacobian of transform in float64
     with jax.enable_x64(True):
         r64 = tj.register(X.astype(np.float64), YT.astype(np.float64), method="tps",
-                          normalize=True, bend_coef=1e-3)
+                          normalize=True, bend_final=1e-3)
         p = P[:2].astype(np.float64)
         eps = 1e-6
         fd = np.stack([(np.asarray(r64.transform(p + eps * e)) - np.asarray(r64.transform(p - eps * e)))
@@ -117,21 +117,23 @@ def test_unit_box_normalisation_is_the_conjugated_functional_result(method):
     else:
         x, y, p = X, Y, P
         kw = dict(method=method)
-        if method == "tpsn-rpm":
-            kw.update(source_normals=U, target_normals=V)
-    reg = tj.register(x * scale, y * scale, normalize=True, **kw, **IT)
+    if method == "tpsn-rpm":
+        reg = tj.register(tj.Cloud.create(x * scale, U), tj.Cloud.create(y * scale, V),
+                          normalize=True, **kw, **IT)
+    else:
+        reg = tj.register(x * scale, y * scale, normalize=True, **kw, **IT)
     c, s = _unit_box(x * scale, y * scale)
     unit = lambda a: ((a * scale - c) / s).astype(np.float32)
     if method == "tpsn-rpm":
-        ref = tj.tpsn_rpm(unit(x), unit(y), unit(x), U, unit(y), V, **IT)
+        ref = tj.tpsn_rpm(tj.Cloud.create(unit(x), U), tj.Cloud.create(unit(y), V), **IT)
     else:
         ref = (tj.tps_rpm if method == "tps-rpm-2d" else tj.tps_rpm_bij)(unit(x), unit(y), **IT)
-    want = s * np.asarray(ref.f(unit(p)), float) + c
-    assert type(reg.warp) is type(ref.f)  # rewritten exactly on the original coordinates
+    want = s * np.asarray(ref.warp(unit(p)), float) + c
+    assert type(reg.warp) is type(ref.warp)  # rewritten exactly on the original coordinates
     # float32: 2e-5 of the ~300 mm extent (points outside the cloud amplify rounding for r^3)
     np.testing.assert_allclose(reg.transform(p * scale), want, rtol=1e-5, atol=6e-3)
-    np.testing.assert_allclose(reg.correspondence, ref.corr, atol=1e-4)  # float32 rounding
-    np.testing.assert_allclose(reg.jacobian(p * scale), ref.f.jacobian(unit(p)), rtol=1e-4,
+    np.testing.assert_allclose(reg.correspondence, ref.correspondence, atol=1e-4)  # float32
+    np.testing.assert_allclose(reg.jacobian(p * scale), ref.warp.jacobian(unit(p)), rtol=1e-4,
                                atol=1e-4)
     assert "unit-box" in repr(reg)
     if reg.inverse is not None:  # the inverse maps the target back near the source
@@ -174,7 +176,7 @@ def test_load_rejects_other_files(tmp_path):
 
 def test_batched_equals_looped_with_padding(tmp_path):
     sources = [X[:17], X]  # 17 and 24 points: one bucket of 32
-    batch = tj.register_batch(sources, Y, buckets=[32], **IT)
+    batch = tj.register(sources, Y, batch="sources", buckets=[32], **IT)
     assert len(batch) == 2 and batch.correspondence.shape == (2, 32, 20)
     got = np.asarray(batch.transform(P))
     for i, src in enumerate(sources):
@@ -194,7 +196,7 @@ def test_batched_equals_looped_with_padding(tmp_path):
 
 def test_batched_known_correspondences_equal_looped():
     sources = np.stack([X, X * 1.01, X + 0.02])
-    batch = tj.register_batch(sources, YT, method="tps")
+    batch = tj.register(sources, YT, batch="sources", method="tps")
     for i in range(3):
         np.testing.assert_allclose(batch.transform(P)[i],
                                    tj.register(sources[i], YT, method="tps").transform(P),
@@ -214,38 +216,41 @@ def test_register_inside_the_users_jit():
 def test_mesh_to_points_and_normals_to_register_to_transform():
     src = clouds.load_cloud(sample_path("sample_source.ply"))
     tgt = clouds.load_cloud(sample_path("sample_target.obj"))  # vertex i of the source, warped
-    x, y = src.points.astype(np.float32), tgt.points.astype(np.float32)
+    assert isinstance(src, tj.Cloud) and isinstance(tgt, tj.Cloud)
+    x, y = np.asarray(src.points, np.float32), np.asarray(tgt.points, np.float32)
     extent = float(np.max(np.ptp(y, axis=0)))
     before = np.sqrt(np.mean(np.sum((x - y) ** 2, axis=1)))
     reg = tj.register(x, y, n_iter=10)
     after = np.sqrt(np.mean(np.sum((np.asarray(reg.transform(x)) - y) ** 2, axis=1)))
     assert after < 0.05 * extent and after < 0.3 * before
     # known correspondences with the file normals: the warp interpolates
-    tpsn = tj.register(x, y, method="tpsn", source_normals=src.normals.astype(np.float32),
-                       target_normals=tgt.normals.astype(np.float32), bend_coef=1e-6)
+    tpsn = tj.register(tj.Cloud.create(x, np.asarray(src.normals, np.float32)),
+                       tj.Cloud.create(y, np.asarray(tgt.normals, np.float32)), method="tpsn",
+                       bend_final=1e-6)
     np.testing.assert_allclose(tpsn.transform(x), y, atol=2e-3 * extent)
 
 
 def test_auto_normals_are_the_pca_normals():
-    auto = tj.register(X, Y, method="tpsn-rpm", source_normals="auto", target_normals="auto",
+    # clouds.with_normals(points, radius=None): PCA normals at the points, the default radius
+    auto = tj.register(clouds.with_normals(X), clouds.with_normals(Y), method="tpsn-rpm",
                        sign_invariant=False, **IT)
     radius = lambda p: 4.0 * np.median(np.sort(np.sqrt(np.sum(
         (p[:, None, :].astype(float) - p[None, :, :]) ** 2, axis=-1)), axis=1)[:, 1])
     nx = clouds.estimate_normals(X, radius(X)).normals.astype(np.float32)
     ny = clouds.estimate_normals(Y, radius(Y)).normals.astype(np.float32)
-    explicit = tj.register(X, Y, method="tpsn-rpm", source_normals=nx, target_normals=ny, **IT)
+    explicit = tj.register(tj.Cloud.create(X, nx), tj.Cloud.create(Y, ny), method="tpsn-rpm",
+                           **IT)
     np.testing.assert_allclose(auto.transform(P), explicit.transform(P), rtol=1e-4, atol=1e-5)
 
 
 BAD = [
     (dict(method="cpd"), ValueError, "method must be one of"),
-    (dict(n_iters=3), TypeError, "unknown option 'n_iters'"),
-    (dict(method="tps-rpm", source_normals=U), ValueError, "uses no normals"),
-    (dict(method="tpsn-rpm"), ValueError, "needs source_normals"),
-    (dict(method="tpsn-rpm", source_normals=U[:5], target_normals=V), ValueError, "source_normals"),
-    (dict(method="tpsn-rpm", source_normals="pca", target_normals=V), ValueError, "'auto'"),
-    (dict(method="tps"), ValueError, "one row per row"),
-    (dict(source=X[:, :2]), ValueError, "same dimension"),
+    (dict(n_iters=3), TypeError, "n_iters"),
+    (dict(method="tpsn-rpm"), ValueError, "needs normals"),
+    (dict(method="tpsn-rpm", source=tj.Cloud.create(X, U[:5], sites=X[:4]), target=TGT_N),
+     ValueError, "normals"),
+    (dict(method="tps"), ValueError, "one target point per source point"),
+    (dict(source=X[:, :2]), ValueError, "but the source is 2-D"),
     (dict(source=np.full((4, 3), np.nan)), ValueError, "source contains NaN"),
     (dict(temp_init=-1.0), ValueError, "temp_init"),
 ]
@@ -254,10 +259,19 @@ BAD = [
 @pytest.mark.parametrize("override, exc, text", BAD, ids=[b[2] for b in BAD])
 def test_bad_input_is_rejected_eagerly(override, exc, text):
     kw = dict(override)
-    source = kw.pop("source", X)
+    source, target = kw.pop("source", X), kw.pop("target", Y)
     with pytest.raises(exc) as info:
-        tj.register(source, Y, **kw)
+        tj.register(source, target, **kw)
     assert text in str(info.value)
+
+
+def test_a_point_method_ignores_the_normals_of_a_cloud():
+    # a loaded cloud with normals can go to any method: the point methods use its points only
+    with_normals = tj.register(SRC_N, TGT_N, method="tps-rpm", **IT)
+    points_only = tj.register(X, Y, method="tps-rpm", **IT)
+    np.testing.assert_array_equal(with_normals.transform(P), points_only.transform(P))
+    np.testing.assert_array_equal(with_normals.correspondence, points_only.correspondence)
+    assert with_normals.normal_correspondence is None
 
 
 def test_transform_checks_dimension_and_batch_indexing():
@@ -266,8 +280,8 @@ def test_transform_checks_dimension_and_batch_indexing():
         reg.transform(np.zeros((4, 2)))
     with pytest.raises(TypeError, match="only a batched"):
         reg[0]
-    with pytest.raises(TypeError, match="register_batch sets 'x_mask'"):
-        tj.register_batch([X], Y, x_mask=np.ones(24, bool))
+    with pytest.raises(TypeError, match="x_mask"):  # masks travel in the Cloud
+        tj.register([X], Y, batch="sources", x_mask=np.ones(24, bool))
 
 
 def test_inputs_are_not_mutated():
@@ -283,13 +297,12 @@ def test_batched_normal_method_equals_looped_with_padded_sites():
     # 24 points padded to the bucket of 32 (sources of mixed sizes: the test above); the
     # permuted copy keeps the loop on the shapes compiled already
     perm = np.random.default_rng(8).permutation(24)
-    sources, normals = [X, X[perm]], [U, U[perm]]
-    batch = tj.register_batch(sources, Y, method="tpsn-rpm", source_normals=normals,
-                              target_normals=V, buckets=[32], **IT)
+    sources = [tj.Cloud.create(X, U), tj.Cloud.create(X[perm], U[perm])]
+    batch = tj.register(sources, TGT_N, batch="sources", method="tpsn-rpm", buckets=[32], **IT)
     assert batch.normal_correspondence.shape == (2, 32, 20)
     assert batch.correspondence.shape == (2, 32, 20)
-    for i, (src, nrm) in enumerate(zip(sources, normals)):
-        one = tj.register(src, Y, method="tpsn-rpm", source_normals=nrm, target_normals=V, **IT)
+    for i, src in enumerate(sources):
+        one = tj.register(src, TGT_N, method="tpsn-rpm", **IT)
         np.testing.assert_allclose(batch.transform(P)[i], one.transform(P), rtol=1e-4, atol=2e-5)
-        np.testing.assert_allclose(batch[i].normal_correspondence[:len(src)],
+        np.testing.assert_allclose(batch[i].normal_correspondence[:len(src.points)],
                                    one.normal_correspondence, atol=2e-5)

@@ -30,16 +30,32 @@ def _inf(a):
     return a
 
 
+def _cloud(points, normals=None, sites=None, mask=None, normal_mask=None):
+    """A side as a user passes it: the plain array, or a ``tj.Cloud`` when a mask or normals
+    come with it (masks and normals live in the cloud)."""
+    if normals is None and mask is None:
+        return points
+    if normals is None:
+        return tj.Cloud.create(points, mask=mask)
+    return tj.Cloud.create(points, normals, sites=sites, mask=mask, normal_mask=normal_mask)
+
+
 # entry point -> (callable taking overrides, default keyword arguments)
 def _rpm(fn):
-    return lambda **k: fn(k.pop("x", X), k.pop("y", Y), **k)
+    def call(**k):
+        src = _cloud(k.pop("x", X), mask=k.pop("src_mask", None))
+        tgt = _cloud(k.pop("y", Y), mask=k.pop("tgt_mask", None))
+        return fn(src, tgt, **k)
+    return call
 
 
 def _normal(fn, extra=None):
     def call(**k):
-        args = [k.pop(n, d) for n, d in (("x", X), ("y", Y), ("x_sites", X), ("x_normals", U),
-                                           ("y_sites", Y), ("y_normals", U))]
-        return fn(*args, **dict(extra or {}, **k))
+        src = _cloud(k.pop("x", X), k.pop("src_normals", U), k.pop("src_sites", X),
+                     k.pop("src_mask", None), k.pop("src_normal_mask", None))
+        tgt = _cloud(k.pop("y", Y), k.pop("tgt_normals", U), k.pop("tgt_sites", Y),
+                     k.pop("tgt_mask", None), k.pop("tgt_normal_mask", None))
+        return fn(src, tgt, **dict(extra or {}, **k))
     return call
 
 
@@ -55,21 +71,37 @@ ENTRY = {
     "tps_rpma": _normal(tj.tps_rpma, dict(eps=0.01)),
 }
 
+# How each kind of entry point names its arguments in messages: the fits take arrays x, y;
+# the registrations take a source and a target, plain arrays or tj.Cloud (masks and normals are
+# cloud fields, named source.mask, target.normals, ...).
+_CLOUD_NAMES = dict(xm="source.mask", ym="target.mask", xs="source.sites", xu="source.normals",
+                    ys="target.sites", yv="target.normals", xnm="source.normal_mask",
+                    ynm="target.normal_mask")
+NAMES = {
+    "fit": dict(x="x", y="y", dim="same dimension", x1d="x"),
+    "rpm": dict(_CLOUD_NAMES, x="source", y="target", dim="target is 3-D but the source is 2-D",
+                x1d="source"),
+    # the source's 3-D normal sites disagree with its 2-D points before the target is looked at;
+    # 1-D points are refused by tj.Cloud.create itself (its argument is "points")
+    "normal": dict(_CLOUD_NAMES, x="source.points", y="target.points",
+                   dim="source.sites must be (k, 2)", x1d="points"),
+}
+
 POINT_CASES = [  # (override, expected exception, text the message must contain)
-    (dict(x=_nan(X)), ValueError, "x contains NaN"),
-    (dict(y=_inf(Y)), ValueError, "y contains NaN"),
-    (dict(x=np.zeros((0, 3))), ValueError, "x is empty"),
-    (dict(x=X[:, :2]), ValueError, "same dimension"),
-    (dict(x=np.zeros((12, 4)), y=np.zeros((12, 4))), ValueError, "x must be (n, d)"),
-    (dict(x=X[0]), ValueError, "x must be (n, d)"),
-    (dict(x=X.astype(np.complex64)), TypeError, "x must be real"),
-    (dict(x=np.array([["a"] * 3] * 12)), TypeError, "x must be a real array"),
+    (dict(x=_nan(X)), ValueError, "{x} contains NaN"),
+    (dict(y=_inf(Y)), ValueError, "{y} contains NaN"),
+    (dict(x=np.zeros((0, 3))), ValueError, "{x} is empty"),
+    (dict(x=X[:, :2]), ValueError, "{dim}"),
+    (dict(x=np.zeros((12, 4)), y=np.zeros((12, 4))), ValueError, "{x} must be (n, d)"),
+    (dict(x=X[0]), ValueError, "{x1d} must be (n, d)"),
+    (dict(x=X.astype(np.complex64)), TypeError, "{x} must be real"),
+    (dict(x=np.array([["a"] * 3] * 12)), TypeError, "{x} must be a real array"),
 ]
 RPM_CASES = POINT_CASES + [
-    (dict(x_mask=np.zeros(12, bool)), ValueError, "x_mask is all False"),
-    (dict(x_mask=np.ones(11, bool)), ValueError, "x_mask must have shape"),
-    (dict(y_mask=np.ones(12, float)), TypeError, "y_mask must be boolean"),
-    (dict(n_iter=0), ValueError, "n_iter must be >= 1"),
+    (dict(src_mask=np.zeros(12, bool)), ValueError, "{xm} is all False"),
+    (dict(src_mask=np.ones(11, bool)), ValueError, "{xm} must have shape"),
+    (dict(tgt_mask=np.ones(12, float)), TypeError, "{ym} must be boolean"),
+    (dict(n_iter=0), ValueError, "n_iter must be a positive integer"),
     (dict(n_iter=2.0), TypeError, "n_iter must be a Python int"),
     (dict(em_iter=-1), ValueError, "em_iter"),
     (dict(sinkhorn_iters=0), ValueError, "sinkhorn_iters"),
@@ -86,13 +118,13 @@ RPM_CASES = POINT_CASES + [
     (dict(temp_init=np.ones(2)), ValueError, "temp_init must be a scalar"),
 ]
 NORMAL_CASES = RPM_CASES + [
-    (dict(x_normals=_nan(U)), ValueError, "x_normals contains NaN"),
-    (dict(x_normals=np.zeros((12, 3))), ValueError, "x_normals has zero-length"),
-    (dict(y_normals=U[:5]), ValueError, "y_normals must have shape"),
-    (dict(x_sites=X[:, :2]), ValueError, "x_sites must be (k, 3) like x"),
-    (dict(x_sites=np.zeros((0, 3)), x_normals=np.zeros((0, 3))), ValueError, "x_sites is empty"),
-    (dict(x_normal_mask=np.ones(3, bool)), ValueError, "x_normal_mask must have shape"),
-    (dict(y_normal_mask=np.zeros(12, bool)), ValueError, "y_normal_mask is all False"),
+    (dict(src_normals=_nan(U)), ValueError, "{xu} contains NaN"),
+    (dict(src_normals=np.zeros((12, 3))), ValueError, "{xu} has zero-length"),
+    (dict(tgt_normals=U[:5]), ValueError, "{yv} must have shape"),
+    (dict(src_sites=X[:, :2]), ValueError, "{xs} must be (k, 3)"),
+    (dict(src_sites=np.zeros((0, 3)), src_normals=np.zeros((0, 3))), ValueError, "{xs} is empty"),
+    (dict(src_normal_mask=np.ones(3, bool)), ValueError, "{xnm} must have shape"),
+    (dict(tgt_normal_mask=np.ones(12, float)), TypeError, "{ynm} must be boolean"),
 ]
 FIT_CASES = POINT_CASES + [
     (dict(y=Y[:5]), ValueError, "y must have one row"),
@@ -132,9 +164,12 @@ SPECIFIC = {
 
 CASES = []
 for name in ENTRY:
+    kind = ("fit" if name.startswith("fit") else
+            "normal" if name in ("tpsn_rpm", "tps_rpm_then_tpsn", "tps_rpma") else "rpm")
     base = {"fit_tps": FIT_CASES, "fit_tpsn": TPSN_FIT_CASES}.get(
-        name, NORMAL_CASES if name in ("tpsn_rpm", "tps_rpm_then_tpsn", "tps_rpma") else RPM_CASES)
+        name, NORMAL_CASES if kind == "normal" else RPM_CASES)
     for override, exc, text in base + SPECIFIC.get(name, []):
+        text = text.format(**NAMES[kind])
         CASES.append(pytest.param(name, override, exc, text, id=f"{name}-{text[:28]}"))
 
 W = tj.AffineMap(jnp.eye(3), jnp.zeros(3))
@@ -264,9 +299,9 @@ def _finite(tree):
 
 
 @pytest.mark.parametrize("case", ["duplicates", "coplanar", "collinear_2d", "single_point",
-                                  "all_outliers", "tiny_temperature"])
+                                  "all_outliers", "tiny_temperature", "no_target_normals"])
 def test_degenerate_inputs_stay_finite(case):
-    x, y, kw = X.copy(), Y.copy(), dict(n_iter=6)
+    x, y, kw, mask, tgt_normal_mask = X.copy(), Y.copy(), dict(n_iter=6), None, None
     if case == "duplicates":
         x = np.concatenate([X, X])
         y = np.concatenate([Y, Y])
@@ -278,22 +313,30 @@ def test_degenerate_inputs_stay_finite(case):
         x = np.stack([t, 2 * t], 1)
         y = x + 0.01
     elif case == "single_point":
-        kw["x_mask"] = np.arange(12) == 4
+        mask = np.arange(12) == 4
     elif case == "all_outliers":
         y = Y + 100.0
     elif case == "tiny_temperature":
         kw.update(temp_final=1e-12, n_iter=10)
-    res = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32), **kw)
-    probe = np.asarray(x[:4], np.float32)
-    assert _finite(res) and _finite(res.f(probe))
+    elif case == "no_target_normals":  # every target normal masked: the normal term has no mass
+        tgt_normal_mask = np.zeros(12, bool)
+    x, y = x.astype(np.float32), y.astype(np.float32)
+    res = tj.tps_rpm_bij(_cloud(x, mask=mask), y, **kw)
+    probe = x[:4]
+    assert _finite(res) and _finite(res.warp(probe))
     if x.shape[1] == 3:
         nrm = np.tile([[0.0, 0.0, 1.0]], (len(x), 1)).astype(np.float32)
-        kw_n = {k: v for k, v in kw.items()}
-        if "x_mask" in kw_n:
-            kw_n["x_normal_mask"] = kw_n["x_mask"]
-        tpsn = tj.tpsn_rpm(x.astype(np.float32), y.astype(np.float32), x.astype(np.float32), nrm,
-                           y.astype(np.float32), nrm, **kw_n)
-        assert _finite(tpsn) and _finite(tpsn.f(probe))
+        tpsn = tj.tpsn_rpm(tj.Cloud.create(x, nrm, mask=mask, normal_mask=mask),
+                           tj.Cloud.create(y, nrm, normal_mask=tgt_normal_mask), **kw)
+        assert _finite(tpsn) and _finite(tpsn.warp(probe))
+
+
+def _unit_box(x, y):
+    """Independent reference of normalize=True's map: centre and largest side of the union's
+    bounding box."""
+    both = np.concatenate([x, y])
+    lo, hi = both.min(0), both.max(0)
+    return (lo + hi) / 2, float(np.max(hi - lo))
 
 
 @pytest.mark.parametrize("scale", [1e-6, 1e4])
@@ -301,16 +344,17 @@ def test_normalize_keeps_float32_accurate_at_any_scale(scale):
     x = RNG.uniform(0.0, 0.3, (40, 3)) + 0.5
     y = x + 0.02 * np.sin(5 * x[:, ::-1])
     xs, ys = x * scale, y * scale
-    kw = dict(temp_init=0.01 * scale ** 2, temp_final=1e-4 * scale ** 2, bend_init=0.1 * scale,
-              bend_final=1e-4 * scale, rot_coef=np.array([1e-4, 1e-4, 1e-1]) * scale ** 2)
+    # normalize=True: hyper-parameters in unit-box units, so the same values at every scale
+    kw = dict(temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4)
     with jax.enable_x64(True):
-        ref = np.asarray(tj.tps_rpm_bij(xs, ys, normalize=True, **kw).f(jnp.asarray(xs)))
-        plain = np.asarray(tj.tps_rpm_bij(x, y, **{k: v for k, v in dict(
-            temp_init=0.01, temp_final=1e-4, bend_init=0.1, bend_final=1e-4).items()}).f(
-                jnp.asarray(x)))
+        ref = np.asarray(tj.tps_rpm_bij(xs, ys, normalize=True, **kw).warp(jnp.asarray(xs)))
+        # the same problem solved by hand in the unit box (no normalisation), mapped back
+        c, s = _unit_box(x, y)
+        plain = np.asarray(tj.tps_rpm_bij((x - c) / s, (y - c) / s, **kw).warp(
+            jnp.asarray((x - c) / s))) * s + c
     np.testing.assert_allclose(ref / scale, plain, atol=1e-9)  # the same problem at every scale
     got = np.asarray(tj.tps_rpm_bij(xs.astype(np.float32), ys.astype(np.float32), normalize=True,
-                                    **kw).f(xs.astype(np.float32)))
+                                    **kw).warp(xs.astype(np.float32)))
     assert np.max(np.abs(got - ref)) / (0.3 * scale) < 1e-4
 
 
@@ -324,10 +368,14 @@ def test_inputs_are_never_modified():
     tj.fit_tps(a["x"], a["y"], bend_coef=0.1, weights=a["wt"], mask=a["mask"])
     tj.fit_tpsn(a["x"], a["y"], a["x"], a["u"], a["u"], bend_coef=0.1, weights=a["wt"],
                 normal_weights=a["wt"], mask=a["mask"])
-    tj.tps_rpm_bij(a["x"], a["y"], x_mask=a["mask"], n_iter=3, normalize=True)
-    tj.tpsn_rpm(a["x"], a["y"], a["x"], a["u"], a["y"], a["u"], x_mask=a["mask"], n_iter=3)
-    tj.tps_rpm_then_tpsn(a["x"], a["y"], a["x"], a["u"], a["y"], a["u"], n_iter=3)
-    tj.tps_rpma(a["x"], a["y"], a["x"], a["u"], a["y"], a["u"], eps=0.01, n_iter=3)
+    tj.tps_rpm_bij(tj.Cloud.create(a["x"], mask=a["mask"]), a["y"], n_iter=3, normalize=True)
+    tj.register(a["x"], a["y"], n_iter=3)
+    tj.tpsn_rpm(tj.Cloud.create(a["x"], a["u"], mask=a["mask"]),
+                tj.Cloud.create(a["y"], a["u"]), n_iter=3)
+    tj.tps_rpm_then_tpsn(tj.Cloud.create(a["x"], a["u"]), tj.Cloud.create(a["y"], a["u"]),
+                         n_iter=3)
+    tj.tps_rpma(tj.Cloud.create(a["x"], a["u"]), tj.Cloud.create(a["y"], a["u"]), eps=0.01,
+                n_iter=3)
     tj.warp_poses(W, a["poses"])
     tj.warp_vectors(W, a["x"], a["u"])
     tj.dtw(a["cost"])
@@ -346,11 +394,11 @@ def test_bit_identical_across_runs_and_bounded_under_a_callers_jit():
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     c = jax.jit(lambda p, q: tj.tps_rpm_bij(p, q))(x, y)
     # inside a caller's jit XLA may fuse differently: rounding-level differences only
-    np.testing.assert_allclose(np.asarray(c.f(x)), np.asarray(a.f(x)), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(c.warp(x)), np.asarray(a.warp(x)), atol=1e-4)
 
 
 def test_checked_reports_non_finite_values_from_inside_jit():
-    run = jax.jit(tj.checked(lambda x, y: tj.tps_rpm_bij(x, y, n_iter=3).f(x)))
+    run = jax.jit(tj.checked(lambda x, y: tj.tps_rpm_bij(x, y, n_iter=3).warp(x)))
     err, out = run(X.astype(np.float32), Y.astype(np.float32))
     assert err.get() is None and np.all(np.isfinite(np.asarray(out)))
     err, _ = run(_nan(X).astype(np.float32), Y.astype(np.float32))

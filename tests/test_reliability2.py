@@ -86,13 +86,16 @@ OVERFLOW = {  # name -> call with one value of magnitude v
     "tps_rpm_bij rot_coef": lambda v, s: tj.tps_rpm_bij(X, Y, rot_coef=v, **FAST),
     "tps_rpm_bij outlier_prior": lambda v, s: tj.tps_rpm_bij(X, Y, outlier_prior=v, **FAST),
     "tps_rpm_bij log_prior": lambda v, s: tj.tps_rpm_bij(X, Y, log_prior=_big(np.zeros((12, 12)), v), **FAST),
-    "tpsn_rpm normals": lambda v, s: tj.tpsn_rpm(X, Y, X, _big(U, v), Y, U, **FAST),
-    "tps_rpma eps": lambda v, s: tj.tps_rpma(X, Y, X, U, Y, U, eps=v, **FAST),
-    "tps_rpm_grad x": lambda v, s: tj.tps_rpm_grad(_big(X, v), Y, **FAST),
-    "subsampled x": lambda v, s: tj.tps_rpm_bij_subsampled(_big(X, v), Y, max_points=8, **FAST),
+    "tpsn_rpm normals": lambda v, s: tj.tpsn_rpm(tj.Cloud.create(X, _big(U, v)),
+                                                 tj.Cloud.create(Y, U), **FAST),
+    "tps_rpma eps": lambda v, s: tj.tps_rpma(tj.Cloud.create(X, U), tj.Cloud.create(Y, U), eps=v,
+                                             **FAST),
+    "tps_rpm remat x": lambda v, s: tj.tps_rpm(_big(X, v), Y, grad_mode="remat", **FAST),
+    "subsampled x": lambda v, s: tj.tps_rpm_bij(_big(X, v), Y, max_points=8, **FAST),
     "register x": lambda v, s: tj.register(_big(X, v), Y, n_iter=2),
     "register tps-rpm temp": lambda v, s: tj.register(X, Y, method="tps-rpm", temp_init=v, n_iter=2),
-    "register_batch sources": lambda v, s: tj.register_batch([X, _big(X, v)], Y, n_iter=2),
+    "register sources batch": lambda v, s: tj.register([X, _big(X, v)], Y, batch="sources",
+                                                       n_iter=2),
     "Registration.transform": lambda v, s: s["reg"].transform(_big(X, v)),
     "Registration.transform_poses": lambda v, s: s["reg"].transform_poses(_big(POSES, v, (0, 0, 3))),
     "warp_points": lambda v, s: tj.warp_points(s["f"], _big(X, v)),
@@ -163,8 +166,10 @@ FLOOR_CASES = {
     "temp_final": lambda v: tj.tps_rpm_bij(X, Y, temp_final=v, **FAST),
     "bend_final": lambda v: tj.tps_rpm(X, Y, bend_final=v, **FAST),
     "outlier_frac": lambda v: tj.tps_rpm(X, Y, outlier_frac=v, **FAST),
-    "normal_temp_final": lambda v: tj.tpsn_rpm(X, Y, X, U, Y, U, normal_temp_final=v, **FAST),
-    "beta_init": lambda v: tj.tpsn_rpm(X, Y, X, U, Y, U, beta_init=v, **FAST),
+    "normal_temp_final": lambda v: tj.tpsn_rpm(tj.Cloud.create(X, U), tj.Cloud.create(Y, U),
+                                               normal_temp_final=v, **FAST),
+    "beta_init": lambda v: tj.tpsn_rpm(tj.Cloud.create(X, U), tj.Cloud.create(Y, U), beta_init=v,
+                                       **FAST),
     "bend_coef": lambda v: tj.fit_tps(X, Y, bend_coef=v),
     "rot_coef": lambda v: tj.fit_tps(X, Y, bend_coef=0.1, rot_coef=v),
     "gamma": lambda v: tj.soft_dtw(COST, v),
@@ -192,16 +197,30 @@ def test_the_floor_is_relative_to_float64_under_x64():
         assert _finite(f.w_nd)
 
 
-NORMALIZE_CASES = [  # (cloud scale, keyword) -> a unit-box hyper-parameter out of range
-    (1e-12, {}), (1e-15, {}), (1e-6, dict(temp_init=1e8)), (1e-6, dict(rot_coef=1e8)),
-    (1e-18, dict(temp_init=1e-4, temp_final=1e-5)),
+# normalize=True takes the hyper-parameters in unit-box units: at any cloud scale they are the
+# values the range rule checks, and the clouds follow the range rule themselves.
+NORMALIZE_BAD = [  # (cloud scale, keywords, the one out of range)
+    (1e-6, dict(temp_init=1e20), "temp_init"), (1e-6, dict(rot_coef=1e20), "rot_coef"),
+    (1e-12, dict(bend_init=1e20), "bend_init"),
+    (1e-18, dict(temp_init=1e-4, temp_final=1e-20), "temp_final"),
 ]
 
 
-@pytest.mark.parametrize("scale,kw", NORMALIZE_CASES)
-def test_normalize_refuses_unit_box_parameters_out_of_range(scale, kw):
-    with pytest.raises(ValueError, match="normalize=True"):
+@pytest.mark.parametrize("scale,kw,name", NORMALIZE_BAD)
+def test_normalize_refuses_unit_box_parameters_out_of_range(scale, kw, name):
+    with pytest.raises(ValueError, match="safe range|below the floor") as info:
         tj.tps_rpm_bij(X * scale, Y * scale, normalize=True, **FAST, **kw)
+    assert name in str(info.value)
+
+
+@pytest.mark.parametrize("scale", [1e-12, 1e-15, 1e-18, 1e7])
+def test_normalize_registers_float32_clouds_at_any_scale(scale):
+    """The unit box makes the scale irrelevant: the same warp (in the caller's units) as at 1."""
+    one = np.asarray(tj.tps_rpm_bij(X, Y, normalize=True, **FAST).warp(X))
+    got = tj.tps_rpm_bij(X * np.float32(scale), Y * np.float32(scale), normalize=True, **FAST)
+    assert _finite(got)
+    np.testing.assert_allclose(np.asarray(got.warp(X * np.float32(scale))) / scale, one,
+                               atol=1e-4 * 0.3)
 
 
 # ---- class 3: learn_impedance -----------------------------------------------------------
@@ -475,11 +494,12 @@ MEMORY = {
     "soft_dtw": lambda: tj.soft_dtw(np.zeros((300, 300), np.float32), 0.1),
     "trajectory_cost_matrix": lambda: tj.trajectory_cost_matrix(
         {"position": np.zeros((300, 3))}, {"position": np.zeros((300, 3))}),
-    "tps_rpm_bij": lambda: tj.tps_rpm_bij(np.zeros((300, 3)), np.zeros((300, 3))),
-    "tps_rpm": lambda: tj.tps_rpm(np.zeros((300, 3)), np.zeros((300, 3))),
-    "tpsn_rpm": lambda: tj.tpsn_rpm(np.zeros((300, 3)), np.zeros((300, 3)), X, U, Y, U),
-    "subsampled refine": lambda: tj.tps_rpm_bij_subsampled(
-        RNG.normal(size=(300, 3)), RNG.normal(size=(300, 3)), max_points=8),
+    "tps_rpm_bij": lambda: tj.tps_rpm_bij(RNG.normal(size=(300, 3)), RNG.normal(size=(300, 3))),
+    "tps_rpm": lambda: tj.tps_rpm(RNG.normal(size=(300, 3)), RNG.normal(size=(300, 3))),
+    "tpsn_rpm": lambda: tj.tpsn_rpm(tj.Cloud.create(RNG.normal(size=(300, 3)), U, sites=X),
+                                    tj.Cloud.create(RNG.normal(size=(300, 3)), U, sites=Y)),
+    "subsampled refine": lambda: tj.tps_rpm_bij(
+        RNG.normal(size=(300, 3)), RNG.normal(size=(300, 3)), max_points=8, refine=3),
     "load_cloud n_points": lambda: clouds.load_cloud(cli.sample_path("sample_source.ply"),
                                                      n_points=10 ** 6),
 }
@@ -493,8 +513,9 @@ def test_dense_requests_beyond_memory_raise_before_allocating(name, monkeypatch)
 
 
 def test_absurd_sizes_raise_memory_error_at_the_real_limit():
-    with pytest.raises(MemoryError, match="tps_rpm_bij_subsampled"):
-        tj.tps_rpm_bij(np.zeros((200_000, 3), np.float32), np.zeros((200_000, 3), np.float32))
+    big = RNG.uniform(size=(200_000, 3)).astype(np.float32)
+    with pytest.raises(MemoryError, match="max_points"):
+        tj.tps_rpm_bij(big, big)
     with pytest.raises(MemoryError, match="steps"):
         tj.trajectory_cost_matrix({"position": np.zeros((400_000, 3))},
                                   {"position": np.zeros((400_000, 3))})
@@ -547,7 +568,7 @@ def test_big_endian_arrays_work_like_native(order, spline):
 
 @pytest.fixture(scope="module")
 def batch():
-    return tj.register_batch([X, X + 0.001], Y, n_iter=2)
+    return tj.register([X, X + 0.001], Y, batch="sources", n_iter=2)
 
 
 @pytest.mark.parametrize("index", [2, 3, -3, 100])
@@ -567,8 +588,8 @@ def test_farthest_point_indices_distinct_on_duplicates():
 
 def test_subsampled_on_identical_points_is_finite():
     x = np.ones((20, 3), np.float32)
-    res = tj.tps_rpm_bij_subsampled(x, x * 1.1, max_points=12, refine=1, **FAST)
-    assert _finite(res.result.f(x))
+    res = tj.tps_rpm_bij(x, x * 1.1, max_points=12, refine=1, **FAST)
+    assert _finite(res.warp(x))
 
 
 def test_voxel_downsample_keeps_distinct_points_at_small_voxels():
@@ -801,7 +822,7 @@ def files(tmp_path_factory):
     data = dict(np.load(root / "w.npz"))
     data["warp.w_nd"][0, 0] = np.nan
     np.savez(root / "wnan.npz", **data)
-    tj.register_batch([X, X], Y, n_iter=2).save(root / "wbatch.npz")
+    tj.register([X, X], Y, batch="sources", n_iter=2).save(root / "wbatch.npz")
     np.savez(root / "nodata.npz", other=X)
     return dict(root=root, src=src, tgt=tgt)
 
