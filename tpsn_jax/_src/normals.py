@@ -106,15 +106,16 @@ class TPSNSpline:
                + self.linear[None, :, :])
         return jac.reshape(p_md.shape + (p_md.shape[-1],))
 
-    def transform_normals(self, sites_md: jax.Array, normals_md: jax.Array,
-                          normalize: bool = False) -> jax.Array:
-        """Maps normals as tangent vectors: ``J_f(s) u`` (``(m, d)``), unit length if ``normalize``.
+    def transform_normals(self, sites_md: jax.Array, normals_md: jax.Array, *,
+                          unit_length: bool = True) -> jax.Array:
+        """Maps normals as tangent vectors: ``J_f(s) u`` (``(m, d)``), rescaled to unit length
+        if ``unit_length`` (as :meth:`tpsn_jax.Registration.transform_normals`).
 
         This is the paper's convention (eq. 9): normals transform with the
         Jacobian itself, not with its inverse transpose.
         """
         out = einsum("mga,ma->mg", self.jacobian(sites_md), normals_md)
-        if normalize:
+        if unit_length:
             norm = jnp.linalg.norm(out, axis=-1, keepdims=True)
             out = out / jnp.maximum(norm, jnp.finfo(out.dtype).tiny)
         return out
@@ -241,7 +242,7 @@ def fit_tpsn(x, y, sites, normals, target_normals, *, bend_coef, normal_coef=1.0
     >>> lin = np.diag([1.0, 2.0, 1.0])
     >>> u = np.tile([[0.0, 1.0, 0.0]], (4, 1))
     >>> f = fit_tpsn(x, x @ lin.T, x[:4], u, u @ lin.T, bend_coef=0.1)
-    >>> bool(np.allclose(f.transform_normals(x[:4], u), u @ lin.T, atol=1e-3))
+    >>> bool(np.allclose(f.transform_normals(x[:4], u, unit_length=False), u @ lin.T, atol=1e-3))
     True
     """
     x_nd, y_nd = validate.cloud_pair(x, "x", y, "y", same_length=True)
