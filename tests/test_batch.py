@@ -1,7 +1,7 @@
 """Fast paths equal the plain paths: the exp-domain Sinkhorn against the all-log-domain
-one, the LU solve against NumPy, the select-loop permutation against LAPACK's, the
-demonstration bank against one ``tps_rpm_bij`` per pair, and every matrix product of the
-registration at HIGHEST precision."""
+one, the LU solve against NumPy, the select-loop permutation against LAPACK's, batched
+registrations (``batch="sources"``, ``"product"``) against one ``tps_rpm_bij`` per pair,
+and every matrix product of the registration at HIGHEST precision."""
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +24,17 @@ def _demo_set(seed=0, sizes=(18, 23, 20), d=3):
 def _test_cloud(demo, seed=1):
     y, _, _ = perturbed_copy(demo, outlier_frac=0.1, missing_frac=0.1, seed=seed)
     return y
+
+
+def _rpm_params(d, dtype, **kw):
+    """The internal cores' hyper-parameters: tps-rpm-bij's defaults with ``kw`` changed."""
+    p = tj.Params.default("tps-rpm-bij", d, dtype).replace(**kw)
+    return anneal.RPMParams(p.bend_init, p.bend_final, p.temp_init, p.temp_final, p.rot_coef,
+                            p.outlier_prior, p.outlier_frac)
+
+
+SMALL_PARAMS = {k: v for k, v in SMALL.items() if k != "n_iter"}
+SMALL_COUNTS = dict(n_iter=SMALL["n_iter"], em_iter=1, sinkhorn_iters=10)
 
 
 # ---- Sinkhorn: exp domain after one log sweep == every sweep in the log domain ------------
@@ -93,66 +104,81 @@ def test_lu_solve_matches_numpy_and_differentiates():
         np.testing.assert_allclose(batched[1], np.linalg.solve(a.T, b), rtol=1e-12, atol=1e-12)
 
 
-# ---- the demonstration bank == one tps_rpm_bij per pair -----------------------------------
+# ---- many sources onto one target == one tps_rpm_bij per pair -----------------------------
 
 @pytest.mark.parametrize("d", [pytest.param(2, marks=pytest.mark.slow), 3])
-def test_register_to_demos_equals_one_registration_per_demo_x64(d):
+def test_batch_of_sources_equals_one_registration_per_source_x64(d):
     demos = _demo_set(d=d)
     y = _test_cloud(demos[1])
     with jax.enable_x64(True):
         x, m, _ = tj.clouds.pad_clouds(demos, dtype=np.float64)
-        bank = tj.prepare_demos(x, m)
-        res = tj.register_to_demos(bank, y, **SMALL)
+        res = tj.tps_rpm_bij(tj.Cloud.create(x, mask=m), y, batch="sources", **SMALL)
+        assert res.batch_shape == (len(demos),)
         for k, demo in enumerate(demos):
             # the plain path on the padded cloud (one compile), and once unpadded
-            want = tj.tps_rpm_bij(x[k], y, x_mask=m[k], **SMALL)
+            want = tj.tps_rpm_bij(tj.Cloud.create(x[k], mask=m[k]), y, **SMALL)
             if k == 0:
                 unpadded = tj.tps_rpm_bij(demo, y, **SMALL)
                 np.testing.assert_allclose(unpadded.cost, want.cost, rtol=1e-9, atol=1e-12)
-            got_f = jax.tree.map(lambda a: a[k], res.f)
-            np.testing.assert_allclose(got_f(jnp.asarray(demo)), want.f(jnp.asarray(demo)),
+            got_f = jax.tree.map(lambda a: a[k], res.warp)
+            np.testing.assert_allclose(got_f(jnp.asarray(demo)), want.warp(jnp.asarray(demo)),
                                        rtol=1e-9, atol=1e-10)
             np.testing.assert_allclose(res.cost[k], want.cost, rtol=1e-8, atol=1e-12)
-            np.testing.assert_allclose(res.corr[k], want.corr, atol=1e-10)
-            assert np.all(np.asarray(res.corr[k, len(demo):]) == 0)
-            assert np.all(np.asarray(res.f.w_nd[k, len(demo):]) == 0)
+            np.testing.assert_allclose(res.correspondence[k], want.correspondence, atol=1e-10)
+            assert np.all(np.asarray(res.correspondence[k, len(demo):]) == 0)
+            assert np.all(np.asarray(res.warp.w_nd[k, len(demo):]) == 0)
+        # the internal demonstration bank (systems precomputed once) runs the same loop
+        rpm = _rpm_params(d, np.float64, **SMALL_PARAMS)
+        bank = batch.prepare_demos_core(jnp.asarray(x), jnp.asarray(m), rpm.rot_d)
+        banked = jax.jit(lambda b, yy: batch.register_to_demos_core(
+            b, yy, jnp.ones(len(yy), bool), rpm, **SMALL_COUNTS))(bank, jnp.asarray(y))
+        np.testing.assert_allclose(banked.cost, res.cost, rtol=1e-8, atol=1e-12)
+        for k, demo in enumerate(demos):
+            got_f = jax.tree.map(lambda a: a[k], banked.f)
+            want_f = jax.tree.map(lambda a: a[k], res.warp)
+            np.testing.assert_allclose(got_f(jnp.asarray(demo)), want_f(jnp.asarray(demo)),
+                                       rtol=1e-9, atol=1e-10)
     assert int(np.argmin(res.total_cost)) == 1
 
 
-def test_register_many_equals_register_to_demos_float32():
+def test_product_batch_equals_batches_of_sources_float32():
     demos = _demo_set(seed=2, sizes=(15, 19))
     tests = [_test_cloud(demos[0], seed=3), _test_cloud(demos[1], seed=4)[:-2]]
     x, m, _ = tj.clouds.pad_clouds(demos)
     y, ym, _ = tj.clouds.pad_clouds(tests)
     x, y = x.astype(np.float32), y.astype(np.float32)
-    bank = tj.prepare_demos(x, m)
-    many = tj.register_many(bank, y, y_mask=ym, **SMALL)
+    sources = tj.Cloud.create(x, mask=m)
+    many = tj.tps_rpm_bij(sources, tj.Cloud.create(y, mask=ym), batch="product", **SMALL)
+    # axes (sources, targets)
+    assert many.batch_shape == (2, 2)
     assert many.cost.shape == (2, 2, 6) and many.cost.dtype == jnp.float32
     for b in range(len(tests)):
-        one = tj.register_to_demos(bank, y[b], y_mask=ym[b], **SMALL)
-        np.testing.assert_allclose(many.cost[b], one.cost, rtol=2e-4, atol=1e-7)
-    plain = tj.tps_rpm_bij(x[1], y[1], x_mask=m[1], y_mask=ym[1], **SMALL)
-    got = jax.tree.map(lambda a: a[1, 1], many.f)(x[1])
-    np.testing.assert_allclose(got, plain.f(x[1]), atol=2e-5)
+        one = tj.tps_rpm_bij(sources, tj.Cloud.create(y[b], mask=ym[b]), batch="sources",
+                             **SMALL)
+        np.testing.assert_allclose(many.cost[:, b], one.cost, rtol=2e-4, atol=1e-7)
+    plain = tj.tps_rpm_bij(tj.Cloud.create(x[1], mask=m[1]), tj.Cloud.create(y[1], mask=ym[1]),
+                           **SMALL)
+    got = jax.tree.map(lambda a: a[1, 1], many.warp)(x[1])
+    np.testing.assert_allclose(got, plain.warp(x[1]), atol=2e-5)
 
 
-def test_bank_rejects_bad_input():
+def test_batched_registration_rejects_bad_input():
     x, m, _ = tj.clouds.pad_clouds(_demo_set())
-    with pytest.raises(ValueError, match="x must"):
-        tj.prepare_demos(x[0])
+    y = _test_cloud(_demo_set()[0])
+    with pytest.raises(ValueError, match=r"\(b, n, d\)"):
+        tj.tps_rpm_bij(tj.Cloud.create(x[0]), y, batch="sources")
     with pytest.raises(ValueError, match="mask must have shape"):
-        tj.prepare_demos(x, m[:, :-1])
+        tj.tps_rpm_bij(tj.Cloud.create(x, mask=m[:, :-1]), y, batch="sources")
     bad = m.copy()
     bad[1] = False
     with pytest.raises(ValueError, match="all False"):
-        tj.prepare_demos(x, bad)
-    bank = tj.prepare_demos(x, m)
-    with pytest.raises(ValueError, match="y must"):
-        tj.register_to_demos(bank, x[0][:, :2])
-    with pytest.raises(ValueError, match="y must be"):
-        tj.register_many(bank, x[0])
-    with pytest.raises(TypeError, match="bank"):
-        tj.register_to_demos(x, x[0])
+        tj.tps_rpm_bij(tj.Cloud.create(x, mask=bad), y, batch="sources")
+    with pytest.raises(ValueError, match="3-D"):
+        tj.tps_rpm_bij(tj.Cloud.create(x, mask=m), y[:, :2], batch="sources")
+    with pytest.raises(ValueError, match="target must be"):
+        tj.tps_rpm_bij(tj.Cloud.create(x, mask=m), x[0], batch="product")
+    with pytest.raises(ValueError, match="batch must be"):
+        tj.tps_rpm_bij(tj.Cloud.create(x, mask=m), y, batch="demos")
     with pytest.raises(ValueError, match="size"):
         tj.clouds.pad_clouds(_demo_set(), size=4)
     assert tj.clouds.bucket_size(150) == 192 and tj.clouds.bucket_size(1) == 8
@@ -177,39 +203,47 @@ def _dot_precisions(jaxpr):
 def test_every_registration_matmul_requests_highest_precision():
     demos = _demo_set(sizes=(12, 10))
     x, m, _ = tj.clouds.pad_clouds(demos)
-    bank = tj.prepare_demos(x, m)
     y = jnp.asarray(_test_cloud(demos[0]), jnp.float32)
-    _, _, _, _, rpm, counts = anneal.validate_rpm_args(
-        x[0], y, m[0], None, 3, 1, 0.1, 1e-3, 0.01, 1e-3, bank.rot_d, 0.1, 0.01, 4)
-    jaxpr = jax.make_jaxpr(lambda b, yy: batch.register_to_demos_core(
-        b, yy, jnp.ones(len(yy), bool), rpm, **counts))(bank, y)
-    precisions = _dot_precisions(jaxpr.jaxpr)
-    assert len(precisions) > 5
-    highest = jax.lax.Precision.HIGHEST
-    for p in precisions:
-        assert p is not None and all(q == highest for q in p), p
+    # traced inputs: the public call goes straight to the traceable core
+    jaxpr = jax.make_jaxpr(lambda xx, mm, yy: tj.tps_rpm_bij(
+        tj.Cloud.create(xx, mask=mm), yy, batch="sources", n_iter=3, sinkhorn_iters=4))(
+        jnp.asarray(x, jnp.float32), jnp.asarray(m), y)
+    # and the internal demonstration bank's loop
+    rpm = _rpm_params(3, np.float32)
+    bank = batch.prepare_demos_core(jnp.asarray(x, jnp.float32), jnp.asarray(m), rpm.rot_d)
+    bank_jaxpr = jax.make_jaxpr(lambda b, yy: batch.register_to_demos_core(
+        b, yy, jnp.ones(len(yy), bool), rpm, n_iter=3, em_iter=1, sinkhorn_iters=4))(bank, y)
+    for jp in (jaxpr, bank_jaxpr):
+        precisions = _dot_precisions(jp.jaxpr)
+        assert len(precisions) > 5
+        highest = jax.lax.Precision.HIGHEST
+        for p in precisions:
+            assert p is not None and all(q == highest for q in p), p
 
 
-def test_uniform_weight_bank_equals_the_plain_uniform_loop_x64():
+def test_uniform_weight_batch_equals_the_plain_uniform_loop_x64():
     demos = _demo_set(seed=5, sizes=(16, 21))
     y = _test_cloud(demos[0], seed=6)
     with jax.enable_x64(True):
         x, m, _ = tj.clouds.pad_clouds(demos, dtype=np.float64)
-        bank = tj.prepare_demos(x, m, uniform_weights=True, n_iter=SMALL["n_iter"],
-                                bend_init=SMALL["bend_init"], bend_final=SMALL["bend_final"])
-        res = tj.register_to_demos(bank, y, **SMALL)
-        _, _, _, _, params, counts = anneal.validate_rpm_args(
-            x[0], y, m[0], None, SMALL["n_iter"], 1, SMALL["bend_init"], SMALL["bend_final"],
-            SMALL["temp_init"], SMALL["temp_final"], bank.rot_d, 0.1, 1e-2, 10)
-        plain_loop = jax.jit(lambda a, am: anneal.tps_rpm_core(
-            a, jnp.asarray(y), am, jnp.ones(len(y), bool), params, None, bidirectional=True,
-            uniform_weights=True, **counts))
+        res = tj.tps_rpm_bij(tj.Cloud.create(x, mask=m), y, batch="sources",
+                             uniform_weights=True, **SMALL)
+        config = tj.Config(method="tps-rpm-bij", n_iter=SMALL["n_iter"], normalize=False,
+                           uniform_weights=True)
+        params = tj.Params.default("tps-rpm-bij", 3, np.float64).replace(**SMALL_PARAMS)
+        plain_loop = jax.jit(lambda a, am: tj.solve(tj.Cloud.create(a, mask=am),
+                                                    tj.Cloud.create(y), config, params))
+        # the internal uniform-weight bank: per-iteration fit projections precomputed
+        rpm = _rpm_params(3, np.float64, **SMALL_PARAMS)
+        bends_t = linalg.loglinspace(rpm.bend_init, rpm.bend_final, SMALL["n_iter"])
+        bank = batch.prepare_demos_core(jnp.asarray(x), jnp.asarray(m), rpm.rot_d, bends_t)
+        banked = jax.jit(lambda b, yy: batch.register_to_demos_core(
+            b, yy, jnp.ones(len(yy), bool), rpm, **SMALL_COUNTS))(bank, jnp.asarray(y))
         for k in range(len(demos)):
             plain = plain_loop(jnp.asarray(x[k]), jnp.asarray(m[k]))
-            got = jax.tree.map(lambda a: a[k], res.f)
-            np.testing.assert_allclose(got(jnp.asarray(x[k])), plain.f(jnp.asarray(x[k])),
-                                       rtol=1e-9, atol=1e-10)
-            np.testing.assert_allclose(res.cost[k], plain.cost, rtol=1e-8, atol=1e-12)
-            assert np.all(np.asarray(res.f.w_nd[k, len(demos[k]):]) == 0)
-        with pytest.raises(ValueError, match="bank's schedule"):
-            tj.register_to_demos(bank, y, n_iter=SMALL["n_iter"] + 1)
+            for got_warp, cost in ((res.warp, res.cost), (banked.f, banked.cost)):
+                got = jax.tree.map(lambda a: a[k], got_warp)
+                np.testing.assert_allclose(got(jnp.asarray(x[k])),
+                                           plain.warp(jnp.asarray(x[k])), rtol=1e-9, atol=1e-10)
+                np.testing.assert_allclose(cost[k], plain.cost, rtol=1e-8, atol=1e-12)
+                assert np.all(np.asarray(got_warp.w_nd[k, len(demos[k]):]) == 0)

@@ -17,10 +17,11 @@ def test_fig2_tpsn_rpm_has_lower_bending_energy_and_better_normals():
     tps_grid, tpsn_grid = fig2_toys.grids(quick=True)
     for name, (src, tgt) in toys.fig2_scenes().items():
         best, _ = fig2_toys.run_method("TPS-RPM", src, tgt, tps_grid)
-        tps_metrics = fig2_toys.metrics(fig2_toys.register("TPS-RPM", src, tgt, best)[0].f, src, tgt)
+        tps_metrics = fig2_toys.metrics(fig2_toys.register("TPS-RPM", src, tgt, best)[0].warp, src,
+                                        tgt)
         grid = fig2_toys.fixed_beta_grid(tpsn_grid, fig2_toys.FIXED_BETA)
         best, _ = fig2_toys.run_method("TPSN-RPM", src, tgt, grid)
-        tpsn_metrics = fig2_toys.metrics(fig2_toys.register("TPSN-RPM", src, tgt, best)[0].f, src,
-                                         tgt)
+        tpsn_metrics = fig2_toys.metrics(fig2_toys.register("TPSN-RPM", src, tgt, best)[0].warp,
+                                         src, tgt)
         assert tpsn_metrics["bending_energy_integral"] < tps_metrics["bending_energy_integral"]
         assert tpsn_metrics["normal_angle_error_deg"] < tps_metrics["normal_angle_error_deg"]

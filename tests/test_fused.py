@@ -1,10 +1,14 @@
 """Fused Pallas kernels (``tpsn_jax._src.fused``) against the pure-JAX path and float64 NumPy.
 
 The kernels run in Pallas interpret mode here (no GPU in CI): the same kernel
-code, executed by XLA on the CPU.  Small clouds and ``tile=8`` keep each test
-within a few seconds of compilation; padding, masks and both directions are
-exercised (``n != m``, padded rows and columns in both clouds).
+code, executed by XLA on the CPU.  Small clouds and ``tile=8`` (the internal
+cores) keep each test within a few seconds of compilation; padding, masks and
+both directions are exercised (``n != m``, padded rows and columns in both
+clouds).  The public entry is ``tps_rpm_bij(..., fused=True)`` (the default
+kernel options), alone and batched.
 """
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +19,7 @@ from scipy.spatial.distance import cdist
 import reference
 import tpsn_jax as tj
 from tpsn_jax._src import anneal, batch, fused
+from tpsn_jax._src.linalg import loglinspace
 
 CFG = fused.FusedConfig(tile=8, interpret=True)
 KW = dict(n_iter=4, em_iter=1, sinkhorn_iters=6)
@@ -35,11 +40,13 @@ def _pair(rng, n, m, n_pad, m_pad, d=3):
     return xp[px], yp[py], xm[px], ym[py]
 
 
-def _params(x, y, xm, ym, **kw):
+def _params(**kw):
+    """tps-rpm-bij's float32 defaults as the cores' RPMParams, and the iteration counts."""
     counts = dict(KW, **kw)
-    out = anneal.validate_rpm_args(x, y, xm, ym, counts["n_iter"], counts["em_iter"], 0.1, 1e-4,
-                                   0.01, 1e-4, None, 0.1, 1e-2, counts["sinkhorn_iters"])
-    return out[4], counts
+    p = tj.Params.default("tps-rpm-bij", 3, np.float32)
+    params = anneal.RPMParams(p.bend_init, p.bend_final, p.temp_init, p.temp_final, p.rot_coef,
+                              p.outlier_prior, p.outlier_frac)
+    return params, counts
 
 
 def _close(a, b, rtol, atol, what):
@@ -124,7 +131,7 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
 def test_fused_core_equals_pure_jax_loop(rng, uniform, sizes):
     """Both directions, n > m and n < m, padded and not, exact and uniform M-steps."""
     x, y, xm, ym = _pair(rng, *sizes)
-    params, counts = _params(x, y, xm, ym, n_iter=3, em_iter=2 if uniform else 1)
+    params, counts = _params(n_iter=3, em_iter=2 if uniform else 1)
 
     def run_fused(x, y, xm, ym):
         return fused.tps_rpm_bij_fused_core(x, y, xm, ym, params, uniform_weights=uniform,
@@ -144,16 +151,15 @@ def test_public_fused_entry_matches_float64_reference(rng):
     x = rng.uniform(0.0, 0.3, size=(14, 3)) + 0.5
     y = x @ (np.eye(3) + 0.05 * rng.normal(size=(3, 3))) + 0.01
     kw = dict(n_iter=5, sinkhorn_iters=8)
-    res = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32), fused=True,
-                         fused_config=CFG, **kw)
+    res = tj.tps_rpm_bij(x.astype(np.float32), y.astype(np.float32), fused=True, **kw)
     ref = reference.tps_rpm_reference(x, y, bidirectional=True, **kw)
-    _close(res.corr, ref["corr"], 1e-3, 1e-5, "corr")
-    _close(res.f.aff_Dd[1:], ref["f"][1], 1e-3, 1e-4, "f linear part")
-    _close(res.g.aff_Dd[1:], ref["g"][1], 1e-3, 1e-4, "g linear part")
+    _close(res.correspondence, ref["corr"], 1e-3, 1e-5, "corr")
+    _close(res.warp.aff_Dd[1:], ref["f"][1], 1e-3, 1e-4, "f linear part")
+    _close(res.inverse.aff_Dd[1:], ref["g"][1], 1e-3, 1e-4, "g linear part")
     _close(res.cost, ref["cost"], 1e-2, 1e-9, "cost")
 
 
-def _bank_case(rng, uniform):
+def _batch_case(rng):
     demos = [_pair(rng, n, n, 0, 0)[0] for n in (12, 10, 9)]
     x_knd, mask_kn, _ = tj.clouds.pad_clouds(demos, size=12)
     x_knd = x_knd.astype(np.float32)
@@ -163,48 +169,81 @@ def _bank_case(rng, uniform):
     # a gentler schedule than the default (two iterations from bend 0.1 straight to 1e-4
     # would leave the fits at float32's conditioning limit, ~1e-4 of the extent apart in
     # either float32 path)
-    sched = dict(n_iter=2, bend_init=0.1, bend_final=1e-2)
-    kw = dict(sched, sinkhorn_iters=4, temp_final=1e-3)
-    bank = tj.prepare_demos(x_knd, mask_kn, uniform_weights=uniform, **sched)
-    return bank, x_knd, mask_kn, y_bmd, ym_bm, kw
+    kw = dict(n_iter=2, bend_init=0.1, bend_final=1e-2, sinkhorn_iters=4, temp_final=1e-3)
+    return x_knd, mask_kn, y_bmd, ym_bm, kw
 
 
 @pytest.mark.parametrize("uniform", [False, True])
-def test_register_to_demos_fused_equals_pure_jax(rng, uniform):
-    bank, _, _, y_bmd, ym_bm, kw = _bank_case(rng, uniform)
-    one = tj.register_to_demos(bank, y_bmd[0], y_mask=ym_bm[0], fused=True, fused_config=CFG,
-                               **kw)
-    one_ref = tj.register_to_demos(bank, y_bmd[0], y_mask=ym_bm[0], **kw)
+def test_batch_of_sources_fused_equals_pure_jax(rng, uniform):
+    x_knd, mask_kn, y_bmd, ym_bm, kw = _batch_case(rng)
+    sources = tj.Cloud.create(x_knd, mask=mask_kn)
+    target = tj.Cloud.create(y_bmd[0], mask=ym_bm[0])
+    one = tj.tps_rpm_bij(sources, target, batch="sources", fused=True, uniform_weights=uniform,
+                         **kw)
+    one_ref = tj.tps_rpm_bij(sources, target, batch="sources", uniform_weights=uniform, **kw)
     assert one.total_cost.shape == (3,)
-    _close(one.total_cost, one_ref.total_cost, 1e-3, 1e-9, "to_demos cost")
-    _close(one.corr, one_ref.corr, 2e-4, 1e-5, "to_demos corr")
-    _close(one.g.aff_Dd, one_ref.g.aff_Dd, 2e-4, 2e-5, "to_demos g.aff")
+    _close(one.total_cost, one_ref.total_cost, 1e-3, 1e-9, "sources cost")
+    _close(one.correspondence, one_ref.correspondence, 2e-4, 1e-5, "sources corr")
+    _close(one.inverse.aff_Dd, one_ref.inverse.aff_Dd, 2e-4, 2e-5, "sources g.aff")
+
+
+def _warped(f, g, mask_kn, ym_bm):
+    """Both directions of a (sources, targets) batch at their own centres, valid rows only."""
+    at_centres = jax.vmap(jax.vmap(lambda s: s(s.ctrl_nd)))
+    pf = np.asarray(at_centres(f), float)          # (k, b, n, d)
+    pg = np.asarray(at_centres(g), float)          # (k, b, m, d)
+    return np.moveaxis(pf, 1, 0)[:, mask_kn], np.moveaxis(pg, 0, 2)[ym_bm]
 
 
 @pytest.mark.parametrize("uniform", [False, True])
-def test_register_many_fused_equals_pure_jax(rng, uniform):
-    """A (2 tests, 3 demos) batch, padded demonstrations and tests, exact and uniform banks."""
-    bank, x_knd, mask_kn, y_bmd, ym_bm, kw = _bank_case(rng, uniform)
-    many = tj.register_many(bank, y_bmd, y_mask=ym_bm, fused=True, fused_config=CFG, **kw)
-    many_ref = tj.register_many(bank, y_bmd, y_mask=ym_bm, **kw)
-    assert many.total_cost.shape == (2, 3)
-    _close(many.total_cost, many_ref.total_cost, 1e-3, 1e-9, "many cost")
-    _close(many.corr, many_ref.corr, 2e-4, 1e-5, "many corr")
-
-    def warped(res, side):
-        pts = np.asarray(jax.vmap(jax.vmap(lambda s: s(s.ctrl_nd)))(getattr(res, side)), float)
-        return pts[:, mask_kn] if side == "f" else np.moveaxis(pts, 1, 2)[ym_bm]
-
+def test_product_batch_fused_equals_pure_jax(rng, uniform):
+    """A (3 sources, 2 targets) product, padded sources and targets, exact and uniform M-steps."""
+    x_knd, mask_kn, y_bmd, ym_bm, kw = _batch_case(rng)
+    sources = tj.Cloud.create(x_knd, mask=mask_kn)
+    targets = tj.Cloud.create(y_bmd, mask=ym_bm)
+    many = tj.tps_rpm_bij(sources, targets, batch="product", fused=True, uniform_weights=uniform,
+                          **kw)
+    many_ref = tj.tps_rpm_bij(sources, targets, batch="product", uniform_weights=uniform, **kw)
+    assert many.total_cost.shape == (3, 2)
+    _close(many.total_cost, many_ref.total_cost, 1e-3, 1e-9, "product cost")
+    _close(many.correspondence, many_ref.correspondence, 2e-4, 1e-5, "product corr")
     ext = float(np.max(np.ptp(x_knd[mask_kn], axis=0)))
-    for side in ("f", "g"):
-        _close(warped(many, side), warped(many_ref, side), 0.0, 5e-5 * ext, f"many {side}(p)")
+    got = _warped(many.warp, many.inverse, mask_kn, ym_bm)
+    want = _warped(many_ref.warp, many_ref.inverse, mask_kn, ym_bm)
+    for side, a, b in zip(("f", "g"), got, want):
+        _close(a, b, 0.0, 5e-5 * ext, f"product {side}(p)")
+
+
+@pytest.mark.parametrize("uniform", [False, True])
+def test_demo_bank_fused_cores_equal_pure_jax(rng, uniform):
+    """The internal demonstration bank (systems precomputed once): fused vs pure-JAX cores."""
+    x_knd, mask_kn, y_bmd, ym_bm, kw = _batch_case(rng)
+    params, counts = _params(n_iter=kw["n_iter"], sinkhorn_iters=kw["sinkhorn_iters"])
+    params = dataclasses.replace(params, bend_final=jnp.float32(kw["bend_final"]),
+                                 temp_final=jnp.float32(kw["temp_final"]))
+    bends_t = loglinspace(params.bend_init, params.bend_final, kw["n_iter"]) if uniform else None
+    bank = batch.prepare_demos_core(jnp.asarray(x_knd), jnp.asarray(mask_kn), params.rot_d,
+                                    bends_t)
+    many = jax.jit(lambda b, y, ym: fused.register_many_fused_core(
+        b, y, ym, params, config=CFG, **counts))(bank, y_bmd, ym_bm)
+    many_ref = jax.jit(lambda b, y, ym: batch.register_many_core(b, y, ym, params, **counts))(
+        bank, y_bmd, ym_bm)
+    assert many.total_cost.shape == (2, 3)  # (targets, demonstrations)
+    _close(many.total_cost, many_ref.total_cost, 1e-3, 1e-9, "bank cost")
+    _close(many.corr, many_ref.corr, 2e-4, 1e-5, "bank corr")
+    swap = lambda t: jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), t)  # noqa: E731
+    ext = float(np.max(np.ptp(x_knd[mask_kn], axis=0)))
+    got = _warped(swap(many.f), swap(many.g), mask_kn, ym_bm)
+    want = _warped(swap(many_ref.f), swap(many_ref.g), mask_kn, ym_bm)
+    for side, a, b in zip(("f", "g"), got, want):
+        _close(a, b, 0.0, 5e-5 * ext, f"bank {side}(p)")
 
 
 @pytest.mark.parametrize("uniform", [False, True])
 def test_grad_goes_through_the_pure_jax_adjoint(rng, uniform):
     """custom_vjp: the fused forward's gradient equals the pure-JAX loop's gradient."""
     x, y, xm, ym = _pair(rng, 10, 9, 2, 0)
-    params, counts = _params(x, y, xm, ym, n_iter=2, sinkhorn_iters=4)
+    params, counts = _params(n_iter=2, sinkhorn_iters=4)
 
     def loss(core, x, y, temp_init):
         p = anneal.RPMParams(params.bend_init, params.bend_final, temp_init, params.temp_final,
@@ -234,23 +273,19 @@ def test_validation_errors(rng):
     with pytest.raises(ValueError, match="at most 256"):
         tj.tps_rpm_bij(np.zeros((300, 3), np.float32), x, fused=True)
     with pytest.raises(ValueError, match="d in"):
-        fused.tps_rpm_bij_fused(np.zeros((10, 4), np.float32), np.ones((10, 4), np.float32))
+        fused.tps_rpm_bij_fused_core(
+            jnp.zeros((10, 4), jnp.float32), jnp.ones((10, 4), jnp.float32), jnp.ones(10, bool),
+            jnp.ones(10, bool), _params()[0], n_iter=2, em_iter=1, sinkhorn_iters=2)
     with pytest.raises(ValueError, match="log_prior"):
         tj.tps_rpm_bij(x, x, fused=True, log_prior=np.zeros((10, 10)))
-    with pytest.raises(ValueError, match="normalize"):
-        tj.tps_rpm_bij(x, x, fused=True, normalize=True)
-    with pytest.raises(TypeError, match="FusedConfig"):
-        tj.tps_rpm_bij(x, x, fused=True, fused_config="fast")
+    with pytest.raises(ValueError, match="tps-rpm-bij"):
+        tj.tps_rpm(x, x, fused=True)
+    with pytest.raises(TypeError, match="fused"):
+        tj.tps_rpm_bij(x, x, fused="fast")
     with pytest.raises(ValueError, match="power of two"):
         fused.FusedConfig(tile=12)
     with pytest.raises(TypeError, match="float32"):
         with jax.enable_x64(True):
             fused.tps_rpm_bij_fused_core(
                 jnp.asarray(x, jnp.float64), jnp.asarray(x, jnp.float64), jnp.ones(10, bool),
-                jnp.ones(10, bool), _params(x, x, None, None)[0], n_iter=2, em_iter=1,
-                sinkhorn_iters=2)
-    bank = batch.prepare_demos(x[None], uniform_weights=False)
-    with pytest.raises(TypeError, match="DemoBank"):
-        tj.register_to_demos(x, x, fused=True)
-    with pytest.raises(ValueError, match="mesh"):
-        tj.register_to_demos(bank, x, fused=True, mesh=object())
+                jnp.ones(10, bool), _params()[0], n_iter=2, em_iter=1, sinkhorn_iters=2)

@@ -3,7 +3,7 @@
 Complements ``test_conformance.py`` (which checks points, ``temp_init``,
 ``bend_init``, the outlier prior and ``beta``): here the schedule *endpoints*,
 weights, normal temperatures, outlier fractions, the pose warp and the
-multi-demo solver, the gradient modes of :mod:`tpsn_jax._src.implicit`, and
+multi-demo solver, the gradient modes (``grad_mode=`` of one call), and
 finiteness at low temperatures in float32.  Finite differences: central, step
 ``1e-6`` (relative for positive scalars) in float64, along one random
 direction per argument, against the reverse-mode gradient of a random linear
@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 import tpsn_jax as tj
-from tpsn_jax._src import implicit
 
 TOL = dict(rtol=1e-5)
 FAST = dict(n_iter=2, sinkhorn_iters=4)
@@ -69,6 +68,11 @@ def _normals(x, y, k=4, seed=1):
     return x[:k], u, y[:k], v
 
 
+def _clouds(x, y, xs, xu, ys, yv):
+    """Source and target clouds with normals ``xu`` at ``xs`` and ``yv`` at ``ys``."""
+    return tj.Cloud.create(x, xu, sites=xs), tj.Cloud.create(y, yv, sites=ys)
+
+
 def _probe(d):
     return np.random.default_rng(5).uniform(0.0, 0.3, size=(3, d))
 
@@ -107,7 +111,7 @@ def test_rpm_wrt_schedule_endpoints_and_outliers(entry):
         def fn(y, bend_final, temp_final, frac, rot):
             res = entry(x, y, bend_init=0.1, bend_final=bend_final, temp_init=0.02,
                         temp_final=temp_final, outlier_frac=frac, rot_coef=rot, **FAST)
-            return res.f(_probe(2)), res.total_cost
+            return res.warp(_probe(2)), res.total_cost
         check_grads(fn, (y, 1e-3, 2e-3, 0.02, 1e-3), order=1, modes=["rev"], **TOL)
 
 
@@ -116,10 +120,11 @@ def test_tpsn_rpm_wrt_normal_temperatures_beta_and_normal_outliers():
         x, y = _scene()
         xs, xu, ys, yv = _normals(x, y)
         def fn(yv, nt0, nt1, beta_final, nprior, temp_final):
-            res = tj.tpsn_rpm(x, y, xs, xu, ys, yv, temp_init=0.02, temp_final=temp_final,
-                              normal_temp_init=nt0, normal_temp_final=nt1, beta_init=1e-4,
-                              beta_final=beta_final, normal_outlier_prior=nprior, **FAST)
-            return res.f(_probe(2))
+            res = tj.tpsn_rpm(*_clouds(x, y, xs, xu, ys, yv), temp_init=0.02,
+                              temp_final=temp_final, normal_temp_init=nt0, normal_temp_final=nt1,
+                              beta_init=1e-4, beta_final=beta_final, normal_outlier_prior=nprior,
+                              **FAST)
+            return res.warp(_probe(2))
         check_grads(fn, (yv, 0.5, 0.1, 1e-2, 0.1, 2e-3), order=1, modes=["rev"], **TOL)
 
 
@@ -128,11 +133,12 @@ def test_then_tpsn_and_rpma_wrt_their_parameters():
         x, y = _scene(n=6)
         xs, xu, ys, yv = _normals(x, y)
         then = lambda xu, beta, bf: tj.tps_rpm_then_tpsn(
-            x, y, xs, xu, ys, yv, beta=beta, bend_final=bf, temp_init=0.02, temp_final=2e-3,
-            **FAST).f(_probe(2))
+            *_clouds(x, y, xs, xu, ys, yv), beta=beta, bend_final=bf, temp_init=0.02,
+            temp_final=2e-3, **FAST).warp(_probe(2))
         check_grads(then, (xu, 1e-2, 1e-3), order=1, modes=["rev"], **TOL)
-        rpma = lambda yv, eps, tf: tj.tps_rpma(x, y, xs, xu, ys, yv, eps=eps, temp_init=0.02,
-                                               temp_final=tf, **FAST).f(_probe(2))
+        rpma = lambda yv, eps, tf: tj.tps_rpma(*_clouds(x, y, xs, xu, ys, yv), eps=eps,
+                                               temp_init=0.02, temp_final=tf,
+                                               **FAST).warp(_probe(2))
         check_grads(rpma, (yv, 0.02, 2e-3), order=1, modes=["rev"], **TOL)
 
 
@@ -167,21 +173,20 @@ def test_trajectory_aware_registration_wrt_test_cloud_and_coefficients():
 
 
 def test_remat_gradient_equals_unrolled():
-    bidirectional = True  # the one-sided scan is the same code path with g = None
+    # bidirectional: the one-sided scan is the same code path with g = None
     with jax.enable_x64(True):
         x, y = _scene()
         def loss(y, tf, mode):
-            res = implicit.tps_rpm_grad(x, y, grad_mode=mode, bidirectional=bidirectional,
-                                        temp_init=0.02, temp_final=tf, **FAST)
-            return jnp.sum(res.f(_probe(2)) ** 2)
+            res = tj.tps_rpm_bij(x, y, grad_mode=mode, temp_init=0.02, temp_final=tf, **FAST)
+            return jnp.sum(res.warp(_probe(2)) ** 2)
         grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
         g_u, g_r = grad(y, 2e-3, "unroll"), grad(y, 2e-3, "remat")
         for a, b in zip(g_u, g_r):
             np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
-        # forward values are those of the public entry points
+        # the forward values do not depend on the gradient mode
         public = tj.tps_rpm(x, y, temp_init=0.02, temp_final=2e-3, **FAST)
-        ours = implicit.tps_rpm_grad(x, y, temp_init=0.02, temp_final=2e-3, **FAST)
-        np.testing.assert_allclose(ours.f.w_nd, public.f.w_nd, rtol=1e-12, atol=1e-12)
+        ours = tj.tps_rpm(x, y, grad_mode="remat", temp_init=0.02, temp_final=2e-3, **FAST)
+        np.testing.assert_allclose(ours.warp.w_nd, public.warp.w_nd, rtol=1e-12, atol=1e-12)
 
 
 def test_implicit_gradient_matches_unrolled_at_a_converged_fixed_point():
@@ -190,50 +195,60 @@ def test_implicit_gradient_matches_unrolled_at_a_converged_fixed_point():
     with jax.enable_x64(True):
         x, y = _scene(n=6)
         def loss(y, tf, bf, prior, mode):
-            res = implicit.tps_rpm_grad(x, y, grad_mode=mode, n_iter=1, em_iter=30,
-                                        temp_final=tf, bend_final=bf, outlier_prior=prior,
-                                        sinkhorn_iters=5, implicit_iters=30)
-            return jnp.sum(res.f(_probe(2)) ** 2)
+            res = tj.tps_rpm(x, y, grad_mode=mode, n_iter=1, em_iter=30, temp_final=tf,
+                             bend_final=bf, outlier_prior=prior, sinkhorn_iters=5,
+                             implicit_iters=30)
+            return jnp.sum(res.warp(_probe(2)) ** 2)
         args = (y, 2e-3, 1e-3, 0.1)
         grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)), static_argnums=4)
         g_u, g_i = grad(*args, "unroll"), grad(*args, "implicit")
         for a, b in zip(g_u, g_i):
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * np.max(np.abs(g_u[0])))
         # the start of the schedule only picks the fixed point: zero implicit gradient
-        g0 = jax.grad(lambda t0: jnp.sum(implicit.tps_rpm_grad(
-            x, y, grad_mode="implicit", temp_init=t0, temp_final=2e-3, **FAST).f(_probe(2))))(0.02)
+        g0 = jax.grad(lambda t0: jnp.sum(tj.tps_rpm(
+            x, y, grad_mode="implicit", temp_init=t0, temp_final=2e-3,
+            **FAST).warp(_probe(2))))(0.02)
         assert float(g0) == 0.0
 
 
-def test_tpsn_rpm_grad_normal_weights():
+def test_tpsn_rpm_normal_weights():
+    # per-source-normal fit weights: the hook the sim's tuning learns (tpsn_jax.sim.methods)
+    from tpsn_jax.sim import methods
+
     with jax.enable_x64(True):
         x, y = _scene()
         xs, xu, ys, yv = _normals(x, y)
-        ones = jax.jit(lambda w: implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=w,
-                                                        **FAST))(np.ones(4))
-        public = tj.tpsn_rpm(x, y, xs, xu, ys, yv, **FAST)
-        np.testing.assert_allclose(ones.f.w_nd, public.f.w_nd, rtol=1e-12, atol=1e-12)
-        fn = lambda w: implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=w,
-                                              temp_init=0.02, temp_final=2e-3,
-                                              **FAST).f(_probe(2))
+        ones = jax.jit(lambda w: methods.register("tpsn-rpm", x, y, xs, xu, ys, yv,
+                                                  grad_mode="remat", normal_weights=w,
+                                                  **FAST))(np.ones(4))
+        public = tj.tpsn_rpm(*_clouds(x, y, xs, xu, ys, yv), **FAST)
+        np.testing.assert_allclose(ones.w_nd, public.warp.w_nd, rtol=1e-12, atol=1e-12)
+        fn = lambda w: methods.register("tpsn-rpm", x, y, xs, xu, ys, yv, grad_mode="remat",
+                                        normal_weights=w, temp_init=0.02, temp_final=2e-3,
+                                        **FAST)(_probe(2))
         check_grads(fn, (np.linspace(0.5, 1.5, 4),), order=1, modes=["rev"], **TOL)
 
 
 def test_gradient_modes_reject_bad_arguments():
     x, y = _scene()
     with pytest.raises(ValueError, match="grad_mode"):
-        implicit.tps_rpm_grad(x, y, grad_mode="adjoint")
+        tj.tps_rpm(x, y, grad_mode="adjoint")
     with pytest.raises(ValueError, match="grad_mode='implicit'"):
-        implicit.tps_rpm_grad(x, y, grad_mode="implicit", bidirectional=True)
+        tj.tps_rpm_bij(x, y, grad_mode="implicit")
     xs, xu, ys, yv = _normals(x, y)
+    src, tgt = _clouds(x, y, xs, xu, ys, yv)
+    from tpsn_jax.sim import methods
+
     with pytest.raises(ValueError, match="normal_weights"):
-        implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=np.ones(3))
+        methods.register("tpsn-rpm", x, y, xs, xu, ys, yv, grad_mode="remat",
+                         normal_weights=np.ones(3))
     with pytest.raises(ValueError, match="normal_weights"):
-        implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, normal_weights=-np.ones(4))
+        methods.register("tpsn-rpm", x, y, xs, xu, ys, yv, grad_mode="remat",
+                         normal_weights=-np.ones(4))
     with pytest.raises(ValueError, match="grad_mode"):
-        implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, grad_mode="implicit")
+        tj.tpsn_rpm(src, tgt, grad_mode="implicit")
     with pytest.raises(ValueError, match="beta_init"):
-        implicit.tpsn_rpm_grad(x, y, xs, xu, ys, yv, beta_init=1.0, beta_final=0.1)
+        tj.tpsn_rpm(src, tgt, beta_init=1.0, beta_final=0.1)
 
 
 @pytest.mark.parametrize("mode", ["unroll", "implicit"])  # remat: same ops as unroll
@@ -241,9 +256,9 @@ def test_gradients_finite_at_low_temperature_in_float32(mode):
     x, y = _scene(n=12)
     x, y = x.astype(np.float32), y.astype(np.float32)
     def loss(y, tf, bf):
-        res = implicit.tps_rpm_grad(x, y, grad_mode=mode, temp_init=1e-2, temp_final=tf,
-                                    bend_final=bf, n_iter=8)
-        return jnp.sum(res.f(x) ** 2)
+        res = tj.tps_rpm(x, y, grad_mode=mode, temp_init=1e-2, temp_final=tf, bend_final=bf,
+                         n_iter=8)
+        return jnp.sum(res.warp(x) ** 2)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(y, np.float32(1e-7), np.float32(1e-6))
     for g in grads:
         assert np.all(np.isfinite(np.asarray(g)))
@@ -254,9 +269,9 @@ def test_normal_method_gradients_finite_at_low_temperature_in_float32():
     xs, xu, ys, yv = (a.astype(np.float32) for a in _normals(x, y))
     x, y = x.astype(np.float32), y.astype(np.float32)
     def loss(yv, tf, ntf):
-        res = tj.tpsn_rpm(x, y, xs, xu, ys, yv, temp_init=1e-2, temp_final=tf,
+        res = tj.tpsn_rpm(*_clouds(x, y, xs, xu, ys, yv), temp_init=1e-2, temp_final=tf,
                           normal_temp_init=0.5, normal_temp_final=ntf, n_iter=8)
-        return jnp.sum(res.f(x) ** 2)
+        return jnp.sum(res.warp(x) ** 2)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(yv, np.float32(1e-7), np.float32(1e-5))
     for g in grads:
         assert np.all(np.isfinite(np.asarray(g)))

@@ -255,13 +255,15 @@ def test_joint_rpm_without_the_variance_term_is_k_independent_tps_rpm_bij():
         joint = _run(task, dtype=np.float64, mode="ablated", solver="joint_rpm", init_n_iter=8)
         n = task["demo_clouds"].shape[1]
         for k in range(3):
-            alone = tj.tps_rpm_bij(task["demo_clouds"][k], task["test_clouds"][0],
-                                   x_mask=task["demo_masks"][k], y_mask=task["test_masks"][0],
+            alone = tj.tps_rpm_bij(tj.Cloud.create(task["demo_clouds"][k],
+                                                   mask=task["demo_masks"][k]),
+                                   tj.Cloud.create(task["test_clouds"][0],
+                                                   mask=task["test_masks"][0]),
                                    n_iter=8, bend_init=0.1, bend_final=1e-4, temp_init=0.01,
                                    temp_final=1e-4)
             x = task["demo_clouds"][k]
             f_k = jax.tree.map(lambda a: a[k], joint.warps)
-            np.testing.assert_allclose(f_k(x), alone.f(x), atol=1e-8)
+            np.testing.assert_allclose(f_k(x), alone.warp(x), atol=1e-8)
             np.testing.assert_allclose(np.asarray(f_k.w_nd)[n:], 0.0, atol=1e-10)
             np.testing.assert_allclose(joint.init_cost[k], alone.total_cost, rtol=1e-8)
 
@@ -332,7 +334,7 @@ def test_the_chosen_solver_leaves_a_wrong_start_that_the_earlier_one_keeps():
     trajs = np.stack([_pick_2d(b) for b in bottles])
     f32 = lambda a: np.asarray(a, np.float32)
     grasp_error = lambda res: np.linalg.norm(np.asarray(res.warped_trajectories)[:, 20], axis=1)
-    start = tj.tps_rpm_bij(f32(demos[0]), f32(test)).f(f32(trajs[0, 20:21]))
+    start = tj.tps_rpm_bij(f32(demos[0]), f32(test)).warp(f32(trajs[0, 20:21]))
     earlier = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test))
     chosen = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test),
                                               solver=CHOSEN["solver"], **CHOSEN["kw"])

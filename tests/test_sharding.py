@@ -39,10 +39,10 @@ def test_sharded_equals_unsharded(checks):
     assert checks["equal_max_abs"] < 1e-4                # float32: rounding of the annealing only
     assert checks["odd_shape"] == [6, 24, 3]             # padded to 8, sliced back to 6
     assert checks["odd_max_abs"] < 1e-4
-    assert checks["register_batch_max_abs"] < 1e-4       # tj.register_batch(..., mesh=...)
-    assert checks["bank_to_demos_max_abs"] < 1e-4        # tj.register_to_demos(..., mesh=...)
-    assert checks["bank_many_max_abs"] < 1e-4            # tj.register_many(..., mesh=...)
-    assert checks["bank_many_shape"] == [5, 6, 6]
+    assert checks["register_sources_max_abs"] < 1e-4     # register(batch="sources", mesh=...)
+    assert checks["sources_max_abs"] < 1e-4              # masked tps-rpm-bij sources, mesh=...
+    assert checks["product_max_abs"] < 1e-4              # batch="product", mesh=...
+    assert checks["product_shape"] == [6, 5, 6]          # (sources, targets, cost terms)
 
 
 def test_bad_batches_and_meshes_are_rejected(checks):

@@ -14,7 +14,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_names_are_the_cores_and_every_grid_uses_the_table():
-    from tpsn_jax._src import register as core
+    from tpsn_jax._src import config as core
 
     assert set(methods.METHODS) <= set(core.METHODS)
     assert set(methods.LABELS) == set(methods.DEFAULTS) == set(methods.HYPER) == set(
@@ -39,14 +39,15 @@ def test_register_dispatches_to_the_core_calls():
     u = rng.normal(size=(12, 3)).astype(np.float32)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     kw = dict(n_iter=3)
+    src, tgt = tj.Cloud.create(x, u), tj.Cloud.create(y, u)
     direct = {"tps-rpm": tj.tps_rpm(x, y, **kw),
-              "tps-rpm-then-tpsn": tj.tps_rpm_then_tpsn(x, y, x, u, y, u, beta=1e-2, **kw),
-              "tps-rpma": tj.tps_rpma(x, y, x, u, y, u, eps=0.01, **kw),
-              "tpsn-rpm": tj.tpsn_rpm(x, y, x, u, y, u, **kw)}
+              "tps-rpm-then-tpsn": tj.tps_rpm_then_tpsn(src, tgt, beta=1e-2, **kw),
+              "tps-rpma": tj.tps_rpma(src, tgt, eps=0.01, **kw),
+              "tpsn-rpm": tj.tpsn_rpm(src, tgt, **kw)}
     extra = {"tps-rpm-then-tpsn": dict(beta=1e-2), "tps-rpma": dict(eps=0.01)}
     for m, res in direct.items():
         f = methods.register(m, x, y, x, u, y, u, **kw, **extra.get(m, {}))
-        np.testing.assert_array_equal(np.asarray(f(x)), np.asarray(res.f(x)), err_msg=m)
+        np.testing.assert_array_equal(np.asarray(f(x)), np.asarray(res.warp(x)), err_msg=m)
     with pytest.raises(ValueError, match="y_normals"):
         methods.register("tps-rpma", x, y)
     with pytest.raises(ValueError, match="normal_weights"):

@@ -6,9 +6,7 @@ import numpy as np
 import pytest
 
 import tpsn_jax as tj
-from tpsn_jax._src.cloud import Cloud
-from tpsn_jax._src.config import Config, Params
-from tpsn_jax._src.solve import solve, solve_batch
+from tpsn_jax import Cloud, Config, Params, solve, solve_batch
 
 N_ITER = 6
 _solve = jax.jit(solve, static_argnums=2)  # one compiled program per config and shapes
@@ -39,15 +37,15 @@ def _close(a, b, tol=2e-4):
 def test_solve_equals_the_lfd_functions(method):
     x, y = _scene()
     fn = tj.tps_rpm if method == "tps-rpm" else tj.tps_rpm_bij
-    ref = fn(x, y, n_iter=N_ITER)
-    cfg = Config(method=method, n_iter=N_ITER)
+    ref = fn(x, y, n_iter=N_ITER)  # the expert functions: lfd units (normalize=False)
+    cfg = Config(method=method, n_iter=N_ITER, normalize=False)
     reg = jax.jit(solve, static_argnums=2)(Cloud.create(x), Cloud.create(y), cfg,
                                            Params.default(method, 3))
-    _close(reg.warp(x), ref.f(x))
-    _close(reg.correspondence, ref.corr)
+    _close(reg.warp(x), ref.warp(x))
+    _close(reg.correspondence, ref.correspondence)
     _close(reg.cost, ref.cost)
     if method == "tps-rpm-bij":
-        _close(reg.inverse(y), ref.g(y))
+        _close(reg.inverse(y), ref.inverse(y))
 
 
 @pytest.mark.parametrize("method", ["tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma"])
@@ -56,11 +54,11 @@ def test_solve_equals_the_normal_functions(method):
     fn = {"tpsn-rpm": tj.tpsn_rpm, "tps-rpm-then-tpsn": tj.tps_rpm_then_tpsn,
           "tps-rpma": tj.tps_rpma}[method]
     extra = dict(eps=0.01) if method == "tps-rpma" else {}
-    ref = fn(x, y, x, u, y, v, n_iter=N_ITER, **extra)
-    reg = _solve(Cloud.create(x, u), Cloud.create(y, v), Config(method=method, n_iter=N_ITER),
-                Params.default(method, 3))
-    _close(reg.warp(x), ref.f(x))
-    _close(reg.normal_correspondence, ref.normal_corr)
+    ref = fn(Cloud.create(x, u), Cloud.create(y, v), n_iter=N_ITER, **extra)
+    reg = _solve(Cloud.create(x, u), Cloud.create(y, v),
+                 Config(method=method, n_iter=N_ITER, normalize=False), Params.default(method, 3))
+    _close(reg.warp(x), ref.warp(x))
+    _close(reg.normal_correspondence, ref.normal_correspondence)
 
 
 def test_solve_auto_equals_register_default():
@@ -75,17 +73,18 @@ def test_known_correspondences_equal_fit_tps_and_fit_tpsn():
     y = y[:20]
     x, u, v = x[:20], u[:20], v[:20]
     f = tj.fit_tps(x, y, bend_coef=1e-4)
-    reg = _solve(Cloud.create(x), Cloud.create(y), Config(method="tps"), Params.default("tps", 3))
+    reg = _solve(Cloud.create(x), Cloud.create(y), Config(method="tps", normalize=False),
+                 Params.default("tps", 3))
     _close(reg.warp(x), f(x))
     g = tj.fit_tpsn(x, y, x, u, v, bend_coef=1e-4)
-    reg = _solve(Cloud.create(x, u), Cloud.create(y, v, sites=x), Config(method="tpsn"),
-                Params.default("tpsn", 3))
+    reg = _solve(Cloud.create(x, u), Cloud.create(y, v, sites=x),
+                 Config(method="tpsn", normalize=False), Params.default("tpsn", 3))
     _close(reg.warp(x), g(x))
 
 
 def test_vmap_over_params_equals_a_loop():
     x, y = _scene(4)
-    cfg = Config(method="tps-rpm", n_iter=N_ITER)
+    cfg = Config(method="tps-rpm", n_iter=N_ITER, normalize=False)
     base = Params.default("tps-rpm", 3)
     temps = jnp.asarray([1e-3, 3e-4, 1e-4], jnp.float32)
     sweep = jax.vmap(lambda t: base.replace(temp_final=t))(temps)
@@ -103,8 +102,8 @@ def test_gradient_modes_through_one_call():
     base = Params.default("tps-rpm", 3)
 
     def loss(temp_final, mode):
-        reg = _solve(src, tgt, Config(method="tps-rpm", n_iter=N_ITER, grad_mode=mode),
-                    base.replace(temp_final=temp_final))
+        reg = _solve(src, tgt, Config(method="tps-rpm", n_iter=N_ITER, grad_mode=mode,
+                                      normalize=False), base.replace(temp_final=temp_final))
         return jnp.sum((reg.warp(x[:22]) - y) ** 2)
 
     grads = {mode: jax.jit(jax.grad(loss), static_argnums=1)(jnp.float32(3e-4), mode)
@@ -118,7 +117,7 @@ def test_gradient_modes_through_one_call():
 def test_batch_axes_equal_loops():
     xs = [_scene(s)[0][:20] for s in range(3)]
     ys = [_scene(s + 10)[1][:18] for s in range(2)]
-    cfg = Config(method="tps-rpm-bij", n_iter=N_ITER)
+    cfg = Config(method="tps-rpm-bij", n_iter=N_ITER, normalize=False)
     p = Params.default("tps-rpm-bij", 3)
     S = Cloud.create(np.stack(xs))
     T = Cloud.create(np.stack(ys))
@@ -164,43 +163,41 @@ def test_config_rejects_bad_settings():
 
 # ---- the boundary: register(source, target, config, params, batch=...) ------------------------
 
-from tpsn_jax._src.boundary import register as register_new  # noqa: E402
-
-
 def test_register_overrides_and_unknown_names():
     x, y = _scene(7)
-    a = register_new(x, y, method="tps-rpm", n_iter=N_ITER, temp_final=3e-4)
+    a = tj.register(x, y, method="tps-rpm", n_iter=N_ITER, temp_final=3e-4)
     b = _solve(Cloud.create(x), Cloud.create(y), Config(method="tps-rpm", n_iter=N_ITER),
-              Params.default("tps-rpm", 3).replace(temp_final=3e-4))
+               Params.default("tps-rpm", 3).replace(temp_final=3e-4))
     _close(a.warp(x), b.warp(x))
     with pytest.raises(TypeError, match="unknown argument"):
-        register_new(x, y, temperature=1.0)
+        tj.register(x, y, temperature=1.0)
     with pytest.raises(ValueError, match="temp_init must be >= temp_final"):
-        register_new(x, y, method="tps-rpm", temp_final=1.0)
+        tj.register(x, y, method="tps-rpm", temp_final=1.0)
     with pytest.raises(ValueError, match="needs normals on source"):
-        register_new(x, y, method="tpsn-rpm")
+        tj.register(x, y, method="tpsn-rpm")
 
 
 def test_register_padded_equals_unpadded_and_batches_equal_loops():
     xs = [_scene(s)[0][: 17 + 2 * s] for s in range(3)]
     y = _scene(9)[1][:19]
     kw = dict(method="tps-rpm-bij", n_iter=N_ITER)
-    loose = register_new(xs[0], y, pad=False, **kw)
-    padded = register_new(xs[0], y, **kw)
+    loose = tj.register(xs[0], y, pad=False, **kw)
+    padded = tj.register(xs[0], y, **kw)
     _close(padded.warp(xs[0]), loose.warp(xs[0]), 1e-4)
     assert padded.correspondence.shape == (17, 19)
-    many = register_new(xs, y, batch="sources", **kw)
+    many = tj.register(xs, y, batch="sources", **kw)
     assert many.batch_shape == (3,)
     for i, x in enumerate(xs):
-        _close(many[i].warp(x), register_new(x, y, **kw).warp(x), 1e-3)
-    prod = register_new(xs[:2], [y, y[:15]], batch="product", **kw)
+        _close(many[i].warp(x), tj.register(x, y, **kw).warp(x), 1e-3)
+    prod = tj.register(xs[:2], [y, y[:15]], batch="product", **kw)
     assert prod.batch_shape == (2, 2) and prod.transform(xs[0][:3]).shape == (2, 2, 3, 3)
-    _close(prod[1][1].warp(xs[1]), register_new(xs[1], y[:15], **kw).warp(xs[1]), 1e-3)
+    _close(prod[1][1].warp(xs[1]), tj.register(xs[1], y[:15], **kw).warp(xs[1]), 1e-3)
 
 
 def test_register_normal_method_on_clouds():
     x, y, u, v = _normal_scene(11)
-    reg = register_new(Cloud.create(x, u), Cloud.create(y, v), method="tpsn-rpm", n_iter=N_ITER)
-    ref = tj.tpsn_rpm(x, y, x, u, y, v, n_iter=N_ITER)
-    _close(reg.warp(x), ref.f(x), 1e-3)
+    reg = tj.register(Cloud.create(x, u), Cloud.create(y, v), method="tpsn-rpm", n_iter=N_ITER,
+                      normalize=False)
+    ref = tj.tpsn_rpm(Cloud.create(x, u), Cloud.create(y, v), n_iter=N_ITER)
+    _close(reg.warp(x), ref.warp(x), 1e-3)
     assert reg.normal_correspondence.shape == (24, 22)

@@ -44,10 +44,11 @@ def test_fig2_toys_onto_themselves_are_the_identity_for_both_methods():
     for name in ("vase", "square_circle"):
         src = toys.fig2_scenes()[name][0]
         x, s, u = (a.astype(np.float32) for a in (src.points, src.sites, src.normals))
+        cloud = tj.Cloud.create(x, u, sites=s)
         rpm = lambda hp: tj.tps_rpm(x, x, temp_init=hp["temp_init"], bend_init=hp["bend_init"],
-                                    **kw).f
-        tpsn = lambda hp: tj.tpsn_rpm(x, x, s, u, s, u, beta_init=hp["beta_final"] / 100,
-                                      normal_temp_final=0.05, **kw, **hp).f
+                                    **kw).warp
+        tpsn = lambda hp: tj.tpsn_rpm(cloud, cloud, beta_init=hp["beta_final"] / 100,
+                                      normal_temp_final=0.05, **kw, **hp).warp
         for call in (rpm, tpsn):
             fx, jac = jax.jit(jax.vmap(lambda hp: (lambda f: (f(x), f.jacobian(x)))(call(hp))))(
                 hyper)

@@ -42,9 +42,9 @@ def test_batched_pipeline_equals_the_stages_run_one_by_one(demos):
         for k in range(d["poses"].shape[0]):
             reg = tj.tps_rpm_bij(d["clouds"][k], d["test_cloud"], n_iter=8)
             np.testing.assert_allclose(res.registration_cost[k], reg.total_cost, rtol=1e-9)
-            warped = tj.warp_poses(reg.f, d["poses"][k])
+            warped = tj.warp_poses(reg.warp, d["poses"][k])
             np.testing.assert_allclose(res.warped_poses[k], warped, atol=1e-9)
-            forces = tj.warp_vectors(reg.f, d["poses"][k][:, :3, 3], d["forces"][k])
+            forces = tj.warp_vectors(reg.warp, d["poses"][k][:, :3, 3], d["forces"][k])
             np.testing.assert_allclose(res.aligned_forces[k], np.asarray(forces)[res.alignment[k]],
                                        atol=1e-8)
 
