@@ -10,7 +10,9 @@ from tpsn_jax import clouds, datasets
 
 FUNCTIONS = {
     "register": tj.register,
+    "tps_rpm_bij": tj.tps_rpm_bij,
     "fit_tps": tj.fit_tps,
+    "fit_tpsn": tj.fit_tpsn,
     "dtw": tj.dtw,
     "clouds.bucket_size": clouds.bucket_size,
     "datasets.perturbed_copy": datasets.perturbed_copy,
