@@ -1,4 +1,4 @@
-"""The public boundary over :func:`solve`: validation once, padding to size buckets, one ``jit``."""
+"""``register``: the public boundary over :func:`solve` (validation once, size buckets, one ``jit``)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,15 @@ import functools
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from tpsn_jax._src import clouds, normal_anneal, validate
+from tpsn_jax._src import clouds, large, normal_anneal, validate
 from tpsn_jax._src.cloud import Cloud
 from tpsn_jax._src.config import KNOWN_CORRESPONDENCE, NORMAL_METHODS, Config, Params
-from tpsn_jax._src.register import Registration, _check_extent, _check_matched, _pad_cloud
-from tpsn_jax._src.solve import solve, solve_batch
+from tpsn_jax._src.register import (Registration, _check_extent, _check_matched, _pad_cloud,
+                                    denormalize)
+from tpsn_jax._src.solve import BATCH_AXES, solve, solve_batch
 
 BATCHES = (None, "sources", "targets", "pairs", "product")
 _CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
@@ -79,7 +81,7 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
         label = name
     pts = validate.cloud(points, label)
     n, d = pts.shape
-    mask = validate.mask(None if mask is None else np.asarray(mask), n, f"{name}.mask")
+    mask = _host_mask(mask, n, f"{name}.mask")
     if normals is None:
         if normals_needed:
             raise ValueError(f"this method needs normals on {name}: pass "
@@ -90,10 +92,25 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     if sites.shape[1] != d:
         raise ValueError(f"{name}.sites must be (k, {d}), got {tuple(sites.shape)}")
     normals = validate.directions(normals, sites.shape, pts.dtype, f"{name}.normals")
-    normal_mask = validate.mask(None if normal_mask is None else np.asarray(normal_mask),
-                                sites.shape[0], f"{name}.normal_mask", allow_all_false=True)
+    normal_mask = _host_mask(normal_mask, sites.shape[0], f"{name}.normal_mask",
+                             allow_all_false=True)
     return Cloud(np.asarray(pts), np.asarray(mask), np.asarray(sites), np.asarray(normals),
                  np.asarray(normal_mask))
+
+
+def _host_mask(value, n: int, name: str, allow_all_false: bool = False) -> np.ndarray:
+    """An ``(n,)`` boolean NumPy mask (None: all True); the checks of ``validate.mask``."""
+    if value is None:
+        return np.ones(n, bool)
+    arr = np.asarray(validate._as_array(value, name))
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {tuple(arr.shape)}")
+    if not (arr.dtype == np.bool_ or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be boolean, got dtype {arr.dtype}")
+    arr = arr.astype(bool)
+    if not allow_all_false and n > 0 and not arr.any():
+        raise ValueError(f"{name} is all False: at least one point must be kept")
+    return arr
 
 
 def _pad_mask(mask, size):
@@ -111,13 +128,18 @@ def _padded(cloud: Cloud, n_size: int, k_size: Optional[int], dtype) -> Cloud:
                  _pad_mask(cloud.normal_mask, k_size))
 
 
-def _size(count, pad, buckets):
-    return clouds.bucket_size(int(count), buckets) if pad else int(count)
+def _size(count, pad, buckets, source=False):
+    """The padded size: ``buckets``, else the source's finer buckets or the target's."""
+    if not pad:
+        return int(count)
+    if source and buckets is None:
+        return clouds.source_bucket_size(int(count))
+    return clouds.bucket_size(int(count), buckets)
 
 
-def _stack(items: list, pad: bool, buckets, dtype) -> Cloud:
+def _stack(items: list, pad: bool, buckets, dtype, source: bool = False) -> Cloud:
     """One cloud with a leading batch axis: every item padded to one size."""
-    n_size = _size(max(c.points.shape[0] for c in items), pad, buckets)
+    n_size = _size(max(c.points.shape[0] for c in items), pad, buckets, source)
     k_size = None
     if items[0].normals is not None:
         k_size = _size(max(c.sites.shape[0] for c in items), pad, buckets)
@@ -149,9 +171,107 @@ def _run(source, target, config, params, log_prior, batch):
     return solve_batch(source, target, config, params, batch)
 
 
+@functools.lru_cache(maxsize=64)
+def _pair_solver(config: Config, product: bool = False):
+    """``(source, target, params) -> Registration`` of one pair, or of one source against a
+    batch of targets (``product``); cached, one function per setting."""
+    if product:
+        return lambda s, t, p: jax.vmap(lambda tt: solve(s, tt, config, p))(t)
+    return lambda s, t, p: solve(s, t, config, p)
+
+
+def _run_sharded(source, target, config, params, batch, mesh):
+    """The batch split over ``mesh`` (``"product"``: the sources' axis)."""
+    from tpsn_jax._src import sharding  # noqa: PLC0415 (device meshes only when asked for)
+
+    axes = (0, None, None) if batch == "product" else BATCH_AXES[batch] + (None,)
+    fn = _pair_solver(config, batch == "product")
+    return sharding.sharded_vmap(fn, mesh, in_axes=axes)(source, target, params)
+
+
+def _is_traced(*trees) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for tree in trees
+               for leaf in jax.tree_util.tree_leaves(tree))
+
+
+def _traced_cloud(value, name: str, normals_needed: bool, lead: int) -> Cloud:
+    """A cloud of JAX values inside the caller's transform: shape checks only."""
+    cloud = value if isinstance(value, Cloud) else Cloud.create(value)
+    shape = jnp.shape(cloud.points)
+    if len(shape) != 2 + lead or shape[-1] not in (2, 3):
+        raise ValueError(f"{name} must be {'(b, n, d)' if lead else '(n, d)'} points with d in "
+                         f"{{2, 3}}, got shape {tuple(shape)}")
+    if normals_needed and cloud.normals is None:
+        raise ValueError(f"this method needs normals on {name}: pass "
+                         "tpsn_jax.Cloud.create(points, normals)")
+    return cloud
+
+
+def _register_traced(source, target, config, params, batch, log_prior, overrides, method):
+    """``register`` inside the caller's ``jit``/``vmap``/``grad``: no padding, no host checks."""
+    needs = method in NORMAL_METHODS
+    src = _traced_cloud(source, "source", needs, int(batch in ("sources", "pairs", "product")))
+    tgt = _traced_cloud(target, "target", needs, int(batch in ("targets", "pairs", "product")))
+    if src.points.shape[-1] != tgt.points.shape[-1]:
+        raise ValueError(f"source and target must have the same dimension d, got points of "
+                         f"shape {tuple(src.points.shape)} and {tuple(tgt.points.shape)}")
+    if method in KNOWN_CORRESPONDENCE and src.points.shape[-2] != tgt.points.shape[-2]:
+        raise ValueError(f"method={method!r} needs one target point per source point, got "
+                         f"{src.points.shape[-2]} and {tgt.points.shape[-2]}")
+    dtype = jnp.result_type(src.points.dtype, tgt.points.dtype)
+    config, params = _settings(config, params, overrides, src.points.shape[-1], dtype)
+    if config.max_points is not None:
+        raise TypeError("max_points subsamples on the host: call register() outside jit/vmap/grad")
+    if batch is None:
+        return solve(src, tgt, config, params, log_prior)
+    if log_prior is not None:
+        raise ValueError("log_prior needs one pair (batch=None)")
+    reg = solve_batch(src, tgt, config, params, batch)
+    lead = {"sources": src.points.shape[:1], "targets": tgt.points.shape[:1],
+            "pairs": src.points.shape[:1],
+            "product": src.points.shape[:1] + tgt.points.shape[:1]}[batch]
+    return dataclasses.replace(reg, batch_shape=tuple(int(b) for b in lead))
+
+
+def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dtype):
+    """``max_points``: farthest-point subsets registered, the forward warp refined on the full clouds."""
+    x_rows, y_rows = np.flatnonzero(src.mask), np.flatnonzero(tgt.mask)
+    x, y = np.asarray(src.points)[x_rows], np.asarray(tgt.points)[y_rows]
+    if config.normalize:  # the unit box of the full clouds, so every stage shares its units
+        lo, hi = np.minimum(x.min(0), y.min(0)), np.maximum(x.max(0), y.max(0))
+        centre, side = (lo + hi) / 2.0, float(np.max(hi - lo))
+        side = side if side > 0 else 1.0
+        x, y = (x - centre) / side, (y - centre) / side
+    x, y = x.astype(dtype), y.astype(dtype)
+    x_idx = large.farthest_point_indices(x, config.max_points)
+    y_idx = large.farthest_point_indices(y, config.max_points)
+    inner = config.replace(max_points=None, normalize=False)
+    reg = _run(Cloud(x[x_idx], np.ones(len(x_idx), bool)), Cloud(y[y_idx], np.ones(len(y_idx), bool)),
+               inner, params, None, None)
+    f, g = reg.warp, reg.inverse
+    if config.refine and (len(x_idx) < len(x) or len(y_idx) < len(y)):
+        validate.dense_memory(8.0 * len(x) * len(y) * np.dtype(dtype).itemsize,
+                              f"refine on the full {len(x)} x {len(y)} clouds",
+                              "use refine=0 (the subsets' fit) or voxel_downsample the clouds")
+        for _ in range(config.refine):
+            f = _refit(f, x, y, temp=params.temp_final, bend=params.bend_final,
+                       outlier_prior=params.outlier_prior, outlier_frac=params.outlier_frac,
+                       sinkhorn_iters=config.sinkhorn_iters)
+    if config.normalize:
+        c, sd = jnp.asarray(centre, dtype), jnp.asarray(side, dtype)
+        f = denormalize(f, c, sd)
+        g = None if g is None else denormalize(g, c, sd)
+    return dataclasses.replace(reg, warp=f, inverse=g, source_index=jnp.asarray(x_rows[x_idx]),
+                               target_index=jnp.asarray(y_rows[y_idx]),
+                               normalized=config.normalize)
+
+
+_refit = jax.jit(large.refit_on_full_clouds, static_argnames=("sinkhorn_iters",))
+
+
 def register(source, target, config: Optional[Config] = None, params: Optional[Params] = None,
              *, batch: Optional[str] = None, pad: bool = True, buckets=None, log_prior=None,
-             **overrides) -> Registration:
+             mesh=None, **overrides) -> Registration:
     r"""Registers ``source`` onto ``target``: validation, padding to size buckets, one ``jit``.
 
     Args:
@@ -173,9 +293,33 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
       buckets: explicit bucket sizes.
       log_prior: optional ``(n, m)`` log prior on the correspondences
         (``"tps-rpm"``, ``"tps-rpm-bij"``; one pair only).
+      mesh: a 1-D device mesh (:func:`tpsn_jax.batch_mesh`): a batched call
+        is split across its devices (``"product"``: along the sources), with
+        results equal to the single-device ``vmap``.
       **overrides: any :class:`Config` or :class:`Params` field by name
         (``method="tps-rpm-bij"``, ``n_iter=30``, ``temp_final=1e-3``, ...);
         other names raise ``TypeError``.
+
+    **Units.**  By default (``normalize=True``) both clouds are mapped to the
+    unit box (centre and largest side of their union's bounding box),
+    registered there with every length-valued hyper-parameter in unit-box
+    units, and the warp is rewritten exactly on the original coordinates:
+    metres, millimetres or any 2-D units give the same relative result.
+    ``normalize=False`` runs the method in the caller's units (the lfd
+    defaults are for metres); the expert functions (:func:`~tpsn_jax.tps_rpm`,
+    ...) default to it.  Clouds all at one point raise ``ValueError``; a
+    source and target whose extents differ by more than 20x, or
+    ``normalize=False`` on clouds far from metre scale, warn; so does a
+    result where almost no point found a correspondence.
+
+    **Shapes.**  With ``pad=True`` the clouds (and normal sites) are padded to
+    size buckets with masks (:func:`tpsn_jax.clouds.bucket_size`): a stream
+    of clouds of varying size compiles once per bucket and method; the result
+    equals the unpadded registration up to float rounding (``warp`` keeps the
+    padded centres, with zero weights).  Batched clouds are padded to one
+    size.  Under a JAX transform (traced inputs) nothing is padded or
+    checked by value and :func:`~tpsn_jax.solve` runs in the caller's
+    program.
 
     Returns:
       A :class:`~tpsn_jax.Registration` (batched: leading ``batch_shape`` axes).
@@ -190,6 +334,11 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
         raise ValueError(f"batch must be one of {BATCHES}, got {batch!r}")
     method = (config or Config()).method if "method" not in overrides else (
         Config(method=overrides["method"]).method)
+    if _is_traced(source, target, params, log_prior, list(overrides.values())):
+        if mesh is not None:
+            raise TypeError("mesh= places arrays on devices: call register() outside jit/vmap")
+        return _register_traced(source, target, config, params, batch, log_prior, overrides,
+                                method)
     needs = method in NORMAL_METHODS
     srcs = _as_items(source, "source", batch in ("sources", "pairs", "product"), needs)
     tgts = _as_items(target, "target", batch in ("targets", "pairs", "product"), needs)
@@ -197,26 +346,55 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
         raise ValueError(f"batch='pairs' needs as many sources as targets, got {len(srcs)} and "
                          f"{len(tgts)}")
     d = srcs[0].points.shape[1]
-    for i, c in enumerate(srcs + tgts):
+    labels = ([f"source[{i}]" for i in range(len(srcs))] if len(srcs) > 1 else ["source"]) + (
+        [f"target[{i}]" for i in range(len(tgts))] if len(tgts) > 1 else ["target"])
+    for label, c in zip(labels, srcs + tgts):
         if c.points.shape[1] != d:
-            raise ValueError(f"every cloud must be {d}-D like the first source; cloud {i} is "
-                             f"{c.points.shape[1]}-D")
+            raise ValueError(f"{label} is {c.points.shape[1]}-D but the source is {d}-D: source "
+                             "and target must have the same dimension")
     dtype = np.result_type(*(c.points.dtype for c in srcs + tgts))
     config, params = _settings(config, params, overrides, d, dtype)
+    if config.fused:
+        dtype = np.dtype(np.float32)  # the kernels compute in float32
+        params = jax.tree.map(lambda a: jnp.asarray(a, dtype), params)
+        if log_prior is not None:
+            raise ValueError("log_prior is not supported with fused=True")
+        for c in srcs + tgts:
+            if c.points.shape[0] > 256:
+                raise ValueError(f"fused=True handles clouds of at most 256 points, got "
+                                 f"{c.points.shape[0]}")
+    if config.max_points is not None and (batch is not None or log_prior is not None):
+        raise ValueError("max_points registers one pair (batch=None) without log_prior")
+    if mesh is not None and batch is None:
+        raise ValueError("mesh= splits a batch over devices: pass batch='sources', 'targets', "
+                         "'pairs' or 'product'")
     if method in KNOWN_CORRESPONDENCE:
         for s, t in zip(srcs, tgts if len(tgts) == len(srcs) else tgts * len(srcs)):
             if s.points.shape[0] != t.points.shape[0]:
                 raise ValueError(f"method={method!r} needs one target point per source point, "
                                  f"got {s.points.shape[0]} and {t.points.shape[0]}")
     for s in srcs:  # against the first target: a units mix-up shows on any pair
-        _check_extent(method, s.points, tgts[0].points, config.unit_box)
+        _check_extent(method, s.points, tgts[0].points, config.normalize)
     if log_prior is not None:
         if batch is not None or method not in ("tps-rpm", "tps-rpm-bij"):
             raise ValueError("log_prior needs one pair and method 'tps-rpm' or 'tps-rpm-bij'")
         log_prior = np.asarray(validate.log_prior(log_prior, srcs[0].points.shape[0],
                                                   tgts[0].points.shape[0], dtype))
+    if config.max_points is not None:
+        return _register_subsets(srcs[0], tgts[0], config, params, dtype)
+    if method in KNOWN_CORRESPONDENCE:
+        pad = False  # one target row per source row: a single solve, nothing to bucket
+    if method not in KNOWN_CORRESPONDENCE:  # dense (n, m) blocks and two bordered systems
+        n_max = max(c.points.shape[0] for c in srcs)
+        m_max = max(c.points.shape[0] for c in tgts)
+        validate.dense_memory(
+            np.dtype(dtype).itemsize * (8.0 * n_max * m_max + 4.0 * (n_max + d + 1) ** 2
+                                        + 4.0 * (m_max + d + 1) ** 2),
+            f"registering {n_max} onto {m_max} points",
+            "use max_points (farthest-point subsets, method 'tps-rpm-bij') or "
+            "tpsn_jax.clouds.voxel_downsample the clouds first")
     if batch is None:
-        src = _stack(srcs, pad, buckets, dtype)
+        src = _stack(srcs, pad, buckets, dtype, source=True)
         tgt = _stack(tgts, pad, buckets, dtype)
         src, tgt = jax.tree.map(lambda a: a[0], src), jax.tree.map(lambda a: a[0], tgt)
         if log_prior is not None:
@@ -224,24 +402,47 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
             lp[:log_prior.shape[0], :log_prior.shape[1]] = log_prior
             log_prior = lp
     else:
-        src = _stack(srcs, pad, buckets, dtype)
+        src = _stack(srcs, pad, buckets, dtype, source=True)
         tgt = _stack(tgts, pad, buckets, dtype)
         if len(srcs) == 1 and batch == "targets":
             src = jax.tree.map(lambda a: a[0], src)
         if len(tgts) == 1 and batch == "sources":
             tgt = jax.tree.map(lambda a: a[0], tgt)
-    reg = _run(src, tgt, config, params, log_prior, batch)
+    if mesh is not None:
+        reg = _run_sharded(src, tgt, config, params, batch, mesh)
+    else:
+        reg = _run(src, tgt, config, params, log_prior, batch)
     if batch is None:
         n, m = srcs[0].points.shape[0], tgts[0].points.shape[0]
         k = None if srcs[0].sites is None else srcs[0].sites.shape[0]
         l = None if tgts[0].sites is None else tgts[0].sites.shape[0]
-        ncorr = reg.normal_correspondence
-        if ncorr is not None:
-            ncorr = ncorr[:k, :(k if method == "tpsn" else l)]
-        reg = dataclasses.replace(reg, correspondence=reg.correspondence[:n, :m],
-                                  normal_correspondence=ncorr, source_mask=reg.source_mask[:n])
-        _check_matched(reg, n, m)
+        reg = _trim(reg, n, m, k, l, method)
+        _check_matched(reg, int(srcs[0].mask.sum()), int(tgts[0].mask.sum()))
         return reg
     shape = {"sources": (len(srcs),), "targets": (len(tgts),), "pairs": (len(srcs),),
              "product": (len(srcs), len(tgts))}[batch]
-    return dataclasses.replace(reg, batch_shape=shape)
+    reg = dataclasses.replace(reg, batch_shape=shape)
+    if batch == "sources":  # the one target's padding columns go (the sources share one size)
+        reg = _trim(reg, None, tgts[0].points.shape[0], None,
+                    None if tgts[0].sites is None else tgts[0].sites.shape[0], method)
+    elif batch == "targets":
+        reg = _trim(reg, srcs[0].points.shape[0], None,
+                    None if srcs[0].sites is None else srcs[0].sites.shape[0], None, method)
+    return reg
+
+
+def _trim(reg: Registration, n, m, k, l, method) -> Registration:
+    """A batched result with the unbatched side's padding rows (``n``, ``k``) or columns
+    (``m``, ``l``) removed (None keeps that side)."""
+    # sliced on the host: a new size inside a compiled bucket compiles nothing
+    cut = lambda a, r, c: jnp.asarray(np.asarray(a)[..., :r, :c])  # noqa: E731
+    corr = cut(reg.correspondence, n, m)
+    ncorr = reg.normal_correspondence
+    if ncorr is not None:
+        if method == "tpsn":  # one target normal per source normal
+            k = k if k is not None else l
+            l = k
+        ncorr = cut(ncorr, k, l)
+    mask = reg.source_mask if n is None else jnp.asarray(np.asarray(reg.source_mask)[..., :n])
+    return dataclasses.replace(reg, correspondence=corr, normal_correspondence=ncorr,
+                               source_mask=mask)
