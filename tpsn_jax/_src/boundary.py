@@ -222,11 +222,13 @@ def _register_traced(source, target, config, params, batch, log_prior, overrides
     config, params = _settings(config, params, overrides, src.points.shape[-1], dtype)
     if config.max_points is not None:
         raise TypeError("max_points subsamples on the host: call register() outside jit/vmap/grad")
+    # through the jitted core: inlined under the caller's jit, one cached program under an
+    # eager grad or vmap (instead of op-by-op dispatch)
     if batch is None:
-        return solve(src, tgt, config, params, log_prior)
+        return _run(src, tgt, config, params, log_prior, None)
     if log_prior is not None:
         raise ValueError("log_prior needs one pair (batch=None)")
-    reg = solve_batch(src, tgt, config, params, batch)
+    reg = _run(src, tgt, config, params, None, batch)
     lead = {"sources": src.points.shape[:1], "targets": tgt.points.shape[:1],
             "pairs": src.points.shape[:1],
             "product": src.points.shape[:1] + tgt.points.shape[:1]}[batch]
