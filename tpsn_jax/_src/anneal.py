@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from tpsn_jax._src import annealing, kernels, tps, validate
+from tpsn_jax._src.config import _COMMON, Config
 from tpsn_jax._src.linalg import loglinspace, masked_extent, masked_median, mm
 
 
@@ -580,8 +581,10 @@ def denormalize_box(f: tps.ThinPlateSpline, centre, side) -> tps.ThinPlateSpline
     return denormalize_spline(f, centre, side)
 
 
-# the rigid first stage's defaults (Config.rigid_stage, Params.rigid_temp_*), for internal callers
-RIGID_DEFAULTS = dict(rigid_iter=20, rigid_temp_init=0.1, rigid_temp_end=1.0, rigid_select=True)
+# the rigid first stage's defaults, read from Config / Params (written once there)
+RIGID_DEFAULTS = dict(rigid_iter=Config().rigid_stage[0], rigid_select=Config().rigid_stage[1],
+                      rigid_temp_init=_COMMON["rigid_temp_init"],
+                      rigid_temp_end=_COMMON["rigid_temp_end"])
 
 
 def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_final, temp_init,

@@ -95,11 +95,10 @@ def _weighted_tpsn_rpm(source, target, grad_mode, normal_weights, kw):
     import tpsn_jax as tj
     from tpsn_jax._src import normal_anneal, solve
 
-    fields = {f for f in tj.Config.__dataclass_fields__}
-    config = tj.Config(method="tpsn-rpm", normalize=False, grad_mode=grad_mode,
-                       **{k: v for k, v in kw.items() if k in fields})
-    params = tj.Params.default("tpsn-rpm", source.dim, source.points.dtype).replace(
-        **{k: v for k, v in kw.items() if k not in fields})
+    from tpsn_jax._src.boundary import _settings
+
+    config, params = _settings(tj.Config(method="tpsn-rpm", normalize=False, grad_mode=grad_mode),
+                               None, kw, source.dim, source.points.dtype)
     weights = jnp.asarray(normal_weights, source.points.dtype)
     if weights.shape != source.sites.shape[:1]:
         raise ValueError(f"normal_weights must be ({source.sites.shape[0]},), got {weights.shape}")
