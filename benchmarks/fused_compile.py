@@ -1,0 +1,186 @@
+"""Compile time and run time of the fused Pallas kernels per block size: one table and a JSON file.
+
+Usage::
+
+    python -m benchmarks.fused_compile [--n 150] [--configs 256x8,128x4,...]
+                                       [--programs estep,uniform,exact] [--timeout 90]
+                                       [--budget 420] [--out FILE]
+
+Each (program, tile, warps) is compiled and timed in its own subprocess with a
+wall-clock limit, so a program whose compile does not finish is recorded as
+"> limit" and the next one runs.  Programs, one registration pair of ``N``
+points (the scene of ``benchmarks/run.py``, lfd defaults, float32):
+
+* ``estep``: one fused E-step kernel (:func:`tpsn_jax._src.fused.estep_fused`,
+  exact-weight targets, 10 Sinkhorn sweeps), alone and ``vmap``-ed over 148 pairs;
+* ``uniform``: the whole uniform-weight anneal in one kernel (20 iterations);
+* ``exact``: the exact-weight registration, fused E-steps and the XLA LU solves.
+
+The pure-JAX ``tps_rpm_bij`` of the same pair is timed in the same run.  Off a GPU
+the kernels run in Pallas interpret mode: only a check of the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+DEFAULT_CONFIGS = "256x8,256x16,128x4,128x8,64x4,32x4"
+
+
+def _median_ms(fn, args, repeat):
+    import jax
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+
+
+def _compile_and_time(fn, args, repeat):
+    import jax
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    med, low = _median_ms(compiled, args, repeat)
+    return dict(compile_s=compile_s, median_ms=med, min_ms=low)
+
+
+def one(program, tile, warps, n, repeat):
+    """Compile and time one program in this process; returns a row."""
+    import jax
+    import jax.numpy as jnp
+    import tpsn_jax as tj
+    from tpsn_jax._src import fused
+    from tpsn_jax._src.solve import _rpm_params
+    from benchmarks.run import scene
+
+    gpu = jax.devices()[0].platform != "cpu"
+    x, y, _ = scene(n)
+    x32, y32 = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
+    mx, my = jnp.ones(len(x), bool), jnp.ones(len(y), bool)
+    row = dict(program=program, tile=tile, warps=warps, n=len(x), m=len(y),
+               device=str(jax.devices()[0]), jax=jax.__version__, interpret=not gpu)
+    if program == "pure":
+        src, tgt = tj.Cloud.create(x32), tj.Cloud.create(y32)
+        row.update(_compile_and_time(lambda a, b: tj.tps_rpm_bij(a, b).total_cost,
+                                     (src, tgt), repeat))
+        return row
+    cfg = fused.FusedConfig(tile=tile, num_warps=warps, interpret=not gpu)
+    if program == "estep":
+        def estep(x_nd, y_md, fx_nd, gy_md):
+            return fused.estep_fused(x_nd, y_md, fx_nd, gy_md, mx, my, 1e-3, 0.1, 0.01,
+                                     sinkhorn_iters=10, config=cfg)[:5]
+        fx = x32 * 1.01
+        row.update(_compile_and_time(estep, (x32, y32, fx, y32), repeat))
+        k = 148
+        xs = jnp.broadcast_to(x32, (k,) + x32.shape) * (1.0 + 1e-3 * jnp.arange(k))[:, None,
+                                                                                   None]
+        batched = jax.vmap(estep, in_axes=(0, None, 0, None))
+        b = _compile_and_time(batched, (xs, y32, xs, y32), max(3, repeat // 4))
+        row.update(batch=k, batch_compile_s=b["compile_s"], batch_median_ms=b["median_ms"],
+                   batch_estep_per_s=k / (b["median_ms"] * 1e-3))
+        return row
+    params = _rpm_params(tj.Params.default("tps-rpm-bij", 3, jnp.float32))
+    config = tj.Config(method="tps-rpm-bij", normalize=False)
+    counts = dict(n_iter=config.iterations, em_iter=config.em_iter,
+                  sinkhorn_iters=config.sinkhorn_iters)
+
+    def reg(x_nd, y_md):
+        res = fused.tps_rpm_bij_fused_core(x_nd, y_md, mx, my, params,
+                                           uniform_weights=program == "uniform", config=cfg,
+                                           **counts)
+        return res.total_cost, res.f.w_nd
+    row.update(_compile_and_time(reg, (x32, y32), repeat))
+    return row
+
+
+def run_all(programs, configs, n, repeat, timeout, budget, log=print):
+    rows = []
+    start = time.perf_counter()
+    jobs = [("pure", 0, 0)] + [(p, t, w) for p in programs for t, w in configs]
+    for program, tile, warps in jobs:
+        left = budget - (time.perf_counter() - start)
+        if left < 10:
+            rows.append(dict(program=program, tile=tile, warps=warps, skipped="budget"))
+            continue
+        limit = min(timeout, left)
+        cmd = [sys.executable, "-m", "benchmarks.fused_compile", "--one", program, str(tile),
+               str(warps), "--n", str(n), "--repeat", str(repeat)]
+        t0 = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=limit)
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+            if proc.returncode == 0 and lines:
+                row = json.loads(lines[-1])
+            else:
+                row = dict(program=program, tile=tile, warps=warps,
+                           error=(proc.stderr or proc.stdout)[-800:])
+        except subprocess.TimeoutExpired:
+            row = dict(program=program, tile=tile, warps=warps, timeout_s=limit)
+        row["wall_s"] = time.perf_counter() - t0
+        rows.append(row)
+        log(json.dumps({k: v for k, v in row.items() if k != "error"})
+            + (f" error: {row['error'][-300:]}" if "error" in row else ""))
+    return rows
+
+
+def print_table(rows):
+    print("\n| program | tile x warps | compile s | median ms | min ms | 148-pair batch: "
+          "compile s / median ms / E-steps per s |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        cfg = "-" if r["program"] == "pure" else f"{r['tile']}x{r['warps']}"
+        if "timeout_s" in r:
+            print(f"| {r['program']} | {cfg} | > {r['timeout_s']:.0f} (not finished) | - | - | - |")
+        elif "skipped" in r:
+            print(f"| {r['program']} | {cfg} | skipped ({r['skipped']}) | - | - | - |")
+        elif "error" in r:
+            print(f"| {r['program']} | {cfg} | error: {r['error'][-120:]!r} | - | - | - |")
+        else:
+            b = (f"{r['batch_compile_s']:.1f} / {r['batch_median_ms']:.3f} / "
+                 f"{r['batch_estep_per_s']:,.0f}" if "batch" in r else "-")
+            print(f"| {r['program']} | {cfg} | {r['compile_s']:.2f} | {r['median_ms']:.3f} | "
+                  f"{r['min_ms']:.3f} | {b} |")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--one", nargs=3, metavar=("PROGRAM", "TILE", "WARPS"), default=None,
+                        help=argparse.SUPPRESS)
+    parser.add_argument("--n", type=int, default=150)
+    parser.add_argument("--repeat", type=int, default=20)
+    parser.add_argument("--configs", default=DEFAULT_CONFIGS, help="tile x warps, comma-separated")
+    parser.add_argument("--programs", default="estep,uniform,exact")
+    parser.add_argument("--timeout", type=float, default=90.0, help="seconds per program")
+    parser.add_argument("--budget", type=float, default=420.0, help="seconds for the whole run")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    if args.one:
+        program, tile, warps = args.one
+        print(json.dumps(one(program, int(tile), int(warps), args.n, args.repeat)), flush=True)
+        return
+    configs = [tuple(int(v) for v in c.lower().split("x")) for c in args.configs.split(",")]
+    rows = run_all(args.programs.split(","), configs, args.n, args.repeat, args.timeout,
+                   args.budget)
+    print_table(rows)
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                   "fused", "compile_cpu.json")
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    tmp = out + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(dict(rows=rows, n=args.n), fh, indent=2)
+    os.replace(tmp, out)
+    print("wrote", out)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
