@@ -78,15 +78,18 @@ def _numpy_estep(x, y, fx, gy, xm, ym, temp, prior, frac, iters, uniform):
     return out + [corr]
 
 
-@pytest.mark.parametrize("uniform", [False, True])
-def test_estep_matches_float64_numpy_on_padded_masked_pairs(rng, uniform):
+@pytest.mark.parametrize("uniform,tile", [(False, 8), (True, 8), (False, 32)])
+def test_estep_matches_float64_numpy_on_padded_masked_pairs(rng, uniform, tile):
+    """``tile`` 8: loops over 3 x 3 blocks through device-memory scratch; 32: one block held
+    in registers."""
     x, y, xm, ym = _pair(rng, 19, 13, 4, 6)
     fx = x * 1.02 + 0.01
     gy = y * 0.98 - 0.01
     temp, prior, frac = 2e-3, 0.1, 1e-2
     targ_f, wt_f, targ_g, wt_g, err, corr = jax.jit(
         lambda *a: fused.estep_fused(*a, temp, prior, frac, sinkhorn_iters=8,
-                                     uniform_weights=uniform, with_corr=True, config=CFG)
+                                     uniform_weights=uniform, with_corr=True,
+                                     config=dataclasses.replace(CFG, tile=tile))
     )(x, y, fx, gy, xm, ym)
     rt_f, rw_f, rt_g, rw_g, rcorr = _numpy_estep(x, y, fx, gy, xm, ym, temp, prior, frac, 8,
                                                  uniform)
@@ -110,9 +113,12 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
     warped points of both directions, at 5e-5 of the cloud extent (summation
     order differs between the two float32 paths and each iteration's refit
     amplifies it; the pure-JAX path's own float32-vs-float64 error is
-    3.7e-5 of the extent at N = 150).
+    3.7e-5 of the extent at N = 150).  Correspondences are checked to 5e-5
+    absolute: on these small pairs the pure-JAX float32 path's own error
+    against its float64 run reaches 1.3e-4 (uniform weights, ``em_iter`` 2),
+    and the two float32 paths sum in different orders.
     """
-    _close(res.corr, ref.corr, rtol, 1e-5, f"{what}: corr")
+    _close(res.corr, ref.corr, rtol, 5e-5, f"{what}: corr")
     for name, mask in zip(("f", "g"), masks):
         a, b = getattr(res, name), getattr(ref, name)
         _close(a.w_nd, b.w_nd, 0.0, 1e-3 * max(1e-3, float(jnp.max(jnp.abs(b.w_nd)))),
@@ -126,16 +132,19 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
     _close(res.trace.temp, ref.trace.temp, 1e-6, 0.0, f"{what}: trace temp")
 
 
-@pytest.mark.parametrize("uniform", [False, True])
-@pytest.mark.parametrize("sizes", [(19, 13, 4, 6), (11, 17, 0, 3)])
-def test_fused_core_equals_pure_jax_loop(rng, uniform, sizes):
-    """Both directions, n > m and n < m, padded and not, exact and uniform M-steps."""
+@pytest.mark.parametrize("uniform,sizes,tile", [
+    (False, (19, 13, 4, 6), 8), (True, (19, 13, 4, 6), 8), (False, (11, 17, 0, 3), 8),
+    (True, (11, 17, 0, 3), 8), (True, (19, 13, 4, 6), 32)])
+def test_fused_core_equals_pure_jax_loop(rng, uniform, sizes, tile):
+    """Both directions, n > m and n < m, padded and not, exact and uniform M-steps; tiled
+    (``tile`` 8) and one register-held block (32)."""
     x, y, xm, ym = _pair(rng, *sizes)
+    cfg = dataclasses.replace(CFG, tile=tile)
     params, counts = _params(n_iter=3, em_iter=2 if uniform else 1)
 
     def run_fused(x, y, xm, ym):
         return fused.tps_rpm_bij_fused_core(x, y, xm, ym, params, uniform_weights=uniform,
-                                            config=CFG, **counts)
+                                            config=cfg, **counts)
 
     def run_ref(x, y, xm, ym):
         return anneal.tps_rpm_core(x, y, xm, ym, params, None, bidirectional=True,

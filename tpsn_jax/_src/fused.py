@@ -146,19 +146,64 @@ def _pad_m(a_nm, rows: int, cols: int):
     return jnp.pad(a_nm.astype(_F32), ((0, rows - a_nm.shape[0]), (0, cols - a_nm.shape[1])))
 
 
-# ---- code that runs inside the kernels: Python lists of blocks, unrolled -------------------
+# ---- code that runs inside the kernels: loops over tiles -----------------------------------
 
-def _iota(tile: int, offset: int):
+class _Layout(NamedTuple):
+    """Static shapes of one pair inside a kernel.
+
+    ``n``, ``m``: cloud lengths (the outlier row and column sit at indices
+    ``n`` and ``m``); ``rows``, ``cols``: their tile-padded lengths (``n + 1``,
+    ``m + 1`` rounded up); ``barrier``: synchronise the program's threads
+    between phases that pass data through device memory (off in interpret
+    mode, where the program runs sequentially).
+    """
+
+    n: int
+    m: int
+    d: int
+    tile: int
+    rows: int
+    cols: int
+    barrier: bool
+
+    @property
+    def n_rows(self):
+        return self.rows // self.tile
+
+    @property
+    def n_cols(self):
+        return self.cols // self.tile
+
+
+def _blk(i, tile):
+    """The ``i``-th ``tile``-long slice (``i`` a Python or traced int)."""
+    if isinstance(i, int):
+        return pl.ds(i * tile, tile)
+    return pl.ds(pl.multiple_of(i * tile, tile), tile)
+
+
+def _loop(count, body, init):
+    """``fori_loop(0, count, body, init)``; a single iteration runs inline (static index 0)."""
+    if count == 1:
+        return body(0, init)
+    return jax.lax.fori_loop(0, count, body, init)
+
+
+def _each(count, body):
+    """``body(i)`` for ``i < count``, for its side effects on refs."""
+    def step(i, carry):
+        body(i)
+        return carry
+    _loop(count, step, 0)
+
+
+def _sync(lay: _Layout):
+    if lay.barrier:
+        _pltriton.debug_barrier()
+
+
+def _iota(tile: int, offset):
     return offset + jax.lax.broadcasted_iota(jnp.int32, (tile,), 0)
-
-
-def _load_vectors(ref, rows: int, d: int, tile: int):
-    """``[[ref[a, block r] for a in range(d)] for r in blocks]`` of a ``(d, rows)`` ref."""
-    return [[ref[a, pl.ds(r * tile, tile)] for a in range(d)] for r in range(rows // tile)]
-
-
-def _load_vector(ref, rows: int, tile: int):
-    return [ref[pl.ds(r * tile, tile)] for r in range(rows // tile)]
 
 
 def _safe_div(num, den, ok):
@@ -166,209 +211,266 @@ def _safe_div(num, den, ok):
     return jnp.where(ok, num / jnp.where(ok, den, jnp.ones_like(den)), jnp.zeros_like(num))
 
 
-def _rowsum(blocks):
-    """``sum_c blocks[c].sum(axis=1)`` for one block row."""
-    acc = jnp.sum(blocks[0], axis=1)
-    for b in blocks[1:]:
-        acc = acc + jnp.sum(b, axis=1)
-    return acc
+def _zeros(tile):
+    return jnp.zeros((tile,), _F32)
 
 
-def _colsum(blocks):
-    acc = jnp.sum(blocks[0], axis=0)
-    for b in blocks[1:]:
-        acc = acc + jnp.sum(b, axis=0)
-    return acc
+def _vsum(ref, count, tile):
+    """Sum of a tile-padded vector ref."""
+    return _loop(count, lambda i, acc: acc + jnp.sum(ref[_blk(i, tile)]),
+                 jnp.zeros((), _F32))
 
 
-class _EStep(NamedTuple):
-    k: list  # [r][c] exp-domain Sinkhorn blocks
-    rho: list  # [r] row scalings
-    gam: list  # [c] column scalings
-    col_error: jax.Array
+class _Pair(NamedTuple):
+    """Refs of one pair (transposed ``(d, rows)`` points, float masks) and its constants."""
+
+    lay: _Layout
+    x: object
+    fx: object
+    xm: object
+    y: object
+    gy: object
+    ym: object
+
+    def pts(self, ref, i):
+        return [ref[a, _blk(i, self.lay.tile)] for a in range(self.lay.d)]
+
+    def rows(self, r):
+        """(inlier, outlier, valid) flags of source block ``r``."""
+        rid = _iota(self.lay.tile, r * self.lay.tile)
+        inl = (rid < self.lay.n) & (self.xm[_blk(r, self.lay.tile)] > 0)
+        out = rid == self.lay.n
+        return inl, out, inl | out
+
+    def cols(self, c):
+        cid = _iota(self.lay.tile, c * self.lay.tile)
+        inl = (cid < self.lay.m) & (self.ym[_blk(c, self.lay.tile)] > 0)
+        out = cid == self.lay.m
+        return inl, out, inl | out
 
 
-def _estep_blocks(xs, fxs, xms, ys, gys, yms, *, n, m, tile, temp, prior, frac, sinkhorn_iters):
-    """Logits and outlier Sinkhorn of one pair on blocks (see the module docstring).
+class _Sinkhorn(NamedTuple):
+    """Scratch refs of the balanced matrix: ``K`` blocks, row/column scalings, column logs."""
 
-    ``xs[r][a]``: ``(tile,)`` coordinate ``a`` of source block ``r``; ``fxs``
-    the same of ``f(x)``; ``xms[r]`` float masks; ``ys``/``gys``/``yms`` the
-    target side.  ``n``, ``m`` (static) are the padded cloud lengths: the
-    outlier row and column sit at indices ``n`` and ``m``.
+    k: object
+    rho: object
+    gam: object
+    log_c: object
+
+
+def _estep(p: _Pair, s: _Sinkhorn, *, temp, prior, frac, sinkhorn_iters):
+    """Logits and outlier Sinkhorn of one pair (see the module docstring).
+
+    Writes the exp-domain matrix to ``s.k`` (or keeps its single block in
+    registers), the scalings to ``s.rho`` / ``s.gam``; returns
+    ``(k_block, col_error)`` where ``k_block(r, c)`` reads block ``(r, c)``.
     """
-    n_rows, n_cols, d = len(xs), len(ys), len(xs[0])
+    lay = p.lay
+    t, d = lay.tile, lay.d
     neg_inf = jnp.full((), -jnp.inf, _F32)
-    nv = sum(jnp.sum(v) for v in xms)
-    mv = sum(jnp.sum(v) for v in yms)
-    rid = [_iota(tile, r * tile) for r in range(n_rows)]
-    cid = [_iota(tile, c * tile) for c in range(n_cols)]
-    row_in = [(rid[r] < n) & (xms[r] > 0) for r in range(n_rows)]
-    row_out = [rid[r] == n for r in range(n_rows)]
-    row_ok = [row_in[r] | row_out[r] for r in range(n_rows)]
-    col_in = [(cid[c] < m) & (yms[c] > 0) for c in range(n_cols)]
-    col_out = [cid[c] == m for c in range(n_cols)]
-    col_ok = [col_in[c] | col_out[c] for c in range(n_cols)]
+    nv = _vsum(p.xm, lay.n_rows, t)
+    mv = _vsum(p.ym, lay.n_cols, t)
     denom = 2.0 * temp * (1.0 / nv + 1.0 / mv)
     log_prior = jnp.log(prior)
     log_corner = 0.5 * (jnp.log(nv * prior) + jnp.log(mv * prior))
 
-    # log-domain matrix, blockwise
-    logp = []
-    for r in range(n_rows):
-        ri, ro = row_in[r][:, None], row_out[r][:, None]
-        line = []
-        for c in range(n_cols):
-            ci, co = col_in[c][None, :], col_out[c][None, :]
-            fwd = (fxs[r][0][:, None] - ys[c][0][None, :]) ** 2
-            inv = (xs[r][0][:, None] - gys[c][0][None, :]) ** 2
-            for a in range(1, d):
-                fwd = fwd + (fxs[r][a][:, None] - ys[c][a][None, :]) ** 2
-                inv = inv + (xs[r][a][:, None] - gys[c][a][None, :]) ** 2
-            logit = -(fwd / nv + inv / mv) / denom
-            val = jnp.where(ri & ci, logit, neg_inf)
-            val = jnp.where(ri & co, log_prior, val)
-            val = jnp.where(ro & ci, log_prior, val)
-            val = jnp.where(ro & co, log_corner, val)
-            line.append(val)
-        logp.append(line)
+    def logit(r, c):
+        ri, ro, _ = p.rows(r)
+        ci, co, _ = p.cols(c)
+        xs, fxs, ys, gys = p.pts(p.x, r), p.pts(p.fx, r), p.pts(p.y, c), p.pts(p.gy, c)
+        fwd = (fxs[0][:, None] - ys[0][None, :]) ** 2
+        inv = (xs[0][:, None] - gys[0][None, :]) ** 2
+        for a in range(1, d):
+            fwd = fwd + (fxs[a][:, None] - ys[a][None, :]) ** 2
+            inv = inv + (xs[a][:, None] - gys[a][None, :]) ** 2
+        val = jnp.where(ri[:, None] & ci[None, :], -(fwd / nv + inv / mv) / denom, neg_inf)
+        val = jnp.where(ri[:, None] & co[None, :], log_prior, val)
+        val = jnp.where(ro[:, None] & ci[None, :], log_prior, val)
+        return jnp.where(ro[:, None] & co[None, :], log_corner, val)
 
-    # first column update from unit row scalings, in the log domain
-    log_c = []
-    for c in range(n_cols):
-        cmax = jnp.max(logp[0][c], axis=0)
-        for r in range(1, n_rows):
-            cmax = jnp.maximum(cmax, jnp.max(logp[r][c], axis=0))
-        cmax = jnp.where(col_ok[c], cmax, jnp.zeros_like(cmax))
-        s = jnp.sum(jnp.exp(logp[0][c] - cmax[None, :]), axis=0)
-        for r in range(1, n_rows):
-            s = s + jnp.sum(jnp.exp(logp[r][c] - cmax[None, :]), axis=0)
-        log_b = jnp.where(col_out[c], jnp.log(nv * frac), jnp.zeros_like(cmax))
-        lse = cmax + jnp.log(jnp.where(col_ok[c], s, jnp.ones_like(s)))
-        log_c.append(jnp.where(col_ok[c], log_b - lse, neg_inf))
+    def a_r(r):
+        ri, ro, _ = p.rows(r)
+        return jnp.where(ri, 1.0, jnp.where(ro, mv * frac, 0.0)).astype(_F32)
+
+    def b_c(c):
+        ci, co, _ = p.cols(c)
+        return jnp.where(ci, 1.0, jnp.where(co, nv * frac, 0.0)).astype(_F32)
+
+    # first column update from unit row scalings, in the log domain (online log-sum-exp)
+    def column_log(c):
+        _, co, cok = p.cols(c)
+
+        def over_rows(r, carry):
+            top, acc = carry
+            blk = logit(r, c)
+            new = jnp.maximum(top, jnp.max(blk, axis=0))
+            shift = jnp.where(new == -jnp.inf, 0.0, new)
+            acc = acc * jnp.exp(top - shift) + jnp.sum(jnp.exp(blk - shift[None, :]), axis=0)
+            return new, acc
+
+        top, acc = _loop(lay.n_rows, over_rows, (jnp.full((t,), -jnp.inf, _F32), _zeros(t)))
+        shift = jnp.where(top == -jnp.inf, 0.0, top)
+        lse = shift + jnp.log(jnp.where(cok, acc, jnp.ones_like(acc)))
+        log_b = jnp.where(co, jnp.log(nv * frac), 0.0)
+        s.log_c[_blk(c, t)] = jnp.where(cok, log_b - lse, neg_inf)
+        s.gam[_blk(c, t)] = jnp.where(cok, 1.0, 0.0).astype(_F32)
+
+    _each(lay.n_cols, column_log)
+    _sync(lay)
+
+    single = lay.n_rows == 1 and lay.n_cols == 1
+    held = {}
+
     # rows scaled to unit maxima, then the exp domain (entries below `tiny` flushed)
-    k = []
-    for r in range(n_rows):
-        q = [logp[r][c] + log_c[c][None, :] for c in range(n_cols)]
-        u = jnp.max(q[0], axis=1)
-        for c in range(1, n_cols):
-            u = jnp.maximum(u, jnp.max(q[c], axis=1))
-        u = jnp.where(row_ok[r], u, jnp.zeros_like(u))
-        line = []
-        for c in range(n_cols):
-            shifted = q[c] - u[:, None]
+    def row_init(r):
+        _, _, rok = p.rows(r)
+
+        def q_block(c):
+            return logit(r, c) + s.log_c[_blk(c, t)][None, :]
+
+        top = _loop(lay.n_cols, lambda c, u: jnp.maximum(u, jnp.max(q_block(c), axis=1)),
+                    jnp.full((t,), -jnp.inf, _F32))
+        top = jnp.where(rok, top, 0.0)
+
+        def fill(c, acc):
+            shifted = q_block(c) - top[:, None]
             keep = shifted > _LOG_TINY
-            line.append(jnp.where(keep, jnp.exp(jnp.where(keep, shifted, jnp.zeros_like(shifted))),
-                                  jnp.zeros_like(shifted)))
-        k.append(line)
-    del logp
+            kb = jnp.where(keep, jnp.exp(jnp.where(keep, shifted, 0.0)), 0.0)
+            if single:
+                held["k"] = kb
+            else:
+                s.k[_blk(r, t), _blk(c, t)] = kb
+            return acc + jnp.sum(kb, axis=1)
 
-    ones_r = [jnp.ones((tile,), _F32)] * n_rows
-    a_r = [jnp.where(row_in[r], ones_r[r], jnp.where(row_out[r], mv * frac, 0.0 * ones_r[r]))
-           for r in range(n_rows)]
-    b_c = [jnp.where(col_in[c], jnp.ones((tile,), _F32),
-                     jnp.where(col_out[c], nv * frac, jnp.zeros((tile,), _F32)))
-           for c in range(n_cols)]
-    rho = [_safe_div(a_r[r], _rowsum(k[r]), row_ok[r]) for r in range(n_rows)]
-    gam = [jnp.where(col_ok[c], jnp.ones((tile,), _F32), jnp.zeros((tile,), _F32))
-           for c in range(n_cols)]
+        total = _loop(lay.n_cols, fill, _zeros(t))
+        s.rho[_blk(r, t)] = _safe_div(a_r(r), total, rok)
 
-    def col_products(rho):
-        return [_colsum([rho[r][:, None] * k[r][c] for r in range(n_rows)])
-                for c in range(n_cols)]
+    _each(lay.n_rows, row_init)
+    _sync(lay)
+
+    def k_block(r, c):
+        if single:
+            return held["k"]
+        return s.k[_blk(r, t), _blk(c, t)]
+
+    def col_products(c):
+        return _loop(lay.n_rows, lambda r, acc: acc + jnp.sum(
+            s.rho[_blk(r, t)][:, None] * k_block(r, c), axis=0), _zeros(t))
 
     def sweep(_, carry):
-        rho, _gam = carry
-        kt_rho = col_products(rho)
-        gam = [_safe_div(b_c[c], kt_rho[c], col_ok[c]) for c in range(n_cols)]
-        rho = [_safe_div(a_r[r], _rowsum([k[r][c] * gam[c][None, :] for c in range(n_cols)]),
-                         row_ok[r]) for r in range(n_rows)]
-        return rho, gam
+        def col_update(c):
+            s.gam[_blk(c, t)] = _safe_div(b_c(c), col_products(c), p.cols(c)[2])
+
+        _each(lay.n_cols, col_update)
+        _sync(lay)
+
+        def row_update(r):
+            total = _loop(lay.n_cols, lambda c, acc: acc + jnp.sum(
+                k_block(r, c) * s.gam[_blk(c, t)][None, :], axis=1), _zeros(t))
+            s.rho[_blk(r, t)] = _safe_div(a_r(r), total, p.rows(r)[2])
+
+        _each(lay.n_rows, row_update)
+        _sync(lay)
+        return carry
 
     if sinkhorn_iters > 1:
-        rho, gam = jax.lax.fori_loop(0, sinkhorn_iters - 1, sweep, (rho, gam))
-    kt_rho = col_products(rho)
-    err = jnp.zeros((), _F32)
-    for c in range(n_cols):
-        dev = jnp.abs(gam[c] * kt_rho[c] - b_c[c])
-        err = err + jnp.sum(jnp.where(col_ok[c], dev, jnp.zeros_like(dev)))
-    return _EStep(k, rho, gam, err)
+        jax.lax.fori_loop(0, sinkhorn_iters - 1, sweep, 0)
+
+    def col_error(c, err):
+        dev = jnp.abs(s.gam[_blk(c, t)] * col_products(c) - b_c(c))
+        return err + jnp.sum(jnp.where(p.cols(c)[2], dev, 0.0))
+
+    return k_block, _loop(lay.n_cols, col_error, jnp.zeros((), _F32))
 
 
-def _targets_blocks(es: _EStep, xs, fxs, xms, ys, gys, yms, *, n, m, tile, uniform):
-    """Virtual targets and weights of both directions from the balanced blocks.
+def _targets(p: _Pair, s: _Sinkhorn, k_block, out, *, uniform):
+    """Virtual targets and weights of both directions from the balanced matrix.
 
-    Returns ``(targ_f, wt_f, targ_g, wt_g)``: ``targ_f[r][a]`` / ``wt_f[r]``
-    on the source blocks, ``targ_g[c][a]`` / ``wt_g[c]`` on the target ones.
+    ``out = (tf, wf, tg, wg)``: refs of the forward targets ``(d, rows)`` and
+    weights ``(rows,)`` and the backward ones; the current warps' values
+    are ``p.fx`` / ``p.gy``.
     """
-    k, rho, gam = es.k, es.rho, es.gam
-    n_rows, n_cols, d = len(xs), len(ys), len(xs[0])
-    rid = [_iota(tile, r * tile) for r in range(n_rows)]
-    cid = [_iota(tile, c * tile) for c in range(n_cols)]
-    gam_in = [jnp.where(cid[c] < m, gam[c], jnp.zeros_like(gam[c])) for c in range(n_cols)]
-    rho_in = [jnp.where(rid[r] < n, rho[r], jnp.zeros_like(rho[r])) for r in range(n_rows)]
-    nv = jnp.maximum(sum(jnp.sum(v) for v in xms), 1.0)
-    mv = jnp.maximum(sum(jnp.sum(v) for v in yms), 1.0)
+    lay = p.lay
+    t, d = lay.tile, lay.d
+    tf, wf, tg, wg = out
+    nv = jnp.maximum(_vsum(p.xm, lay.n_rows, t), 1.0)
+    mv = jnp.maximum(_vsum(p.ym, lay.n_cols, t), 1.0)
 
-    # forward: row sums of the inlier block and its products with y
-    mass_f, ysum_f = [], []
-    for r in range(n_rows):
-        kg = [k[r][c] * gam_in[c][None, :] for c in range(n_cols)]
-        mass_f.append(rho[r] * _rowsum(kg))
-        ysum_f.append([rho[r] * _rowsum([kg[c] * ys[c][a][None, :] for c in range(n_cols)])
-                       for a in range(d)])
-    # backward: column sums and products with x
-    mass_g, xsum_g = [], []
-    for c in range(n_cols):
-        rk = [rho_in[r][:, None] * k[r][c] for r in range(n_rows)]
-        mass_g.append(gam[c] * _colsum(rk))
-        xsum_g.append([gam[c] * _colsum([rk[r] * xs[r][a][:, None] for r in range(n_rows)])
-                       for a in range(d)])
-
-    def finish(mass, psum, cur, masks, ids, count, valid):
-        ins = [(ids[i] < count) & (masks[i] > 0) for i in range(len(mass))]
+    def finish(i, mass, psum, cur, ins, valid, t_ref, w_ref):
         if uniform:
-            targ = [[jnp.where(ins[i], psum[i][a] + (1.0 - mass[i]) * cur[i][a],
-                               jnp.zeros_like(mass[i])) for a in range(d)]
-                    for i in range(len(mass))]
-            wt = [jnp.where(ins[i], jnp.ones_like(mass[i]), jnp.zeros_like(mass[i])) / valid
-                  for i in range(len(mass))]
-            return targ, wt
-        pos = [mass[i] > 0 for i in range(len(mass))]
-        targ = [[_safe_div(psum[i][a], mass[i], pos[i]) for a in range(d)]
-                for i in range(len(mass))]
-        wt = [jnp.where(ins[i], mass[i], jnp.zeros_like(mass[i])) / valid
-              for i in range(len(mass))]
-        top = jnp.max(wt[0])
-        for w in wt[1:]:
-            top = jnp.maximum(top, jnp.max(w))
-        wt = [jnp.where(w > _EPS2 * top, w, jnp.zeros_like(w)) for w in wt]
-        return targ, wt
+            for a in range(d):
+                t_ref[a, _blk(i, t)] = jnp.where(ins, psum[a] + (1.0 - mass) * cur[a], 0.0)
+            wt = jnp.where(ins, 1.0, 0.0).astype(_F32) / valid
+        else:
+            for a in range(d):
+                t_ref[a, _blk(i, t)] = _safe_div(psum[a], mass, mass > 0)
+            wt = jnp.where(ins, mass, 0.0) / valid
+        w_ref[_blk(i, t)] = wt
+        return jnp.max(wt)
 
-    targ_f, wt_f = finish(mass_f, ysum_f, fxs, xms, rid, n, nv)
-    targ_g, wt_g = finish(mass_g, xsum_g, gys, yms, cid, m, mv)
-    return targ_f, wt_f, targ_g, wt_g
+    def forward(r, top):
+        rid = _iota(t, r * t)
+        rho = s.rho[_blk(r, t)]
+
+        def over_cols(c, acc):
+            cid = _iota(t, c * t)
+            g = jnp.where(cid < lay.m, s.gam[_blk(c, t)], 0.0)
+            kg = k_block(r, c) * g[None, :]
+            ys = p.pts(p.y, c)
+            return [acc[0] + jnp.sum(kg, axis=1)] + [
+                acc[1 + a] + jnp.sum(kg * ys[a][None, :], axis=1) for a in range(d)]
+
+        acc = _loop(lay.n_cols, over_cols, [_zeros(t)] * (d + 1))
+        ins = (rid < lay.n) & (p.xm[_blk(r, t)] > 0)
+        top_r = finish(r, rho * acc[0], [rho * v for v in acc[1:]], p.pts(p.fx, r), ins, nv,
+                       tf, wf)
+        return jnp.maximum(top, top_r)
+
+    def backward(c, top):
+        cid = _iota(t, c * t)
+        gam = s.gam[_blk(c, t)]
+
+        def over_rows(r, acc):
+            rid = _iota(t, r * t)
+            rk = jnp.where(rid < lay.n, s.rho[_blk(r, t)], 0.0)[:, None] * k_block(r, c)
+            xs = p.pts(p.x, r)
+            return [acc[0] + jnp.sum(rk, axis=0)] + [
+                acc[1 + a] + jnp.sum(rk * xs[a][:, None], axis=0) for a in range(d)]
+
+        acc = _loop(lay.n_rows, over_rows, [_zeros(t)] * (d + 1))
+        ins = (cid < lay.m) & (p.ym[_blk(c, t)] > 0)
+        top_c = finish(c, gam * acc[0], [gam * v for v in acc[1:]], p.pts(p.gy, c), ins, mv,
+                       tg, wg)
+        return jnp.maximum(top, top_c)
+
+    top_f = _loop(lay.n_rows, forward, jnp.zeros((), _F32))
+    top_g = _loop(lay.n_cols, backward, jnp.zeros((), _F32))
+    if not uniform:  # weights below eps^2 of the largest are dropped, per direction
+        _sync(lay)
+        for w_ref, top, count in ((wf, top_f, lay.n_rows), (wg, top_g, lay.n_cols)):
+            def flush(i, w_ref=w_ref, top=top):
+                w = w_ref[_blk(i, t)]
+                w_ref[_blk(i, t)] = jnp.where(w > _EPS2 * top, w, 0.0)
+            _each(count, flush)
+    _sync(lay)
 
 
-def _store_vectors(ref, vecs, tile):
-    for r, per_axis in enumerate(vecs):
-        for a, v in enumerate(per_axis):
-            ref[a, pl.ds(r * tile, tile)] = v
+def _store_corr(ref, p: _Pair, s: _Sinkhorn, k_block):
+    lay = p.lay
+    t = lay.tile
 
+    def row(r):
+        ri = (_iota(t, r * t) < lay.n)[:, None]
+        rho = s.rho[_blk(r, t)]
 
-def _store_vector(ref, vec, tile):
-    for r, v in enumerate(vec):
-        ref[pl.ds(r * tile, tile)] = v
+        def col(c):
+            ci = (_iota(t, c * t) < lay.m)[None, :]
+            full = rho[:, None] * k_block(r, c) * s.gam[_blk(c, t)][None, :]
+            ref[_blk(r, t), _blk(c, t)] = jnp.where(ri & ci, full, 0.0)
 
+        _each(lay.n_cols, col)
 
-def _store_corr(ref, es: _EStep, n, m, tile):
-    n_rows, n_cols = len(es.rho), len(es.gam)
-    for r in range(n_rows):
-        ri = (_iota(tile, r * tile) < n)[:, None]
-        for c in range(n_cols):
-            ci = (_iota(tile, c * tile) < m)[None, :]
-            full = es.rho[r][:, None] * es.k[r][c] * es.gam[c][None, :]
-            ref[pl.ds(r * tile, tile), pl.ds(c * tile, tile)] = jnp.where(
-                ri & ci, full, jnp.zeros_like(full))
+    _each(lay.n_rows, row)
 
 
 def _pack(values, shape):
@@ -387,29 +489,30 @@ def _pack(values, shape):
     return out
 
 
+def _scratch_shapes(lay: _Layout):
+    """Device-memory scratch of one pair: ``K`` (a placeholder when it is one block, which
+    stays in registers), ``rho``, ``gam``, the column logs."""
+    f32 = functools.partial(jax.ShapeDtypeStruct, dtype=_F32)
+    single = lay.n_rows == 1 and lay.n_cols == 1
+    return [f32((1, 1) if single else (lay.rows, lay.cols)), f32((lay.rows,)),
+            f32((lay.cols,)), f32((lay.cols,))]
+
+
 # ---- the E-step kernel (both M-step variants; the exact M-step solves in XLA) --------------
 
-def _estep_kernel(*, n, m, d, tile, rows, cols, sinkhorn_iters, uniform, with_corr):
+def _estep_kernel(lay: _Layout, *, sinkhorn_iters, uniform, with_corr):
     def kernel(x_ref, y_ref, fx_ref, gy_ref, xm_ref, ym_ref, s_ref, *outs):
         tf_ref, wf_ref, tg_ref, wg_ref, err_ref = outs[:5]
-        xs = _load_vectors(x_ref, rows, d, tile)
-        ys = _load_vectors(y_ref, cols, d, tile)
-        fxs = _load_vectors(fx_ref, rows, d, tile)
-        gys = _load_vectors(gy_ref, cols, d, tile)
-        xms = _load_vector(xm_ref, rows, tile)
-        yms = _load_vector(ym_ref, cols, tile)
-        es = _estep_blocks(xs, fxs, xms, ys, gys, yms, n=n, m=m, tile=tile, temp=s_ref[0],
-                           prior=s_ref[1], frac=s_ref[2], sinkhorn_iters=sinkhorn_iters)
-        targ_f, wt_f, targ_g, wt_g = _targets_blocks(es, xs, fxs, xms, ys, gys, yms, n=n, m=m,
-                                                     tile=tile, uniform=uniform)
-        _store_vectors(tf_ref, targ_f, tile)
-        _store_vector(wf_ref, wt_f, tile)
-        _store_vectors(tg_ref, targ_g, tile)
-        _store_vector(wg_ref, wt_g, tile)
-        err_ref[...] = _pack({(0,): es.col_error}, (8,))
+        s = _Sinkhorn(*outs[-4:])
+        p = _Pair(lay, x_ref, fx_ref, xm_ref, y_ref, gy_ref, ym_ref)
+        k_block, err = _estep(p, s, temp=s_ref[0], prior=s_ref[1], frac=s_ref[2],
+                              sinkhorn_iters=sinkhorn_iters)
+        _targets(p, s, k_block, (tf_ref, wf_ref, tg_ref, wg_ref), uniform=uniform)
+        err_ref[...] = _pack({(0,): err}, (8,))
         if with_corr:
-            _store_corr(outs[5], es, n, m, tile)
+            _store_corr(outs[5], p, s, k_block)
     return kernel
+
 
 
 def _check_sizes(n, m, d):
@@ -446,13 +549,14 @@ def estep_fused(x_nd, y_md, fx_nd, gy_md, x_mask_n, y_mask_m, temp, outlier_prio
     _check_sizes(n, m, d)
     t = config.tile
     rows, cols = _padded(n + 1, t), _padded(m + 1, t)
-    kernel = _estep_kernel(n=n, m=m, d=d, tile=t, rows=rows, cols=cols,
-                           sinkhorn_iters=sinkhorn_iters, uniform=uniform_weights,
+    lay = _Layout(n, m, d, t, rows, cols, not _use_interpret(config))
+    kernel = _estep_kernel(lay, sinkhorn_iters=sinkhorn_iters, uniform=uniform_weights,
                            with_corr=with_corr)
     f32 = functools.partial(jax.ShapeDtypeStruct, dtype=_F32)
     out_shape = [f32((d, rows)), f32((rows,)), f32((d, cols)), f32((cols,)), f32((8,))]
     if with_corr:
         out_shape.append(f32((rows, cols)))
+    out_shape += _scratch_shapes(lay)
     scal = jnp.stack([jnp.asarray(temp, _F32), jnp.asarray(outlier_prior, _F32),
                       jnp.asarray(outlier_frac, _F32)] + [jnp.zeros((), _F32)] * 5)
     outs = _call(kernel, tuple(out_shape), config, "tps_rpm_bij_estep")(
@@ -468,104 +572,142 @@ def estep_fused(x_nd, y_md, fx_nd, gy_md, x_mask_n, y_mask_m, temp, outlier_prio
 
 # ---- the whole uniform-weight anneal in one kernel -----------------------------------------
 
-def _fit_projection(g_ref, h_ref, k_ref, t, targ, wt, xs, xms, *, n, d, tile, rows, sys_rows,
-                    centre, scale, rot, bend):
-    """Uniform-weight refit on blocks: ``sol = G_t targ + h_t``, unscaled, values and terms."""
-    n_rows = rows // tile
-    n_sol = sys_rows // tile
-    sol = []
-    for q in range(n_sol):
-        blocks = [g_ref[t, pl.ds(q * tile, tile), pl.ds(c * tile, tile)] for c in range(n_rows)]
-        sol.append([_rowsum([blocks[c] * targ[c][a][None, :] for c in range(n_rows)])
-                    + h_ref[t, a, pl.ds(q * tile, tile)] for a in range(d)])
-    sid = [_iota(tile, q * tile) for q in range(n_sol)]
-    w = [[jnp.where(sid[r] < n, sol[r][a], jnp.zeros_like(sol[r][a])) for a in range(d)]
-         for r in range(n_rows)]
-    aff_s = [[sum(jnp.sum(jnp.where(sid[q] == n + e, sol[q][a], jnp.zeros_like(sol[q][a])))
-                  for q in range(n_sol)) for a in range(d)] for e in range(d + 1)]
+def _fit_projection(g_ref, h_ref, k_ref, it, targ_ref, wt_ref, pts_ref, pm_ref, cur_ref,
+                    sol_ref, w_ref, *, count, rows, sys_rows, lay, centre, scale, rot, bend):
+    """Uniform-weight refit of one direction: ``sol = G_t targ + h_t``, then values and terms.
+
+    Writes the kernel weights to ``w_ref`` and the new warp values to
+    ``cur_ref`` (both ``(d, rows)``); returns ``(lin, trans, (data, bend, rot))``.
+    """
+    t, d = lay.tile, lay.d
+    n_blocks, n_sol = rows // t, sys_rows // t
+
+    def solve_block(q):
+        def over(c, acc):
+            g = g_ref[it, _blk(q, t), _blk(c, t)]
+            return [acc[a] + jnp.sum(g * targ_ref[a, _blk(c, t)][None, :], axis=1)
+                    for a in range(d)]
+        acc = _loop(n_blocks, over, [_zeros(t)] * d)
+        for a in range(d):
+            sol_ref[a, _blk(q, t)] = acc[a] + h_ref[it, a, _blk(q, t)]
+
+    _each(n_sol, solve_block)
+    _sync(lay)
+    # affine part: rows count .. count + d of the solution (static blocks)
+    aff_s = [[jnp.zeros((), _F32)] * d for _ in range(d + 1)]
+    for q in sorted({(count + e) // t for e in range(d + 1)}):
+        sid = _iota(t, q * t)
+        for e in range(d + 1):
+            for a in range(d):
+                aff_s[e][a] = aff_s[e][a] + jnp.sum(jnp.where(sid == count + e,
+                                                              sol_ref[a, _blk(q, t)], 0.0))
     lin = [[aff_s[1 + b][g] / scale[b] for g in range(d)] for b in range(d)]
     trans = [aff_s[0][g] - sum((centre[b] / scale[b]) * aff_s[1 + b][g] for b in range(d))
              for g in range(d)]
-    kw, vals = [], []
-    data = jnp.zeros((), _F32)
-    bend_sum = jnp.zeros((), _F32)
-    for r in range(n_rows):
-        blocks = [k_ref[pl.ds(r * tile, tile), pl.ds(c * tile, tile)] for c in range(n_rows)]
-        kw_r = [_rowsum([blocks[c] * w[c][g][None, :] for c in range(n_rows)]) for g in range(d)]
-        on = xms[r] > 0
-        vals_r = []
+
+    def kernel_weights(i):
+        sid = _iota(t, i * t)
+        return [jnp.where(sid < count, sol_ref[a, _blk(i, t)], 0.0) for a in range(d)]
+
+    def values(r, carry):
+        data, bend_sum = carry
+
+        def over(c, acc):
+            kb = k_ref[_blk(r, t), _blk(c, t)]
+            w_c = kernel_weights(c)
+            return [acc[g] + jnp.sum(kb * w_c[g][None, :], axis=1) for g in range(d)]
+
+        kw = _loop(n_blocks, over, [_zeros(t)] * d)
+        on = pm_ref[_blk(r, t)] > 0
+        xs = [pts_ref[b, _blk(r, t)] for b in range(d)]
+        w_r = kernel_weights(r)
+        wt = wt_ref[_blk(r, t)]
         for g in range(d):
-            aff_part = trans[g] + sum(xs[r][b] * lin[b][g] for b in range(d))
-            v = kw_r[g] + jnp.where(on, aff_part, jnp.zeros_like(aff_part))
-            res = v - targ[r][g]
-            data = data + jnp.sum(wt[r] * res * res)
-            bend_sum = bend_sum + jnp.sum(w[r][g] * kw_r[g])
-            vals_r.append(v)
-        vals.append(vals_r)
+            aff_part = trans[g] + sum(xs[b] * lin[b][g] for b in range(d))
+            v = kw[g] + jnp.where(on, aff_part, 0.0)
+            res = v - targ_ref[g, _blk(r, t)]
+            data = data + jnp.sum(wt * res * res)
+            bend_sum = bend_sum + jnp.sum(w_r[g] * kw[g])
+            cur_ref[g, _blk(r, t)] = v
+            w_ref[g, _blk(r, t)] = w_r[g]
+        return data, bend_sum
+
+    data, bend_sum = _loop(n_blocks, values, (jnp.zeros((), _F32), jnp.zeros((), _F32)))
     rot_term = sum(rot[b] * sum((lin[b][g] - (1.0 if b == g else 0.0)) ** 2 for g in range(d))
                    for b in range(d))
-    return w, lin, trans, vals, (data, bend * bend_sum, rot_term)
+    return lin, trans, (data, bend * bend_sum, rot_term)
 
 
-def _anneal_kernel(*, n, m, d, tile, rows, cols, sys_f, sys_g, n_iter, em_iter, sinkhorn_iters):
+def _anneal_kernel(lay: _Layout, *, sys_f, sys_g, n_iter, em_iter, sinkhorn_iters):
     total = n_iter * em_iter
+    t, d = lay.tile, lay.d
 
     def kernel(x_ref, y_ref, xm_ref, ym_ref, fx0_ref, gy0_ref, kx_ref, ky_ref, gf_ref, hf_ref,
                gg_ref, hg_ref, sched_ref, p_ref,
-               wf_ref, af_ref, wg_ref, ag_ref, corr_ref, cost_ref, trace_ref):
-        xs = _load_vectors(x_ref, rows, d, tile)
-        ys = _load_vectors(y_ref, cols, d, tile)
-        xms = _load_vector(xm_ref, rows, tile)
-        yms = _load_vector(ym_ref, cols, tile)
+               wf_ref, af_ref, wg_ref, ag_ref, corr_ref, cost_ref, trace_ref,
+               fx_ref, gy_ref, tf_ref, tw_ref, tg_ref, tv_ref, solf_ref, solg_ref, *scratch):
+        s = _Sinkhorn(*scratch)
         prior, frac = p_ref[0], p_ref[1]
         rot = [p_ref[2 + b] for b in range(d)]
         cen_f = [p_ref[5 + b] for b in range(d)]
         scl_f = [p_ref[8 + b] for b in range(d)]
         cen_g = [p_ref[11 + b] for b in range(d)]
         scl_g = [p_ref[14 + b] for b in range(d)]
+        p = _Pair(lay, x_ref, fx_ref, xm_ref, y_ref, gy_ref, ym_ref)
 
-        def step(s, carry):
-            fxs, gys = carry
-            t = s if em_iter == 1 else jax.lax.div(s, jnp.int32(em_iter))
-            temp, bend = sched_ref[0, t], sched_ref[1, t]
-            es = _estep_blocks(xs, fxs, xms, ys, gys, yms, n=n, m=m, tile=tile, temp=temp,
-                               prior=prior, frac=frac, sinkhorn_iters=sinkhorn_iters)
-            targ_f, wt_f, targ_g, wt_g = _targets_blocks(es, xs, fxs, xms, ys, gys, yms, n=n,
-                                                         m=m, tile=tile, uniform=True)
-            w_f, lin_f, tr_f, vals_f, cost_f = _fit_projection(
-                gf_ref, hf_ref, kx_ref, t, targ_f, wt_f, xs, xms, n=n, d=d, tile=tile, rows=rows,
-                sys_rows=sys_f, centre=cen_f, scale=scl_f, rot=rot, bend=bend)
-            w_g, lin_g, tr_g, vals_g, cost_g = _fit_projection(
-                gg_ref, hg_ref, ky_ref, t, targ_g, wt_g, ys, yms, n=m, d=d, tile=tile, rows=cols,
-                sys_rows=sys_g, centre=cen_g, scale=scl_g, rot=rot, bend=bend)
+        def copy(src, dst, count):
+            def one(i):
+                for a in range(d):
+                    dst[a, _blk(i, t)] = src[a, _blk(i, t)]
+            _each(count, one)
+
+        copy(fx0_ref, fx_ref, lay.n_rows)
+        copy(gy0_ref, gy_ref, lay.n_cols)
+        _sync(lay)
+
+        def step(st, carry):
+            it = st if em_iter == 1 else jax.lax.div(st, jnp.int32(em_iter))
+            temp, bend = sched_ref[0, it], sched_ref[1, it]
+            k_block, err = _estep(p, s, temp=temp, prior=prior, frac=frac,
+                                  sinkhorn_iters=sinkhorn_iters)
+            _targets(p, s, k_block, (tf_ref, tw_ref, tg_ref, tv_ref), uniform=True)
+
+            @pl.when(st == total - 1)
+            def _():
+                _store_corr(corr_ref, p, s, k_block)
+
+            lin_f, tr_f, cost_f = _fit_projection(
+                gf_ref, hf_ref, kx_ref, it, tf_ref, tw_ref, x_ref, xm_ref, fx_ref, solf_ref,
+                wf_ref, count=lay.n, rows=lay.rows, sys_rows=sys_f, lay=lay, centre=cen_f,
+                scale=scl_f, rot=rot, bend=bend)
+            lin_g, tr_g, cost_g = _fit_projection(
+                gg_ref, hg_ref, ky_ref, it, tg_ref, tv_ref, y_ref, ym_ref, gy_ref, solg_ref,
+                wg_ref, count=lay.m, rows=lay.cols, sys_rows=sys_g, lay=lay, centre=cen_g,
+                scale=scl_g, rot=rot, bend=bend)
+            _sync(lay)
             costs = cost_f + cost_g
 
             def store_trace():
                 vals = {(i,): costs[i] for i in range(6)}
-                vals[(6,)] = es.col_error
-                trace_ref[t, :] = _pack(vals, (8,))
+                vals[(6,)] = err
+                trace_ref[it, :] = _pack(vals, (8,))
 
             if em_iter == 1:
                 store_trace()
             else:
-                pl.when(jax.lax.rem(s, jnp.int32(em_iter)) == em_iter - 1)(store_trace)
+                pl.when(jax.lax.rem(st, jnp.int32(em_iter)) == em_iter - 1)(store_trace)
 
-            @pl.when(s == total - 1)
+            @pl.when(st == total - 1)
             def _():
-                _store_corr(corr_ref, es, n, m, tile)
-                _store_vectors(wf_ref, w_f, tile)
-                _store_vectors(wg_ref, w_g, tile)
                 for ref, lin, tr in ((af_ref, lin_f, tr_f), (ag_ref, lin_g, tr_g)):
                     vals = {(0, g): tr[g] for g in range(d)}
                     vals.update({(1 + b, g): lin[b][g] for b in range(d) for g in range(d)})
                     ref[...] = _pack(vals, (4, 4))
                 cost_ref[...] = _pack({(i,): costs[i] for i in range(6)}, (8,))
 
-            return vals_f, vals_g
+            return carry
 
-        fx0 = _load_vectors(fx0_ref, rows, d, tile)
-        gy0 = _load_vectors(gy0_ref, cols, d, tile)
-        jax.lax.fori_loop(0, total, step, (fx0, gy0))
+        jax.lax.fori_loop(0, total, step, 0)
     return kernel
 
 
@@ -612,17 +754,19 @@ def anneal_uniform_fused(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMParam
     pvec = pvec.at[2:2 + d].set(params.rot_d).at[5:5 + d].set(sys_f.centre_d)
     pvec = pvec.at[8:8 + d].set(sys_f.scale_d).at[11:11 + d].set(sys_g.centre_d)
     pvec = pvec.at[14:14 + d].set(sys_g.scale_d)
-    kernel = _anneal_kernel(n=n, m=m, d=d, tile=tile, rows=rows, cols=cols, sys_f=sys_rf,
-                            sys_g=sys_rg, n_iter=n_iter, em_iter=em_iter,
+    lay = _Layout(n, m, d, tile, rows, cols, not _use_interpret(config))
+    kernel = _anneal_kernel(lay, sys_f=sys_rf, sys_g=sys_rg, n_iter=n_iter, em_iter=em_iter,
                             sinkhorn_iters=sinkhorn_iters)
     f32 = functools.partial(jax.ShapeDtypeStruct, dtype=_F32)
-    out_shape = (f32((d, rows)), f32((4, 4)), f32((d, cols)), f32((4, 4)), f32((rows, cols)),
-                 f32((8,)), f32((t_rows, 8)))
-    outs = _call(kernel, out_shape, config, "tps_rpm_bij_uniform_anneal")(
+    out_shape = [f32((d, rows)), f32((4, 4)), f32((d, cols)), f32((4, 4)), f32((rows, cols)),
+                 f32((8,)), f32((t_rows, 8))]
+    out_shape += [f32((d, rows)), f32((d, cols)), f32((d, rows)), f32((rows,)), f32((d, cols)),
+                  f32((cols,)), f32((d, sys_rf)), f32((d, sys_rg))] + _scratch_shapes(lay)
+    outs = _call(kernel, tuple(out_shape), config, "tps_rpm_bij_uniform_anneal")(
         _pad_t(x_nd, rows), _pad_t(y_md, cols), _pad_v(x_mask_n, rows), _pad_v(y_mask_m, cols),
         _pad_t(fx0_nd, rows), _pad_t(gy0_md, cols), _pad_m(sys_f.k_NN, rows, rows),
         _pad_m(sys_g.k_NN, cols, cols), gf, hf, gg, hg, sched, pvec)
-    wf, af, wg, ag, corr, cost, trace = outs
+    wf, af, wg, ag, corr, cost, trace = outs[:7]
     dt = x_nd.dtype
     return (wf[:, :n].T.astype(dt), af[:d + 1, :d].astype(dt), wg[:, :m].T.astype(dt),
             ag[:d + 1, :d].astype(dt), corr[:n, :m].astype(dt), cost[:6].astype(dt),
