@@ -4,8 +4,9 @@ The pure-JAX loop of :mod:`tpsn_jax._src.anneal` launches about a hundred small
 kernels per annealing iteration on a GPU and re-reads every ``(n+1, m+1)``
 matrix from device memory at each Sinkhorn sweep.  Here one Pallas program
 instance handles one registration pair and keeps the pair's matrices in its
-own registers (spilled by the compiler to the SM-local L1 where they do not
-fit), so a sweep costs arithmetic, not memory traffic.
+own registers and in small per-pair scratch buffers, meant to be served by
+the SM's L1 and the L2 cache rather than device memory (measured in
+``benchmarks/RESULTS.md``).
 
 What is fused, and why
 ----------------------
@@ -42,19 +43,22 @@ What is fused, and why
 Working set and layout
 ----------------------
 Per pair the Sinkhorn matrix is ``(n+1, m+1)`` (151 x 151 floats = 91 KB at
-N = 150), its log-domain copy lives only during the first sweep, and the
-uniform M-step streams ``G_t`` (154 x 150) and the two Gram matrices; the
-exact systems (two 154 x 154) stay in XLA.  Matrices are held as
-``tile x tile`` blocks (Triton needs power-of-two shapes; 32 x 32 pads 151 to
-160, 12 % waste, where one 256 x 256 block would waste 65 %), unrolled in
-Python over the block grid, so the compiler sees straight-line code on
-register tensors and needs no barriers.  Point sets are passed transposed,
-``(d, N)``, zero-padded to a multiple of the tile, with float masks.  All
-arithmetic is float32 FMA and tree reductions on CUDA cores (no ``dot``, so
-no TF32): the HIGHEST-precision equivalent.
+N = 150) and the uniform M-step streams ``G_t`` (154 x 150) and the two Gram
+matrices; the exact systems (two 154 x 154) stay in XLA.  Matrices are
+handled as ``tile x tile`` blocks (Triton needs power-of-two shapes; 32 x 32
+pads 151 to 160, 12 % waste, where one 256 x 256 block would waste 65 %) in
+``fori_loop`` s over the block grid, so the program's size does not depend on
+the number of blocks.  Blocks and the row / column scalings pass between the
+phases of an E-step (column log-sum-exp, row initialisation, each half sweep,
+targets) through per-pair scratch in device memory (extra outputs of the
+kernel, small enough for L1/L2 at these sizes), with a barrier of the program's
+threads between phases; when the matrix is a single block it stays in
+registers.  Point sets are passed transposed, ``(d, N)``, zero-padded to a
+multiple of the tile, with float masks.  All arithmetic is float32 FMA and
+tree reductions on CUDA cores (no ``dot``, so no TF32): the
+HIGHEST-precision equivalent.
 
-Limits: ``n, m <= MAX_POINTS`` (256; the unrolled block code grows as
-``(N / tile)^2``), ``d`` in {2, 3}, float32 only.  On a machine without a
+Limits: ``n, m <= MAX_POINTS`` (256), ``d`` in {2, 3}, float32 only.  On a machine without a
 GPU the kernels run in Pallas interpret mode (correct and slow: that is what
 the tests use); the CPU path for real work stays
 :func:`tpsn_jax.tps_rpm_bij`.  Gradients of the public functions flow
