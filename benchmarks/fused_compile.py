@@ -18,6 +18,11 @@ points (the scene of ``benchmarks/run.py``, lfd defaults, float32):
 
 The pure-JAX ``tps_rpm_bij`` of the same pair is timed in the same run.  Off a GPU
 the kernels run in Pallas interpret mode: only a check of the command.
+
+``--lowered`` measures, on any machine, the size of the whole registration
+program (``uniform`` and ``exact``) lowered for CUDA (``lower(lowering_platforms=
+("cuda",))``, whose text embeds the Triton kernels) per tile: a proxy of how the
+GPU program grows with the number of blocks.
 """
 
 from __future__ import annotations
@@ -103,6 +108,36 @@ def one(program, tile, warps, n, repeat):
     return row
 
 
+def lowered_sizes(n, tiles=(16, 32, 64, 128, 256)):
+    """Characters of the CUDA-lowered registration programs per tile (no GPU needed)."""
+    import jax
+    import jax.numpy as jnp
+    import tpsn_jax as tj
+    from tpsn_jax._src import fused
+    from tpsn_jax._src.solve import _rpm_params
+    from benchmarks.run import scene
+
+    x, y, _ = scene(n)
+    x32, y32 = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
+    mx, my = jnp.ones(len(x), bool), jnp.ones(len(y), bool)
+    params = _rpm_params(tj.Params.default("tps-rpm-bij", 3, jnp.float32))
+    config = tj.Config(method="tps-rpm-bij", normalize=False)
+    counts = dict(n_iter=config.iterations, em_iter=config.em_iter,
+                  sinkhorn_iters=config.sinkhorn_iters)
+    rows = []
+    for tile in tiles:
+        cfg = fused.FusedConfig(tile=tile, interpret=False)
+        for uniform in (False, True):
+            def reg(a, b, uniform=uniform, cfg=cfg):
+                return fused.tps_rpm_bij_fused_core(a, b, mx, my, params, config=cfg,
+                                                    uniform_weights=uniform, **counts).total_cost
+            text = jax.jit(reg).trace(x32, y32).lower(lowering_platforms=("cuda",)).as_text()
+            rows.append(dict(program="uniform" if uniform else "exact", tile=tile,
+                             chars=len(text), n=len(x), m=len(y)))
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 def run_all(programs, configs, n, repeat, timeout, budget, log=print):
     rows = []
     start = time.perf_counter()
@@ -152,6 +187,15 @@ def print_table(rows):
                   f"{r['min_ms']:.3f} | {b} |")
 
 
+def _write_json(path, obj):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=2)
+    os.replace(tmp, path)
+    print("wrote", path)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--one", nargs=3, metavar=("PROGRAM", "TILE", "WARPS"), default=None,
@@ -163,7 +207,19 @@ def main(argv=None):
     parser.add_argument("--timeout", type=float, default=90.0, help="seconds per program")
     parser.add_argument("--budget", type=float, default=420.0, help="seconds for the whole run")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--lowered", action="store_true",
+                        help="only the CUDA-lowered program sizes per tile (any machine)")
     args = parser.parse_args(argv)
+    here = os.path.dirname(os.path.abspath(__file__))
+    if args.lowered:
+        out = args.out or os.path.join(here, "results", "fused", "lowered_size_cpu.json")
+        rows = lowered_sizes(args.n)
+        print("\n| tile | exact program chars | uniform program chars |\n|---|---|---|")
+        for t in sorted({r["tile"] for r in rows}):
+            got = {r["program"]: r["chars"] for r in rows if r["tile"] == t}
+            print(f"| {t} | {got['exact']:,} | {got['uniform']:,} |")
+        _write_json(out, dict(rows=rows, n=args.n))
+        return
     if args.one:
         program, tile, warps = args.one
         print(json.dumps(one(program, int(tile), int(warps), args.n, args.repeat)), flush=True)
@@ -172,14 +228,8 @@ def main(argv=None):
     rows = run_all(args.programs.split(","), configs, args.n, args.repeat, args.timeout,
                    args.budget)
     print_table(rows)
-    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                   "fused", "compile_cpu.json")
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    tmp = out + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(dict(rows=rows, n=args.n), fh, indent=2)
-    os.replace(tmp, out)
-    print("wrote", out)
+    out = args.out or os.path.join(here, "results", "fused", "compile_cpu.json")
+    _write_json(out, dict(rows=rows, n=args.n))
 
 
 if __name__ == "__main__":
