@@ -10,7 +10,35 @@ Protocol (fixed before any score was looked at; the tuning set and the test set 
   2-D benchmarks).  Shapes come from the seed.
 * **Warp**: a rotation about the vertical axis (|angle| < 0.35 rad) and, in 3-D, a tilt about a
   horizontal axis (< 0.1 rad), a translation (< 5 % of the diagonal), and four Gaussian bumps of
-  amplitude 6 % and width 25 % of the source's bounding-box diagonal.
+  amplitude 6 % and width 25 % of the source's bounding-box diagonal (``--warp gauss``, the
+  default, the first family).
+* **Second warp family** (``--warp barr``; fixed before any of its scores was seen): Barr's
+  global deformations (A. Barr, "Global and local deformations of solid primitives", SIGGRAPH
+  1984) - taper, then twist, then bend, about one axis - followed by *the same* rigid motion
+  as the first family (the same random draws of the seed).  Why: the bumps are a sum of
+  Gaussians, the prior of CPD's kernel, so a score on them alone favours one model; bending,
+  twisting and tapering are what a rope, towel or sheet undergoes when a robot lifts, drapes
+  or pinches it, and they are neither Gaussian sums nor thin-plate kernels (sines, cosines
+  and products of the coordinates).  The frame: the origin is the source's box centre (as the
+  rigid motion's), the axis ``a`` the principal axis of the source's horizontal coordinates
+  (a rope's length, a towel's long side; for a near-round contour merely a fixed direction),
+  ``s`` the coordinate along it, ``L`` the source's extent along it.  *Taper*: the
+  coordinates across ``a`` scaled by ``1 + G s / L`` (one end gathered, as by a pinching
+  hand); *twist* (3-D only: a planar twist is no deformation of the plane): the cross
+  coordinates rotated about ``a`` by ``P s / L``; *bend*: the axis mapped onto a circular
+  arc of total angle ``B`` (curvature ``B / L``, Barr's bend over the whole length, so the map
+  is smooth everywhere) in the plane of ``a`` and a bend direction at a random angle about
+  ``a`` (3-D: between lifting and pushing sideways; 2-D: in the plane).  The centre's cross
+  section is fixed.  Amplitude: unit shapes ``B, P, G = sign * U(0.5, 1)`` from the seed,
+  all scaled by one factor found by bisection so that the RMS non-rigid displacement of the
+  source, ``|barr(x_i) - x_i|``, is ``U(4, 6) %`` of the source's diagonal (from the seed):
+  the range of the first family's RMS bump displacement over the test sources (4.0-6.7 %,
+  mean 5.0 %), so the two families move the points by comparable amounts.  The map is
+  checked to be invertible on the source (bend angle ``|B s / L| < pi / 2``, taper factor
+  above 0.5, the bend's radial factor ``1 - B q / L`` above 0.5; its Jacobian determinant is
+  ``taper^(d-1) * radial``) and raises otherwise.  Everything else - shapes, noise, outliers,
+  occlusion, score, floor, CPD settings, sets - is the first family's; only the warp changes.
+  Result files of this family carry ``_barr`` in their names and ``warp`` in each row.
 * **Test cloud**: the warped source points with Gaussian noise of 0.2 % of the diagonal (the
   protocol of the TPS-RPM and CPD papers: the points correspond, their order is shuffled);
   **occlusion** removes the fraction ``occ`` of them nearest to a random one (a missing chunk);
@@ -44,7 +72,8 @@ and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/
 padded like the target; ``--bucket-timing``: interleaved warm times of the rules);
 ``--cost`` times the default against the v3 defaults; ``--families``, ``--conditions``,
 ``--units`` select test cells; ``--merge`` joins the rows of several result files into one
-table; :func:`model_floors` gives the oracle TPS and Gaussian-kernel fits.
+table; :func:`model_floors` gives the oracle TPS and Gaussian-kernel fits (``--model-floors``:
+their table over the test cases); ``--warp barr`` selects the second warp family.
 """
 
 from __future__ import annotations
@@ -129,42 +158,151 @@ def diagonal(p):
     return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
 
 
+def _rigid_motion(x, rng):
+    """The rigid part of a case's warp: box centre, rotation (about the vertical, then a tilt
+    in 3-D) and translation, drawn from ``rng`` (the first draws of the seed's warp stream)."""
+    d = x.shape[1]
+    diag = diagonal(x)
+    c = 0.5 * (x.max(axis=0) + x.min(axis=0))
+    a = rng.uniform(-0.35, 0.35)
+    rot = np.eye(d)
+    rot[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    if d == 3:
+        axis = np.array([np.cos(b := rng.uniform(0, 2 * np.pi)), np.sin(b), 0.0])
+        tilt = rng.uniform(-0.1, 0.1)
+        kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rot = (np.eye(3) + np.sin(tilt) * kx + (1 - np.cos(tilt)) * kx @ kx) @ rot
+    t = rng.uniform(-0.05, 0.05, d) * diag
+    return c, rot, t
+
+
 class Warp:
-    """The known smooth warp of a case (metres, fixed by the seed)."""
+    """The known smooth warp of a case (metres, fixed by the seed): rigid motion plus four
+    Gaussian bumps (the first family, ``--warp gauss``)."""
 
     def __init__(self, x, seed):
         rng = np.random.default_rng(20_000 + seed)
         d = x.shape[1]
         diag = diagonal(x)
-        self.c = 0.5 * (x.max(axis=0) + x.min(axis=0))
-        a = rng.uniform(-0.35, 0.35)
-        rot = np.eye(d)
-        rot[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
-        if d == 3:
-            axis = np.array([np.cos(b := rng.uniform(0, 2 * np.pi)), np.sin(b), 0.0])
-            tilt = rng.uniform(-0.1, 0.1)
-            kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-            rot = (np.eye(3) + np.sin(tilt) * kx + (1 - np.cos(tilt)) * kx @ kx) @ rot
-        self.rot = rot
-        self.t = rng.uniform(-0.05, 0.05, d) * diag
+        self.c, self.rot, self.t = _rigid_motion(x, rng)
         lo, hi = x.min(axis=0), x.max(axis=0)
         self.bumps = [(rng.uniform(lo, hi), rng.normal(size=d)) for _ in range(4)]
         self.bumps = [(b, 0.06 * diag * v / np.linalg.norm(v)) for b, v in self.bumps]
         self.width = 0.25 * diag
 
-    def __call__(self, p):
-        out = (p - self.c) @ self.rot.T + self.c + self.t
+    def nonrigid(self, p):
+        """The bump displacement of points ``p`` (before the rigid motion is added)."""
+        out = np.zeros_like(p, dtype=float)
         for b, v in self.bumps:
             out = out + np.exp(-np.sum((p - b) ** 2, axis=1) / (2 * self.width ** 2))[:, None] * v
         return out
 
+    def __call__(self, p):
+        out = (p - self.c) @ self.rot.T + self.c + self.t
+        for b, v in self.bumps:  # the summation order of the committed results
+            out = out + np.exp(-np.sum((p - b) ** 2, axis=1) / (2 * self.width ** 2))[:, None] * v
+        return out
 
-def make_case(family, n, outliers, occlusion, seed, units="m"):
-    """One registration problem.  Returns a dict of float64 arrays in ``units``."""
+
+class BarrWarp:
+    """The second family's warp (``--warp barr``, metres, fixed by the seed): Barr's taper,
+    twist (3-D) and bend about the source's principal horizontal axis, then the first family's
+    rigid motion of the same seed.  ``deform(p)``: the non-rigid map alone (``(k, d)`` points
+    in the source's frame); ``__call__``: the whole warp."""
+
+    RMS_RANGE = (0.04, 0.06)  # RMS non-rigid displacement, fraction of the source's diagonal
+
+    def __init__(self, x, seed):
+        x = np.asarray(x, float)
+        self.c, self.rot, self.t = _rigid_motion(x, np.random.default_rng(20_000 + seed))
+        rng = np.random.default_rng(30_000 + seed)  # the Barr draws: their own stream
+        d = x.shape[1]
+        h = x[:, :2] - x[:, :2].mean(axis=0)
+        a2 = np.linalg.svd(h, full_matrices=False)[2][0]
+        a2 = a2 if a2[np.argmax(np.abs(a2))] > 0 else -a2  # a fixed sign
+        if d == 3:
+            a = np.array([a2[0], a2[1], 0.0])
+            side = np.array([-a2[1], a2[0], 0.0])
+            psi = rng.uniform(0, 2 * np.pi)
+            b = np.cos(psi) * side + np.sin(psi) * np.array([0.0, 0.0, 1.0])
+            self.frame = np.stack([a, b, np.cross(a, b)])  # rows: axis, bend direction, third
+        else:
+            self.frame = np.stack([a2, np.array([-a2[1], a2[0]])])
+        u = (x - self.c) @ self.frame.T
+        self.length = float(np.ptp(u[:, 0]))
+        shape = rng.choice([-1.0, 1.0], 3) * rng.uniform(0.5, 1.0, 3)  # bend, twist, taper
+        if d == 2:
+            shape[1] = 0.0
+        self.target = rng.uniform(*self.RMS_RANGE) * diagonal(x)
+        rms = lambda s: float(np.sqrt(np.mean(np.sum((self._deform(x, s * shape) - x) ** 2,  # noqa: E731
+                                                     axis=1))))
+        lo, hi = 0.0, 1.0
+        while rms(hi) < self.target:
+            hi *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if rms(mid) < self.target else (lo, mid)
+        self.bend, self.twist, self.taper = 0.5 * (lo + hi) * shape
+        self.rms = rms(0.5 * (lo + hi))
+        r, q0 = self._factors(x)
+        if not (np.max(np.abs(self.bend * u[:, 0] / self.length)) < np.pi / 2
+                and r.min() > 0.5 and np.min(1.0 - self.bend / self.length * q0) > 0.5):
+            raise RuntimeError(f"the Barr warp of seed {seed} is not safely invertible: bend "
+                               f"{self.bend}, twist {self.twist}, taper {self.taper}")
+
+    def _factors(self, p):
+        """The taper factor ``r`` and the bend-direction coordinate ``q0`` (after taper and
+        twist) at ``p``: the Jacobian determinant of ``deform`` is ``r^(d-1) (1 - k q0)``."""
+        u = (np.asarray(p, float) - self.c) @ self.frame.T
+        r = 1.0 + self.taper * u[:, 0] / self.length
+        q = u[:, 1:] * r[:, None]
+        if q.shape[1] == 2:
+            ang = self.twist * u[:, 0] / self.length
+            q0 = np.cos(ang) * q[:, 0] - np.sin(ang) * q[:, 1]
+        else:
+            q0 = q[:, 0]
+        return r, q0
+
+    def _deform(self, p, params):
+        bend, twist, taper = params
+        u = (np.asarray(p, float) - self.c) @ self.frame.T
+        s = u[:, 0]
+        q = u[:, 1:] * (1.0 + taper * s / self.length)[:, None]
+        if q.shape[1] == 2:
+            ang = twist * s / self.length
+            cs, sn = np.cos(ang), np.sin(ang)
+            q = np.column_stack([cs * q[:, 0] - sn * q[:, 1], sn * q[:, 0] + cs * q[:, 1]])
+        k = bend / self.length
+        th = k * s
+        # the axis onto an arc of radius 1 / k (stable at k -> 0: sin(ks) / k, (1 - cos ks) / k)
+        sin_k = s * np.sinc(th / np.pi)
+        one_cos_k = 0.5 * k * s * s * np.sinc(th / (2 * np.pi)) ** 2
+        s2 = sin_k - q[:, 0] * np.sin(th)
+        q0 = one_cos_k + q[:, 0] * np.cos(th)
+        u2 = np.column_stack([s2, q0, q[:, 1:]])
+        return u2 @ self.frame + self.c
+
+    def deform(self, p):
+        return self._deform(p, (self.bend, self.twist, self.taper))
+
+    def nonrigid(self, p):
+        """The non-rigid displacement ``deform(p) - p`` (before the rigid motion)."""
+        return self.deform(p) - np.asarray(p, float)
+
+    def __call__(self, p):
+        return (self.deform(p) - self.c) @ self.rot.T + self.c + self.t
+
+
+WARPS = {"gauss": Warp, "barr": BarrWarp}
+
+
+def make_case(family, n, outliers, occlusion, seed, units="m", warp="gauss"):
+    """One registration problem (``warp``: ``"gauss"`` or ``"barr"``, the family of the known
+    warp).  Returns a dict of float64 arrays in ``units``."""
     p = shape_params(family, seed)
     rng = np.random.default_rng(seed * 7919 + FAMILIES.index(family))
     x = sample_shape(family, p, n, rng)
-    warp = Warp(x, seed)
+    warp = WARPS[warp](x, seed)
     truth = warp(x)
     diag = diagonal(truth)
     noisy_truth = truth + rng.normal(scale=NOISE * diag, size=truth.shape)
@@ -207,10 +345,10 @@ def case_grid(which, quick=False, sizes=None):
     return out
 
 
-def build(spec):
+def build(spec, warp="gauss"):
     fam, cond, n, seed, units = spec
     levels = (TUNE_CONDITIONS if seed >= 100 else TEST_CONDITIONS)[cond]
-    return make_case(fam, n, levels[0], levels[1], seed, units)
+    return make_case(fam, n, levels[0], levels[1], seed, units, warp)
 
 
 # ---- our methods --------------------------------------------------------------------------
@@ -299,6 +437,20 @@ def model_floors(case, bends=tuple(10.0 ** np.arange(-6, 1.5, 0.5)),
     return dict(tps=best_tps, gauss=best_g)
 
 
+def model_floor_table(out_dir, warp="gauss", sizes=(100, 500), seeds=(0, 1), tag=""):
+    """:func:`model_floors` over the families, conditions clean and hard (outliers do not
+    change the visible correspondences, so they equal clean and hard), ``sizes`` and ``seeds``,
+    metres, for the warp family ``warp``; writes ``model_floors[_<warp>]<tag>.json``."""
+    rows = []
+    for f, c, n, s in itertools.product(FAMILIES, ("clean", "hard"), sizes, seeds):
+        rows.append(dict(family=f, condition=c, n=n, seed=s, warp=warp,
+                         **model_floors(build((f, c, n, s, "m"), warp))))
+        print(rows[-1], flush=True)
+    name = "model_floors" + ("" if warp == "gauss" else f"_{warp}") + tag + ".json"
+    _write_json(os.path.join(out_dir, name), dict(protocol=model_floors.__doc__, rows=rows))
+    return rows
+
+
 # ---- CPD in another interpreter -------------------------------------------------------------
 CPD_VARIANTS = ("pycpd D", "pycpd RD", "pycpd D w=0.1", "pycpd RD w=0.1", "probreg D",
                 "probreg RD")
@@ -378,6 +530,14 @@ def run_cpd(cases, python, variants=CPD_VARIANTS):
 
 def key_of(spec):
     return "_".join(str(s) for s in spec)
+
+
+def row_key(row):
+    """The key of a result row: its case, and its warp family unless the first (``gauss``:
+    rows written before the second family existed carry no ``warp``)."""
+    key = key_of((row["family"], row["condition"], row["n"], row["seed"], row["units"]))
+    warp = row.get("warp", "gauss")
+    return key if warp == "gauss" else f"{key}_{warp}"
 
 
 # ---- tuning: coordinate search over the "auto" method's hyper-parameters on the tuning set -----
@@ -650,17 +810,18 @@ def evaluate(args):
     from tpsn_jax import clouds
 
     warm = set()
-    partial = os.path.join(args.out, f"accuracy_partial{args.tag}.json")
+    partial = os.path.join(args.out, "accuracy_partial" + (
+        "" if args.warp == "gauss" else f"_{args.warp}") + f"{args.tag}.json")
     reuse = {}
     for path in (args.reuse_from.split(",") if args.reuse_from else ()):
         for old in json.load(open(path))["rows"]:
-            reuse[key_of((old["family"], old["condition"], old["n"], old["seed"],
-                          old["units"]))] = old
+            reuse[row_key(old)] = old
     t_start = time.perf_counter()
     for i, spec in enumerate(specs):
         fam, cond, n, seed, units = spec
-        case = build(spec)
-        row = dict(family=fam, condition=cond, n=n, m=len(case["y"]), seed=seed, units=units)
+        case = build(spec, args.warp)
+        row = dict(family=fam, condition=cond, n=n, m=len(case["y"]), seed=seed, units=units,
+                   warp=args.warp)
         if args.conditions and cond not in args.conditions.split(","):
             continue
         if args.families and fam not in args.families.split(","):
@@ -669,8 +830,8 @@ def evaluate(args):
             continue
         if args.cpd_only:
             if units == "m":
-                cases[key_of(spec)] = case
-                rows[key_of(spec)] = row
+                cases[row_key(row)] = case
+                rows[row_key(row)] = row
             continue
         bucket = tuple(clouds.bucket_size(len(case[k])) for k in ("x", "y"))
         if bucket not in warm:  # the first call of a bucket compiles; time a warm one
@@ -680,15 +841,15 @@ def evaluate(args):
         row["register"] = rmse_pct(warped, case)
         row["register_s"] = t
         if units == "m":
-            old = reuse.get(key_of(spec), {})
+            old = reuse.get(row_key(row), {})
             if "floor" in old and "lfd" in old:  # neither depends on register()'s defaults
                 row["floor"], row["lfd"] = old["floor"], old["lfd"]
             else:
                 row["floor"] = floor(case)
                 warped, t = run_ours(case, "tps_rpm_bij")
                 row["lfd"] = rmse_pct(warped, case)
-            cases[key_of(spec)] = case
-        rows[key_of(spec)] = row
+            cases[row_key(row)] = case
+        rows[row_key(row)] = row
         _write_json(partial, dict(rows=list(rows.values())))
         print(f"[{i + 1}/{len(specs)} {time.perf_counter() - t_start:.0f} s] {key_of(spec)}: "
               f"register {row['register']:.3f} % ({row['register_s']:.2f} s)"
@@ -697,7 +858,7 @@ def evaluate(args):
     if args.cpd_from:  # CPD does not depend on this package: reuse an earlier run's results
         for path in args.cpd_from.split(","):
             for old in json.load(open(path))["rows"]:
-                k = key_of((old["family"], old["condition"], old["n"], old["seed"], old["units"]))
+                k = row_key(old)
                 if k in rows and "cpd" in old:
                     rows[k]["cpd"] = old["cpd"]
     elif args.cpd_python:
@@ -712,7 +873,8 @@ def evaluate(args):
             rows[k].setdefault("cpd", {})[v] = (dict(error=err) if warped is None else
                                                 dict(rmse=rmse_pct(warped, cases[k]), time_s=t))
     out = dict(machine=args.machine, jax=jax.__version__, protocol=__doc__, rows=list(rows.values()))
-    tag = ("" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
+    tag = ("" if args.warp == "gauss" else f"_{args.warp}") + (
+        "" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
         "_cpd" if args.cpd_only else "") + args.tag
     _write_json(os.path.join(args.out, f"accuracy{tag}.json"), out)
     if args.cpd_only:
@@ -742,7 +904,9 @@ def markdown(rows):
     groups = {}
     for r in rows:
         groups.setdefault((r["family"], r["condition"], r["n"]), []).append(r)
-    lines = ["| family | condition | n | floor | register() | register() mm | lfd tps_rpm_bij "
+    warps = sorted({r.get("warp", "gauss") for r in rows})
+    lines = ([f"Warp family: {', '.join(warps)}", ""] if warps != ["gauss"] else []) + [
+             "| family | condition | n | floor | register() | register() mm | lfd tps_rpm_bij "
              "| best CPD | CPD variant | register / CPD | register s | CPD s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     wins = {"hard": [0, 0], "all": [0, 0]}
@@ -955,7 +1119,7 @@ def merge_tables(paths, out_path):
         data = json.load(open(path))
         meta.update({k: v for k, v in data.items() if k != "rows"})
         for r in data["rows"]:
-            key = key_of((r["family"], r["condition"], r["n"], r["seed"], r["units"]))
+            key = row_key(r)
             if key in rows:
                 for k, v in r.items():
                     rows[key].setdefault(k, v)
@@ -1006,6 +1170,11 @@ def main(argv=None):
     parser.add_argument("--reuse-from", default=None,
                         help="reuse the floor and lfd columns of earlier accuracy JSON files")
     parser.add_argument("--tag", default="", help="suffix of the output file names")
+    parser.add_argument("--warp", choices=tuple(WARPS), default="gauss",
+                        help="the known warp's family: gauss (the first, default) or barr "
+                             "(Barr's bend, twist, taper; files named _barr)")
+    parser.add_argument("--model-floors", action="store_true",
+                        help="oracle TPS vs Gaussian-kernel fits (model_floors[_barr].json)")
     parser.add_argument("--machine", default="development CPU, 2 cores (x86_64), no GPU",
                         help="the machine, for the JSON")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
@@ -1019,6 +1188,9 @@ def main(argv=None):
         return 0
     if args.cost:
         default_cost(args.out, tag=args.tag)
+        return 0
+    if args.model_floors:
+        model_floor_table(args.out, args.warp, tag=args.tag)
         return 0
     if args.buckets and args.bucket_timing:
         bucket_timing(args.out, tag=args.tag)
