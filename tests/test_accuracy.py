@@ -282,3 +282,67 @@ def test_mixture_log_likelihood_matches_float64_numpy_and_ignores_padding():
     got = anneal.mixture_log_likelihood(np.float32(fx), np.float32(y), xm, ym, np.float32(temp),
                                         np.float32(prior))
     np.testing.assert_allclose(float(got), ref, rtol=1e-5)
+
+
+def _source(family, n, seed):
+    rng = np.random.default_rng(seed * 7919 + accuracy.FAMILIES.index(family))
+    return accuracy.sample_shape(family, accuracy.shape_params(family, seed), n, rng)
+
+
+@pytest.mark.parametrize("family", accuracy.FAMILIES)
+def test_barr_warp_is_smooth_invertible_on_the_cloud_and_seed_deterministic(family):
+    for seed in (0, 1):
+        x = _source(family, 80, seed)
+        d = x.shape[1]
+        warp = accuracy.BarrWarp(x, seed)
+
+        def jacobian(fn, h):  # central differences, float64
+            return np.stack([(fn(x + h * e) - fn(x - h * e)) / (2 * h) for e in np.eye(d)], -1)
+
+        jac = jacobian(warp, 1e-5)
+        det = np.linalg.det(jac)
+        assert det.min() > 0.1, (family, seed, det.min())  # no fold on the cloud
+        # smooth: the difference quotients converge (O(h^2)), no kink between the steps
+        np.testing.assert_allclose(jacobian(warp, 1e-3), jac, atol=1e-5)
+        # the rigid part is a rotation: det(J) is the non-rigid map's
+        np.testing.assert_allclose(np.linalg.det(jacobian(warp.deform, 1e-5)), det, rtol=1e-6)
+        # the amplitude rule: RMS non-rigid displacement 4-6 % of the source's diagonal
+        rms = np.sqrt(np.mean(np.sum(warp.nonrigid(x) ** 2, axis=1))) / accuracy.diagonal(x)
+        assert 0.04 - 1e-9 <= rms <= 0.06 + 1e-9
+        # the same rigid motion as the first family of the seed
+        gauss = accuracy.Warp(x, seed)
+        np.testing.assert_array_equal(warp.rot, gauss.rot)
+        np.testing.assert_array_equal(warp.t, gauss.t)
+        # deterministic in the seed, different across seeds
+        np.testing.assert_array_equal(accuracy.BarrWarp(x, seed)(x), warp(x))
+        assert np.abs(accuracy.BarrWarp(x, seed + 1)(x) - warp(x)).max() > 1e-3
+        if d == 2:
+            assert warp.twist == 0.0
+
+
+def test_barr_bend_alone_maps_the_axis_onto_a_circular_arc():
+    # an independent check of the bend: with no taper and twist, axis points s a go to the
+    # circle of radius L / B about c + (L / B) b, at the arc angle B s / L (arc length kept)
+    x = _source("towel", 60, 0)
+    warp = accuracy.BarrWarp(x, 0)
+    a, b = warp.frame[0], warp.frame[1]
+    s = np.linspace(-0.2, 0.2, 9)
+    radius = warp.length / warp.bend
+    got = warp._deform(warp.c + s[:, None] * a, (warp.bend, 0.0, 0.0)) - warp.c
+    centre = radius * b
+    np.testing.assert_allclose(np.linalg.norm(got - centre, axis=1), abs(radius), rtol=1e-12)
+    ang = np.arctan2((got - centre) @ a / radius, -(got - centre) @ b / radius)
+    np.testing.assert_allclose(ang, s / radius, atol=1e-12)
+
+
+def test_the_gauss_family_is_unchanged_and_barr_cases_share_everything_but_the_warp():
+    g = accuracy.make_case("patch", 90, 0.1, 0.1, seed=2)
+    b = accuracy.make_case("patch", 90, 0.1, 0.1, seed=2, warp="barr")
+    np.testing.assert_array_equal(g["x"], b["x"])
+    assert g["y"].shape == b["y"].shape and not np.allclose(g["truth"], b["truth"])
+    ref = accuracy.Warp(g["x"], 2)
+    bumps = sum(np.exp(-np.sum((g["x"] - c) ** 2, axis=1) / (2 * ref.width ** 2))[:, None] * v
+                for c, v in ref.bumps)
+    np.testing.assert_allclose(ref(g["x"]), (g["x"] - ref.c) @ ref.rot.T + ref.c + ref.t + bumps,
+                               atol=1e-15)
+    np.testing.assert_array_equal(ref(g["x"]), g["truth"])
