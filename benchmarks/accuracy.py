@@ -451,6 +451,31 @@ def model_floor_table(out_dir, warp="gauss", sizes=(100, 500), seeds=(0, 1), tag
     return rows
 
 
+def ablation(out_dir, change, warps=("gauss", "barr"), conditions=("clean", "hard"),
+             sizes=(100, 500), seeds=(0, 1), tag=""):
+    """A diagnosis, not a tuning step: ``register()`` with its defaults and with ``change`` (a
+    dict of Config / Params overrides) on the test clouds of ``warps`` x ``conditions`` x
+    ``sizes`` x ``seeds`` (metres), both in one process; writes ``ablation<tag>.json`` with
+    the errors (% of the diagonal) and prints the seed-averaged cells."""
+    import jax
+
+    import tpsn_jax as tj
+
+    rows = []
+    for w, f, c, n, s in itertools.product(warps, FAMILIES, conditions, sizes, seeds):
+        case = build((f, c, n, s, "m"), w)
+        x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+        row = dict(family=f, condition=c, n=n, seed=s, units="m", warp=w)
+        for name, kw in (("default", {}), ("changed", change)):
+            out = np.asarray(jax.block_until_ready(tj.register(x, y, **kw).transform(x)))
+            row[name] = rmse_pct(out, case)
+        rows.append(row)
+        print(row, flush=True)
+    _write_json(os.path.join(out_dir, f"ablation{tag}.json"), dict(
+        change=change, doc=ablation.__doc__, rows=rows))
+    return rows
+
+
 # ---- CPD in another interpreter -------------------------------------------------------------
 CPD_VARIANTS = ("pycpd D", "pycpd RD", "pycpd D w=0.1", "pycpd RD w=0.1", "probreg D",
                 "probreg RD")
