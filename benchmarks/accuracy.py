@@ -234,8 +234,11 @@ class BarrWarp:
         if d == 2:
             shape[1] = 0.0
         self.target = rng.uniform(*self.RMS_RANGE) * diagonal(x)
-        rms = lambda s: float(np.sqrt(np.mean(np.sum((self._deform(x, s * shape) - x) ** 2,  # noqa: E731
-                                                     axis=1))))
+
+        def rms(scale):
+            moved = self._deform(x, scale * shape) - x
+            return float(np.sqrt(np.mean(np.sum(moved ** 2, axis=1))))
+
         lo, hi = 0.0, 1.0
         while rms(hi) < self.target:
             hi *= 2.0
