@@ -73,7 +73,8 @@ padded like the target; ``--bucket-timing``: interleaved warm times of the rules
 ``--cost`` times the default against the v3 defaults; ``--families``, ``--conditions``,
 ``--units`` select test cells; ``--merge`` joins the rows of several result files into one
 table; :func:`model_floors` gives the oracle TPS and Gaussian-kernel fits (``--model-floors``:
-their table over the test cases); ``--warp barr`` selects the second warp family.
+their table over the test cases); ``--warp barr`` selects the second warp family;
+:func:`ablation` compares ``register()``'s defaults with one override (a diagnosis).
 """
 
 from __future__ import annotations
