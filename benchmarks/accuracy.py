@@ -991,11 +991,18 @@ def evaluate(args):
                 cases[row_key(row)] = case
                 rows[row_key(row)] = row
             continue
+        kw = {}
+        if args.v5_candidate is not None:  # a tuning candidate instead of the defaults
+            kw = dict(V5_CANDIDATES[args.v5_candidate])
+            if kw.pop("bend_tied", False):
+                kw["bend_final"] = tied_bend_final(case["x"].astype(np.float32),
+                                                   case["y"].astype(np.float32), None, None,
+                                                   V5_BASE)
         bucket = tuple(clouds.bucket_size(len(case[k])) for k in ("x", "y"))
         if bucket not in warm:  # the first call of a bucket compiles; time a warm one
-            run_ours(case, "register")
+            run_ours(case, "register", **kw)
             warm.add(bucket)
-        warped, t = run_ours(case, "register")
+        warped, t = run_ours(case, "register", **kw)
         row["register"] = rmse_pct(warped, case)
         row["register_s"] = t
         if units == "m":
@@ -1031,6 +1038,8 @@ def evaluate(args):
             rows[k].setdefault("cpd", {})[v] = (dict(error=err) if warped is None else
                                                 dict(rmse=rmse_pct(warped, cases[k]), time_s=t))
     out = dict(machine=args.machine, jax=jax.__version__, protocol=__doc__, rows=list(rows.values()))
+    if args.v5_candidate is not None:
+        out["register_change"] = V5_CANDIDATES[args.v5_candidate]
     tag = ("" if args.warp == "gauss" else f"_{args.warp}") + (
         "" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
         "_cpd" if args.cpd_only else "") + args.tag
@@ -1307,6 +1316,8 @@ def main(argv=None):
     parser.add_argument("--v5", action="store_true",
                         help="score V5_CANDIDATES (the final bend) on tuning set v2 under --warp "
                              "(one half of tuning set v3; with --tune)")
+    parser.add_argument("--v5-candidate", type=int, default=None,
+                        help="test set: register() with V5_CANDIDATES[i] instead of its defaults")
     parser.add_argument("--v5-combine", action="store_true",
                         help="join the tuning_v5_<warp>*.json halves into tuning_v5.json")
     parser.add_argument("--candidates", default=None,
