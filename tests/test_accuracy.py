@@ -346,3 +346,43 @@ def test_the_gauss_family_is_unchanged_and_barr_cases_share_everything_but_the_w
     np.testing.assert_allclose(ref(g["x"]), (g["x"] - ref.c) @ ref.rot.T + ref.c + ref.t + bumps,
                                atol=1e-15)
     np.testing.assert_array_equal(ref(g["x"]), g["truth"])
+
+
+def test_tied_final_bend_follows_the_density_tied_last_temperature():
+    """``tied_bend_final`` against a float64 NumPy reference of the unit box, the median
+    nearest-neighbour spacing and ``bend_init * T_final / T_init`` (rtol 1e-4, float32
+    distances); padding does not change it; the cap gives ``bend_init / temp_ratio``."""
+    setting = dict(accuracy.V5_BASE)
+
+    def ref(x, y):
+        pts = np.concatenate([x, y]).astype(float)
+        lo, hi = pts.min(0), pts.max(0)
+        c, s = 0.5 * (lo + hi), np.max(hi - lo)
+        h = 0.0
+        for p in ((x - c) / s, (y - c) / s):
+            d2 = np.sum((p[:, None] - p[None]) ** 2, axis=-1) + np.diag(np.full(len(p), np.inf))
+            h = max(h, np.sqrt(np.median(d2.min(1))))
+        t_final = max(setting["temp_spacing"] * h * h, setting["temp_init"] / setting["temp_ratio"])
+        return setting["bend_init"] * t_final / max(setting["temp_init"], t_final)
+
+    case = accuracy.build(("towel", "clean", 60, 100, "m"), "barr")  # sparse: above the cap
+    x, y = case["x"].astype(np.float32), case["y"].astype(np.float32)
+    got = accuracy.tied_bend_final(x, y, None, None, setting)
+    np.testing.assert_allclose(got, ref(x, y), rtol=1e-4)
+    assert got > setting["bend_init"] / setting["temp_ratio"] * 1.5
+    px, py, mx, my = accuracy._padded(case)
+    np.testing.assert_allclose(accuracy.tied_bend_final(px, py, mx, my, setting), got, rtol=1e-6)
+    dense = accuracy.build(("contour", "clean", 400, 100, "m"), "barr")
+    xd, yd = dense["x"].astype(np.float32), dense["y"].astype(np.float32)
+    np.testing.assert_allclose(accuracy.tied_bend_final(xd, yd, None, None, setting),
+                               setting["bend_init"] / setting["temp_ratio"], rtol=1e-5)
+
+
+def test_barr_tuning_cases_are_invertible_and_keep_the_cells_of_tuning_set_v2():
+    gauss, barr = accuracy.tune_specs("gauss"), accuracy.tune_specs("barr")
+    assert gauss == accuracy.case_grid("tune2")
+    assert [s[:3] for s in barr] == [s[:3] for s in gauss]
+    moved = [s for s in barr if s[3] >= 102]
+    assert len(moved) == 16 and all(s[3] >= 100 for s in barr)
+    for spec in moved[:2] + [barr[-1]]:
+        accuracy.build(spec, "barr")  # raises if not safely invertible
