@@ -857,7 +857,8 @@ def tied_bend_final(x, y, mx, my, setting):
 
     from tpsn_jax._src import anneal
 
-    mx, my = (jnp.ones(len(a), bool) if m is None else jnp.asarray(m) for a, m in ((x, mx), (y, my)))
+    mx, my = (jnp.ones(len(a), bool) if m is None else jnp.asarray(m)
+              for a, m in ((x, mx), (y, my)))
     x, y = jnp.asarray(x), jnp.asarray(y)
     c, s = anneal.unit_box(x, y, mx, my)
     xu, yu = (x - c[None, :]) / s, (y - c[None, :]) / s
