@@ -188,11 +188,8 @@ def print_table(rows):
 
 
 def _write_json(path, obj):
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=2)
-    os.replace(tmp, path)
+    from benchmarks.fused import _write  # imports jax, needed here only
+    _write(obj, path)
     print("wrote", path)
 
 

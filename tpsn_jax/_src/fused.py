@@ -178,6 +178,11 @@ class _Layout(NamedTuple):
     def n_cols(self):
         return self.cols // self.tile
 
+    @property
+    def single_block(self):
+        """The whole matrix is one block (held in registers, no ``K`` scratch)."""
+        return self.n_rows == 1 and self.n_cols == 1
+
 
 def _blk(i, tile):
     """The ``i``-th ``tile``-long slice (``i`` a Python or traced int)."""
@@ -226,7 +231,8 @@ def _vsum(ref, count, tile):
 
 
 class _Pair(NamedTuple):
-    """Refs of one pair (transposed ``(d, rows)`` points, float masks) and its constants."""
+    """Refs of one pair (transposed ``(d, rows)`` points, float masks) and the counts of
+    valid points ``nv``, ``mv`` (see :func:`_make_pair`)."""
 
     lay: _Layout
     x: object
@@ -235,6 +241,8 @@ class _Pair(NamedTuple):
     y: object
     gy: object
     ym: object
+    nv: jax.Array
+    mv: jax.Array
 
     def pts(self, ref, i):
         return [ref[a, _blk(i, self.lay.tile)] for a in range(self.lay.d)]
@@ -251,6 +259,12 @@ class _Pair(NamedTuple):
         inl = (cid < self.lay.m) & (self.ym[_blk(c, self.lay.tile)] > 0)
         out = cid == self.lay.m
         return inl, out, inl | out
+
+
+def _make_pair(lay, x, fx, xm, y, gy, ym) -> _Pair:
+    """A :class:`_Pair`, its mask counts summed once."""
+    return _Pair(lay, x, fx, xm, y, gy, ym, _vsum(xm, lay.n_rows, lay.tile),
+                 _vsum(ym, lay.n_cols, lay.tile))
 
 
 class _Sinkhorn(NamedTuple):
@@ -272,8 +286,7 @@ def _estep(p: _Pair, s: _Sinkhorn, *, temp, prior, frac, sinkhorn_iters):
     lay = p.lay
     t, d = lay.tile, lay.d
     neg_inf = jnp.full((), -jnp.inf, _F32)
-    nv = _vsum(p.xm, lay.n_rows, t)
-    mv = _vsum(p.ym, lay.n_cols, t)
+    nv, mv = p.nv, p.mv
     denom = 2.0 * temp * (1.0 / nv + 1.0 / mv)
     log_prior = jnp.log(prior)
     log_corner = 0.5 * (jnp.log(nv * prior) + jnp.log(mv * prior))
@@ -322,7 +335,7 @@ def _estep(p: _Pair, s: _Sinkhorn, *, temp, prior, frac, sinkhorn_iters):
     _each(lay.n_cols, column_log)
     _sync(lay)
 
-    single = lay.n_rows == 1 and lay.n_cols == 1
+    single = lay.single_block
     held = {}
 
     # rows scaled to unit maxima, then the exp domain (entries below `tiny` flushed)
@@ -397,8 +410,8 @@ def _targets(p: _Pair, s: _Sinkhorn, k_block, out, *, uniform):
     lay = p.lay
     t, d = lay.tile, lay.d
     tf, wf, tg, wg = out
-    nv = jnp.maximum(_vsum(p.xm, lay.n_rows, t), 1.0)
-    mv = jnp.maximum(_vsum(p.ym, lay.n_cols, t), 1.0)
+    nv = jnp.maximum(p.nv, 1.0)
+    mv = jnp.maximum(p.mv, 1.0)
 
     def finish(i, mass, psum, cur, ins, valid, t_ref, w_ref):
         if uniform:
@@ -494,11 +507,10 @@ def _pack(values, shape):
 
 
 def _scratch_shapes(lay: _Layout):
-    """Device-memory scratch of one pair: ``K`` (a placeholder when it is one block, which
-    stays in registers), ``rho``, ``gam``, the column logs."""
+    """Device-memory scratch of one pair: ``K`` (1 x 1 and unused when the matrix is a single
+    block, which stays in registers), ``rho``, ``gam``, the column logs."""
     f32 = functools.partial(jax.ShapeDtypeStruct, dtype=_F32)
-    single = lay.n_rows == 1 and lay.n_cols == 1
-    return [f32((1, 1) if single else (lay.rows, lay.cols)), f32((lay.rows,)),
+    return [f32((1, 1) if lay.single_block else (lay.rows, lay.cols)), f32((lay.rows,)),
             f32((lay.cols,)), f32((lay.cols,))]
 
 
@@ -508,7 +520,7 @@ def _estep_kernel(lay: _Layout, *, sinkhorn_iters, uniform, with_corr):
     def kernel(x_ref, y_ref, fx_ref, gy_ref, xm_ref, ym_ref, s_ref, *outs):
         tf_ref, wf_ref, tg_ref, wg_ref, err_ref = outs[:5]
         s = _Sinkhorn(*outs[-4:])
-        p = _Pair(lay, x_ref, fx_ref, xm_ref, y_ref, gy_ref, ym_ref)
+        p = _make_pair(lay, x_ref, fx_ref, xm_ref, y_ref, gy_ref, ym_ref)
         k_block, err = _estep(p, s, temp=s_ref[0], prior=s_ref[1], frac=s_ref[2],
                               sinkhorn_iters=sinkhorn_iters)
         _targets(p, s, k_block, (tf_ref, wf_ref, tg_ref, wg_ref), uniform=uniform)
@@ -657,7 +669,7 @@ def _anneal_kernel(lay: _Layout, *, sys_f, sys_g, n_iter, em_iter, sinkhorn_iter
         scl_f = [p_ref[8 + b] for b in range(d)]
         cen_g = [p_ref[11 + b] for b in range(d)]
         scl_g = [p_ref[14 + b] for b in range(d)]
-        p = _Pair(lay, x_ref, fx_ref, xm_ref, y_ref, gy_ref, ym_ref)
+        p = _make_pair(lay, x_ref, fx_ref, xm_ref, y_ref, gy_ref, ym_ref)
 
         def copy(src, dst, count):
             def one(i):
