@@ -100,17 +100,32 @@ def bytes_per_fit(n, m, d=3, n_iter=20, uniform=False, tile=32):
     return float(n_iter * (small + 4 * sys_bytes) + 4 * r * c)
 
 
+def scratch_bytes_per_fit(n, m, n_iter=20, sinkhorn_iters=10, tile=32, recompute=False):
+    """Traffic of one fused fit to its per-pair ``K`` scratch (padded sizes; L2 or device
+    memory): per iteration the matrix written once and read ``2 (S - 1) + 3`` times (each
+    further Sinkhorn sweep's column and row products, the final column error, the targets of
+    both directions).  Zero when the matrix is one block held in registers or is rebuilt at
+    each read (``recompute``)."""
+    pad = lambda k: tile * -(-k // tile)  # noqa: E731
+    r, c = pad(n + 1), pad(m + 1)
+    if recompute or (r == tile and c == tile):
+        return 0.0
+    return float(n_iter * (1 + 2 * (sinkhorn_iters - 1) + 3) * 4 * r * c)
+
+
 def parse_configs(text):
-    """``"32x4,32x8"`` -> FusedConfigs (tile x num_warps)."""
+    """``"32x4,64x4r"`` -> FusedConfigs (tile x num_warps; a trailing ``r``: recompute)."""
     out = []
     for item in text.split(","):
-        tile, warps = (int(v) for v in item.lower().split("x"))
-        out.append(fused.FusedConfig(tile=tile, num_warps=warps))
+        item = item.strip().lower()
+        tile, warps = (int(v) for v in item.rstrip("r").split("x"))
+        out.append(fused.FusedConfig(tile=tile, num_warps=warps, recompute=item.endswith("r")))
     return out
 
 
 def _cfg_label(cfg):
-    return f"fused (tile {cfg.tile}, {cfg.num_warps} warps)"
+    more = ", recomputed K" if cfg.recompute else ""
+    return f"fused (tile {cfg.tile}, {cfg.num_warps} warps{more})"
 
 
 def _fused_fn(cfg, uniform):
@@ -166,7 +181,8 @@ def case_single(n, repeat, configs):
             stats.update(case=f"tps_rpm_bij N={n}",
                          variant=_cfg_label(cfg) + (", uniform weights" if uniform else ""),
                          n=n, m=len(ya), uniform=uniform, fits_per_s=1.0 / stats["median_s"],
-                         rmse_m=rmse(res.f(xa), truth), tile=cfg.tile, warps=cfg.num_warps)
+                         rmse_m=rmse(res.f(xa), truth), tile=cfg.tile, warps=cfg.num_warps,
+                         recompute=cfg.recompute)
             if not uniform:
                 stats["max_warp_diff_vs_pure_over_extent"] = float(
                     jnp.max(jnp.abs(res.f(xa) - ref.transform(xa)))) / ext
@@ -200,7 +216,7 @@ def case_bank(n_demos, n, repeat, configs, uniform):
         stats.update(case=case, variant=_cfg_label(cfg), n=n, m=len(y), demos=n_demos,
                      uniform=uniform,
                      fits_per_s=n_demos / stats["median_s"], tile=cfg.tile,
-                     warps=cfg.num_warps, max_rel_cost_diff_vs_pure=_rel(cost, ref))
+                     warps=cfg.num_warps, recompute=cfg.recompute, max_rel_cost_diff_vs_pure=_rel(cost, ref))
         rows.append(stats)
     return rows
 
@@ -239,7 +255,7 @@ def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, with_pure=True):
     stats, cost = time_compiled(chunked(fused_test), (sources, targets), repeat)
     stats.update(case=case, variant=_cfg_label(cfg) + f", chunks of {chunk} tests", n=n,
                  demos=n_demos, tests=n_tests, uniform=uniform, tile=cfg.tile,
-                 warps=cfg.num_warps, fits_per_s=n_demos * n_tests / stats["median_s"])
+                 warps=cfg.num_warps, recompute=cfg.recompute, fits_per_s=n_demos * n_tests / stats["median_s"])
     if ref is not None:
         stats["max_rel_cost_diff_vs_pure"] = _rel(cost, ref)
     rows.append(stats)
@@ -280,8 +296,13 @@ def add_roofline(rows, ceilings, d=3, n_iter=20, sinkhorn_iters=10):
             by = bytes_per_fit(n, m, d, n_iter, r.get("uniform", False), r.get("tile", 32))
             r["bytes_per_fit_est"] = by
             r["achieved_bytes_per_s_est"] = by * r["fits_per_s"]
+            sc = scratch_bytes_per_fit(n, m, n_iter, sinkhorn_iters, r.get("tile", 32),
+                                       r.get("recompute", False))
+            r["scratch_bytes_per_fit_est"] = sc
             if ceilings:
                 r["bytes_frac_of_copy_bw_est"] = r["achieved_bytes_per_s_est"] / ceilings[
+                    "copy_bytes_per_s"]
+                r["scratch_frac_of_copy_bw_est"] = sc * r["fits_per_s"] / ceilings[
                     "copy_bytes_per_s"]
 
 
@@ -290,23 +311,26 @@ def print_table(result):
     print(f"\ndevice: {info['platform']} ({info['device']}), {info['cores']} cores, "
           f"jax {info['jax']}, {info['date']}")
     print("\n| case | variant | compile s | median ms | min ms | max ms | fits/s | "
-          "% matmul ceil. | % copy BW (est.) | fused vs pure: warp/extent (single), cost rel. |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "% matmul ceil. | % copy BW (est.) | K scratch, % copy BW (est.) | "
+          "fused vs pure: warp/extent (single), cost rel. |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in result["rows"]:
         if "error" in r:
             print(f"| {r.get('case')} | {r.get('variant', '')} | error: {r['error'][:120]} |")
             continue
         fl = r.get("flops_frac_of_matmul_ceiling")
         bw = r.get("bytes_frac_of_copy_bw_est")
+        sc = r.get("scratch_frac_of_copy_bw_est")
         diff = r.get("max_warp_diff_vs_pure_over_extent", r.get("max_rel_cost_diff_vs_pure"))
         print(f"| {r['case']} | {r['variant']} | {r['compile_s']:.2f} | "
               f"{r['median_s'] * 1e3:.3f} | {r['min_s'] * 1e3:.3f} | {r['max_s'] * 1e3:.3f} | "
               f"{r['fits_per_s']:,.0f} | {'-' if fl is None else f'{100 * fl:.1f}'} | "
               f"{'-' if bw is None else f'{100 * bw:.1f}'} | "
+              f"{'-' if sc is None else f'{100 * sc:.1f}'} | "
               f"{'-' if diff is None else f'{diff:.1e}'} |")
     a = LFD_ANCHOR
     print(f"| anchor: lfd, {a['card']} | {a['demos']} demos, {a['iterations']} iterations "
-          f"(recorded) | - | {a['ms']} | - | - | {a['fits_per_s']:,.0f} | - | - | - |")
+          f"(recorded) | - | {a['ms']} | - | - | {a['fits_per_s']:,.0f} | - | - | - | - |")
     if "accuracy" in result:
         acc = result["accuracy"]
         print(f"\nfused float32 vs pure-JAX float64 (N={acc['n']}, 3 scenes): warped points max "
@@ -369,7 +393,8 @@ def run_all(*, n=150, demos=148, tests=None, chunk=64, configs=None, repeat=20,
         if not cand:
             return configs[0]
         r = min(cand, key=lambda r: r["median_s"])
-        return dataclasses.replace(configs[0], tile=r["tile"], num_warps=r["warps"])
+        return dataclasses.replace(configs[0], tile=r["tile"], num_warps=r["warps"],
+                                   recompute=r.get("recompute", False))
 
     if "ceilings" in cases:
         got = step("ceilings", bench_ceilings)

@@ -13,9 +13,12 @@ points (the scene of ``benchmarks/run.py``, lfd defaults, float32):
 
 * ``estep``: one fused E-step kernel (:func:`tpsn_jax._src.fused.estep_fused`,
   exact-weight targets, 10 Sinkhorn sweeps), alone and ``vmap``-ed over 148 pairs;
-* ``uniform``: the whole uniform-weight anneal in one kernel (20 iterations);
+* ``uniform``: the whole uniform-weight anneal in one kernel (20 iterations), alone and
+  ``vmap``-ed over 148 pairs;
 * ``exact``: the exact-weight registration, fused E-steps and the XLA LU solves.
 
+A configuration ``TILExWARPS`` may end in ``r``: the Sinkhorn matrix is rebuilt
+at each read (``FusedConfig(recompute=True)``) instead of stored in scratch.
 The pure-JAX ``tps_rpm_bij`` of the same pair is timed in the same run.  Off a GPU
 the kernels run in Pallas interpret mode: only a check of the command.
 
@@ -59,7 +62,24 @@ def _compile_and_time(fn, args, repeat):
     return dict(compile_s=compile_s, median_ms=med, min_ms=low)
 
 
-def one(program, tile, warps, n, repeat):
+def parse_config(text):
+    """``"64x4"`` / ``"64x4r"`` -> ``(tile, warps, recompute)``."""
+    text = text.strip().lower()
+    recompute = text.endswith("r")
+    tile, warps = (int(v) for v in text.rstrip("r").split("x"))
+    return tile, warps, recompute
+
+
+def _label(r):
+    return f"{r['tile']}x{r['warps']}" + ("r" if r.get("recompute") else "")
+
+
+def _batched_sources(x32, k=148):
+    import jax.numpy as jnp
+    return jnp.broadcast_to(x32, (k,) + x32.shape) * (1.0 + 1e-3 * jnp.arange(k))[:, None, None]
+
+
+def one(program, tile, warps, n, repeat, recompute=False):
     """Compile and time one program in this process; returns a row."""
     import jax
     import jax.numpy as jnp
@@ -72,14 +92,14 @@ def one(program, tile, warps, n, repeat):
     x, y, _ = scene(n)
     x32, y32 = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
     mx, my = jnp.ones(len(x), bool), jnp.ones(len(y), bool)
-    row = dict(program=program, tile=tile, warps=warps, n=len(x), m=len(y),
+    row = dict(program=program, tile=tile, warps=warps, recompute=recompute, n=len(x), m=len(y),
                device=str(jax.devices()[0]), jax=jax.__version__, interpret=not gpu)
     if program == "pure":
         src, tgt = tj.Cloud.create(x32), tj.Cloud.create(y32)
         row.update(_compile_and_time(lambda a, b: tj.tps_rpm_bij(a, b).total_cost,
                                      (src, tgt), repeat))
         return row
-    cfg = fused.FusedConfig(tile=tile, num_warps=warps, interpret=not gpu)
+    cfg = fused.FusedConfig(tile=tile, num_warps=warps, recompute=recompute, interpret=not gpu)
     if program == "estep":
         def estep(x_nd, y_md, fx_nd, gy_md):
             return fused.estep_fused(x_nd, y_md, fx_nd, gy_md, mx, my, 1e-3, 0.1, 0.01,
@@ -87,8 +107,7 @@ def one(program, tile, warps, n, repeat):
         fx = x32 * 1.01
         row.update(_compile_and_time(estep, (x32, y32, fx, y32), repeat))
         k = 148
-        xs = jnp.broadcast_to(x32, (k,) + x32.shape) * (1.0 + 1e-3 * jnp.arange(k))[:, None,
-                                                                                   None]
+        xs = _batched_sources(x32, k)
         batched = jax.vmap(estep, in_axes=(0, None, 0, None))
         b = _compile_and_time(batched, (xs, y32, xs, y32), max(3, repeat // 4))
         row.update(batch=k, batch_compile_s=b["compile_s"], batch_median_ms=b["median_ms"],
@@ -105,6 +124,12 @@ def one(program, tile, warps, n, repeat):
                                            **counts)
         return res.total_cost, res.f.w_nd
     row.update(_compile_and_time(reg, (x32, y32), repeat))
+    if program == "uniform":  # throughput: 148 sources against one target
+        k = 148
+        b = _compile_and_time(jax.vmap(reg, in_axes=(0, None)), (_batched_sources(x32, k), y32),
+                              max(3, repeat // 4))
+        row.update(batch=k, batch_compile_s=b["compile_s"], batch_median_ms=b["median_ms"],
+                   batch_fits_per_s=k / (b["median_ms"] * 1e-3))
     return row
 
 
@@ -141,15 +166,17 @@ def lowered_sizes(n, tiles=(16, 32, 64, 128, 256)):
 def run_all(programs, configs, n, repeat, timeout, budget, log=print):
     rows = []
     start = time.perf_counter()
-    jobs = [("pure", 0, 0)] + [(p, t, w) for p in programs for t, w in configs]
-    for program, tile, warps in jobs:
+    jobs = [("pure", 0, 0, False)] + [(p,) + c for p in programs for c in configs]
+    for program, tile, warps, recompute in jobs:
         left = budget - (time.perf_counter() - start)
         if left < 10:
-            rows.append(dict(program=program, tile=tile, warps=warps, skipped="budget"))
+            rows.append(dict(program=program, tile=tile, warps=warps, recompute=recompute,
+                             skipped="budget"))
             continue
         limit = min(timeout, left)
-        cmd = [sys.executable, "-m", "benchmarks.fused_compile", "--one", program, str(tile),
-               str(warps), "--n", str(n), "--repeat", str(repeat)]
+        cmd = [sys.executable, "-m", "benchmarks.fused_compile", "--one", program,
+               f"{tile}x{warps}" + ("r" if recompute else ""), "--n", str(n),
+               "--repeat", str(repeat)]
         t0 = time.perf_counter()
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=limit)
@@ -157,10 +184,11 @@ def run_all(programs, configs, n, repeat, timeout, budget, log=print):
             if proc.returncode == 0 and lines:
                 row = json.loads(lines[-1])
             else:
-                row = dict(program=program, tile=tile, warps=warps,
+                row = dict(program=program, tile=tile, warps=warps, recompute=recompute,
                            error=(proc.stderr or proc.stdout)[-800:])
         except subprocess.TimeoutExpired:
-            row = dict(program=program, tile=tile, warps=warps, timeout_s=limit)
+            row = dict(program=program, tile=tile, warps=warps, recompute=recompute,
+                       timeout_s=limit)
         row["wall_s"] = time.perf_counter() - t0
         rows.append(row)
         log(json.dumps({k: v for k, v in row.items() if k != "error"})
@@ -170,10 +198,10 @@ def run_all(programs, configs, n, repeat, timeout, budget, log=print):
 
 def print_table(rows):
     print("\n| program | tile x warps | compile s | median ms | min ms | 148-pair batch: "
-          "compile s / median ms / E-steps per s |")
+          "compile s / median ms / E-steps or fits per s |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        cfg = "-" if r["program"] == "pure" else f"{r['tile']}x{r['warps']}"
+        cfg = "-" if r["program"] == "pure" else _label(r)
         if "timeout_s" in r:
             print(f"| {r['program']} | {cfg} | > {r['timeout_s']:.0f} (not finished) | - | - | - |")
         elif "skipped" in r:
@@ -181,8 +209,9 @@ def print_table(rows):
         elif "error" in r:
             print(f"| {r['program']} | {cfg} | error: {r['error'][-120:]!r} | - | - | - |")
         else:
+            per_s = r.get("batch_estep_per_s", r.get("batch_fits_per_s"))
             b = (f"{r['batch_compile_s']:.1f} / {r['batch_median_ms']:.3f} / "
-                 f"{r['batch_estep_per_s']:,.0f}" if "batch" in r else "-")
+                 f"{per_s:,.0f}" if "batch" in r else "-")
             print(f"| {r['program']} | {cfg} | {r['compile_s']:.2f} | {r['median_ms']:.3f} | "
                   f"{r['min_ms']:.3f} | {b} |")
 
@@ -195,11 +224,12 @@ def _write_json(path, obj):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--one", nargs=3, metavar=("PROGRAM", "TILE", "WARPS"), default=None,
+    parser.add_argument("--one", nargs=2, metavar=("PROGRAM", "CONFIG"), default=None,
                         help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, default=150)
     parser.add_argument("--repeat", type=int, default=20)
-    parser.add_argument("--configs", default=DEFAULT_CONFIGS, help="tile x warps, comma-separated")
+    parser.add_argument("--configs", default=DEFAULT_CONFIGS,
+                        help="tile x warps[r], comma-separated (r: recompute)")
     parser.add_argument("--programs", default="estep,uniform,exact")
     parser.add_argument("--timeout", type=float, default=90.0, help="seconds per program")
     parser.add_argument("--budget", type=float, default=420.0, help="seconds for the whole run")
@@ -218,10 +248,11 @@ def main(argv=None):
         _write_json(out, dict(rows=rows, n=args.n))
         return
     if args.one:
-        program, tile, warps = args.one
-        print(json.dumps(one(program, int(tile), int(warps), args.n, args.repeat)), flush=True)
+        program, text = args.one
+        tile, warps, recompute = parse_config(text)
+        print(json.dumps(one(program, tile, warps, args.n, args.repeat, recompute)), flush=True)
         return
-    configs = [tuple(int(v) for v in c.lower().split("x")) for c in args.configs.split(",")]
+    configs = [parse_config(c) for c in args.configs.split(",")]
     rows = run_all(args.programs.split(","), configs, args.n, args.repeat, args.timeout,
                    args.budget)
     print_table(rows)

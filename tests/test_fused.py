@@ -78,10 +78,11 @@ def _numpy_estep(x, y, fx, gy, xm, ym, temp, prior, frac, iters, uniform):
     return out + [corr]
 
 
-@pytest.mark.parametrize("uniform,tile", [(False, 8), (True, 8), (False, 32)])
-def test_estep_matches_float64_numpy_on_padded_masked_pairs(rng, uniform, tile):
-    """``tile`` 8: loops over 3 x 3 blocks through device-memory scratch; 32: one block held
-    in registers."""
+@pytest.mark.parametrize("uniform,tile,recompute", [(False, 8, False), (True, 8, False),
+                                                   (False, 32, False), (False, 8, True)])
+def test_estep_matches_float64_numpy_on_padded_masked_pairs(rng, uniform, tile, recompute):
+    """``tile`` 8: loops over 3 x 3 blocks through device-memory scratch (or rebuilt at each
+    read: ``recompute``); 32: one block held in registers."""
     x, y, xm, ym = _pair(rng, 19, 13, 4, 6)
     fx = x * 1.02 + 0.01
     gy = y * 0.98 - 0.01
@@ -89,7 +90,8 @@ def test_estep_matches_float64_numpy_on_padded_masked_pairs(rng, uniform, tile):
     targ_f, wt_f, targ_g, wt_g, err, corr = jax.jit(
         lambda *a: fused.estep_fused(*a, temp, prior, frac, sinkhorn_iters=8,
                                      uniform_weights=uniform, with_corr=True,
-                                     config=dataclasses.replace(CFG, tile=tile))
+                                     config=dataclasses.replace(CFG, tile=tile,
+                                                                recompute=recompute))
     )(x, y, fx, gy, xm, ym)
     rt_f, rw_f, rt_g, rw_g, rcorr = _numpy_estep(x, y, fx, gy, xm, ym, temp, prior, frac, 8,
                                                  uniform)
@@ -132,14 +134,16 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
     _close(res.trace.temp, ref.trace.temp, 1e-6, 0.0, f"{what}: trace temp")
 
 
-@pytest.mark.parametrize("uniform,sizes,tile", [
-    (False, (19, 13, 4, 6), 8), (True, (19, 13, 4, 6), 8), (False, (11, 17, 0, 3), 8),
-    (True, (11, 17, 0, 3), 8), (True, (19, 13, 4, 6), 32)])
-def test_fused_core_equals_pure_jax_loop(rng, uniform, sizes, tile):
+@pytest.mark.parametrize("uniform,sizes,tile,recompute", [
+    (False, (19, 13, 4, 6), 8, False), (True, (19, 13, 4, 6), 8, False),
+    (False, (11, 17, 0, 3), 8, False), (True, (11, 17, 0, 3), 8, False),
+    (True, (19, 13, 4, 6), 32, False), (True, (19, 13, 4, 6), 8, True)])
+def test_fused_core_equals_pure_jax_loop(rng, uniform, sizes, tile, recompute):
     """Both directions, n > m and n < m, padded and not, exact and uniform M-steps; tiled
-    (``tile`` 8) and one register-held block (32)."""
+    (``tile`` 8, the matrix stored or rebuilt at each read) and one register-held block
+    (32)."""
     x, y, xm, ym = _pair(rng, *sizes)
-    cfg = dataclasses.replace(CFG, tile=tile)
+    cfg = dataclasses.replace(CFG, tile=tile, recompute=recompute)
     params, counts = _params(n_iter=3, em_iter=2 if uniform else 1)
 
     def run_fused(x, y, xm, ym):

@@ -100,6 +100,10 @@ class FusedConfig:
         of two, >= 8).
       num_warps: warps per program instance (Triton).
       num_stages: software-pipelining depth (Triton).
+      recompute: rebuild each block of the Sinkhorn matrix from the points at
+        every read (one ``exp`` per entry and sweep) instead of storing the
+        matrix in per-pair scratch and reading it back: arithmetic in place
+        of memory traffic.  The values are the same.
       interpret: run the kernels in Pallas interpret mode; None chooses it
         on any backend but a GPU.
     """
@@ -107,6 +111,7 @@ class FusedConfig:
     tile: int = 32
     num_warps: int = 4
     num_stages: int = 1
+    recompute: bool = False
     interpret: Optional[bool] = None
 
     def __post_init__(self):
@@ -159,7 +164,8 @@ class _Layout(NamedTuple):
     ``n`` and ``m``); ``rows``, ``cols``: their tile-padded lengths (``n + 1``,
     ``m + 1`` rounded up); ``barrier``: synchronise the program's threads
     between phases that pass data through device memory (off in interpret
-    mode, where the program runs sequentially).
+    mode, where the program runs sequentially); ``recompute``: see
+    :class:`FusedConfig`.
     """
 
     n: int
@@ -169,6 +175,7 @@ class _Layout(NamedTuple):
     rows: int
     cols: int
     barrier: bool
+    recompute: bool = False
 
     @property
     def n_rows(self):
@@ -182,6 +189,11 @@ class _Layout(NamedTuple):
     def single_block(self):
         """The whole matrix is one block (held in registers, no ``K`` scratch)."""
         return self.n_rows == 1 and self.n_cols == 1
+
+    @property
+    def stores_k(self):
+        """The matrix's blocks live in the ``K`` scratch (neither held nor recomputed)."""
+        return not (self.single_block or self.recompute)
 
 
 def _blk(i, tile):
@@ -268,19 +280,22 @@ def _make_pair(lay, x, fx, xm, y, gy, ym) -> _Pair:
 
 
 class _Sinkhorn(NamedTuple):
-    """Scratch refs of the balanced matrix: ``K`` blocks, row/column scalings, column logs."""
+    """Scratch refs of the balanced matrix: ``K`` blocks, row/column scalings, column logs,
+    row shifts."""
 
     k: object
     rho: object
     gam: object
     log_c: object
+    top: object
 
 
 def _estep(p: _Pair, s: _Sinkhorn, *, temp, prior, frac, sinkhorn_iters):
     """Logits and outlier Sinkhorn of one pair (see the module docstring).
 
     Writes the exp-domain matrix to ``s.k`` (or keeps its single block in
-    registers), the scalings to ``s.rho`` / ``s.gam``; returns
+    registers, or rebuilds blocks on demand: ``lay.recompute``), the
+    scalings to ``s.rho`` / ``s.gam``; returns
     ``(k_block, col_error)`` where ``k_block(r, c)`` reads block ``(r, c)``.
     """
     lay = p.lay
@@ -339,23 +354,26 @@ def _estep(p: _Pair, s: _Sinkhorn, *, temp, prior, frac, sinkhorn_iters):
     held = {}
 
     # rows scaled to unit maxima, then the exp domain (entries below `tiny` flushed)
+    def q_block(r, c):
+        return logit(r, c) + s.log_c[_blk(c, t)][None, :]
+
+    def exp_block(r, c, top):
+        shifted = q_block(r, c) - top[:, None]
+        keep = shifted > _LOG_TINY
+        return jnp.where(keep, jnp.exp(jnp.where(keep, shifted, 0.0)), 0.0)
+
     def row_init(r):
         _, _, rok = p.rows(r)
-
-        def q_block(c):
-            return logit(r, c) + s.log_c[_blk(c, t)][None, :]
-
-        top = _loop(lay.n_cols, lambda c, u: jnp.maximum(u, jnp.max(q_block(c), axis=1)),
+        top = _loop(lay.n_cols, lambda c, u: jnp.maximum(u, jnp.max(q_block(r, c), axis=1)),
                     jnp.full((t,), -jnp.inf, _F32))
         top = jnp.where(rok, top, 0.0)
+        s.top[_blk(r, t)] = top
 
         def fill(c, acc):
-            shifted = q_block(c) - top[:, None]
-            keep = shifted > _LOG_TINY
-            kb = jnp.where(keep, jnp.exp(jnp.where(keep, shifted, 0.0)), 0.0)
+            kb = exp_block(r, c, top)
             if single:
                 held["k"] = kb
-            else:
+            elif lay.stores_k:
                 s.k[_blk(r, t), _blk(c, t)] = kb
             return acc + jnp.sum(kb, axis=1)
 
@@ -368,6 +386,8 @@ def _estep(p: _Pair, s: _Sinkhorn, *, temp, prior, frac, sinkhorn_iters):
     def k_block(r, c):
         if single:
             return held["k"]
+        if lay.recompute:
+            return exp_block(r, c, s.top[_blk(r, t)])
         return s.k[_blk(r, t), _blk(c, t)]
 
     def col_products(c):
@@ -508,10 +528,11 @@ def _pack(values, shape):
 
 def _scratch_shapes(lay: _Layout):
     """Device-memory scratch of one pair: ``K`` (1 x 1 and unused when the matrix is a single
-    block, which stays in registers), ``rho``, ``gam``, the column logs."""
+    block held in registers or is recomputed), ``rho``, ``gam``, the column logs, the row
+    shifts."""
     f32 = functools.partial(jax.ShapeDtypeStruct, dtype=_F32)
-    return [f32((1, 1) if lay.single_block else (lay.rows, lay.cols)), f32((lay.rows,)),
-            f32((lay.cols,)), f32((lay.cols,))]
+    return [f32((lay.rows, lay.cols) if lay.stores_k else (1, 1)), f32((lay.rows,)),
+            f32((lay.cols,)), f32((lay.cols,)), f32((lay.rows,))]
 
 
 # ---- the E-step kernel (both M-step variants; the exact M-step solves in XLA) --------------
@@ -519,7 +540,7 @@ def _scratch_shapes(lay: _Layout):
 def _estep_kernel(lay: _Layout, *, sinkhorn_iters, uniform, with_corr):
     def kernel(x_ref, y_ref, fx_ref, gy_ref, xm_ref, ym_ref, s_ref, *outs):
         tf_ref, wf_ref, tg_ref, wg_ref, err_ref = outs[:5]
-        s = _Sinkhorn(*outs[-4:])
+        s = _Sinkhorn(*outs[-5:])
         p = _make_pair(lay, x_ref, fx_ref, xm_ref, y_ref, gy_ref, ym_ref)
         k_block, err = _estep(p, s, temp=s_ref[0], prior=s_ref[1], frac=s_ref[2],
                               sinkhorn_iters=sinkhorn_iters)
@@ -565,7 +586,7 @@ def estep_fused(x_nd, y_md, fx_nd, gy_md, x_mask_n, y_mask_m, temp, outlier_prio
     _check_sizes(n, m, d)
     t = config.tile
     rows, cols = _padded(n + 1, t), _padded(m + 1, t)
-    lay = _Layout(n, m, d, t, rows, cols, not _use_interpret(config))
+    lay = _Layout(n, m, d, t, rows, cols, not _use_interpret(config), config.recompute)
     kernel = _estep_kernel(lay, sinkhorn_iters=sinkhorn_iters, uniform=uniform_weights,
                            with_corr=with_corr)
     f32 = functools.partial(jax.ShapeDtypeStruct, dtype=_F32)
@@ -770,7 +791,7 @@ def anneal_uniform_fused(x_nd, y_md, x_mask_n, y_mask_m, params: anneal.RPMParam
     pvec = pvec.at[2:2 + d].set(params.rot_d).at[5:5 + d].set(sys_f.centre_d)
     pvec = pvec.at[8:8 + d].set(sys_f.scale_d).at[11:11 + d].set(sys_g.centre_d)
     pvec = pvec.at[14:14 + d].set(sys_g.scale_d)
-    lay = _Layout(n, m, d, tile, rows, cols, not _use_interpret(config))
+    lay = _Layout(n, m, d, tile, rows, cols, not _use_interpret(config), config.recompute)
     kernel = _anneal_kernel(lay, sys_f=sys_rf, sys_g=sys_rg, n_iter=n_iter, em_iter=em_iter,
                             sinkhorn_iters=sinkhorn_iters)
     f32 = functools.partial(jax.ShapeDtypeStruct, dtype=_F32)
