@@ -994,7 +994,8 @@ def evaluate(args):
             continue
         kw = {}
         if args.v5_candidate is not None:  # a tuning candidate instead of the defaults
-            kw = dict(V5_CANDIDATES[args.v5_candidate])
+            # relative to V5_BASE (the defaults the round started from), not today's defaults
+            kw = dict(dict(bend_final=V5_BASE["bend_final"]), **V5_CANDIDATES[args.v5_candidate])
             if kw.pop("bend_tied", False):
                 kw["bend_final"] = tied_bend_final(case["x"].astype(np.float32),
                                                    case["y"].astype(np.float32), None, None,

@@ -267,8 +267,9 @@ _COMMON = dict(bend_init=0.1, bend_final=1e-4, temp_init=0.01, temp_final=1e-4, 
                rigid_temp_init=0.1, rigid_temp_end=1.0, normal_coef=1.0)
 
 DEFAULTS = {
-    # chosen on the tuning set of benchmarks/accuracy.py, scored on its separate test set
-    "auto": dict(bend_final=1e-3, rot_coef=1e-4, outlier_prior=1e-4, outlier_frac=1.0),
+    # chosen on the tuning set of benchmarks/accuracy.py (round v5: both warp families), scored
+    # on its separate test set
+    "auto": dict(bend_final=3e-4, rot_coef=1e-4, outlier_prior=1e-4, outlier_frac=1.0),
     "tps": dict(bend_final=1e-4, rot_coef=0.0),
     "tpsn": dict(bend_final=1e-4, rot_coef=0.0),
     "tps-rpm": {},
