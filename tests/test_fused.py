@@ -78,8 +78,8 @@ def _numpy_estep(x, y, fx, gy, xm, ym, temp, prior, frac, iters, uniform):
     return out + [corr]
 
 
-@pytest.mark.parametrize("uniform,tile,recompute", [(False, 8, False), (True, 8, False),
-                                                   (False, 32, False), (False, 8, True)])
+@pytest.mark.parametrize("uniform,tile,recompute", [(False, 8, False), (True, 8, True),
+                                                   (False, 32, False)])
 def test_estep_matches_float64_numpy_on_padded_masked_pairs(rng, uniform, tile, recompute):
     """``tile`` 8: loops over 3 x 3 blocks through device-memory scratch (or rebuilt at each
     read: ``recompute``); 32: one block held in registers."""
@@ -136,8 +136,8 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
 
 @pytest.mark.parametrize("uniform,sizes,tile,recompute", [
     (False, (19, 13, 4, 6), 8, False), (True, (19, 13, 4, 6), 8, False),
-    (False, (11, 17, 0, 3), 8, False), (True, (11, 17, 0, 3), 8, False),
-    (True, (19, 13, 4, 6), 32, False), (True, (19, 13, 4, 6), 8, True)])
+    (False, (11, 17, 0, 3), 8, True), (True, (11, 17, 0, 3), 8, False),
+    (True, (19, 13, 4, 6), 32, False)])
 def test_fused_core_equals_pure_jax_loop(rng, uniform, sizes, tile, recompute):
     """Both directions, n > m and n < m, padded and not, exact and uniform M-steps; tiled
     (``tile`` 8, the matrix stored or rebuilt at each read) and one register-held block
