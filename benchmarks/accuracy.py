@@ -70,7 +70,8 @@ and writes JSON and a Markdown table to ``--out`` (default ``benchmarks/results/
 (``--refine``, ``--v2``: later rounds; ``--v3 [--candidates i,j]``: the designed list
 ``V3_CANDIDATES`` on tuning set v2; ``--v4``: ``V4_CANDIDATES``, the rigid first stage;
 ``--v5 --warp gauss|barr``: ``V5_CANDIDATES``, the final bend, on tuning set v3 = tuning set v2
-under both warp families, one family a process, joined by ``--v5-combine``);
+under both warp families, one family a process, joined by ``--v5-combine``; ``--v6``: the
+number of annealing iterations, likewise, ``--v6-combine``);
 ``--buckets`` counts compiles over a stream of sizes (``--bucket-rule coarse``: the source
 padded like the target; ``--bucket-timing``: interleaved warm times of the rules);
 ``--cost`` times the default against the v3 defaults; ``--families``, ``--conditions``,
@@ -685,6 +686,29 @@ V5_CANDIDATES = (
     dict(bend_tied=True),
 )
 
+# sixth round (--tune --v6 --warp gauss|barr, then --v6-combine), written down before any
+# candidate was scored.  Why: Chui-Rangarajan's TPS-RPM anneals the temperature by a rate of
+# 0.93 per iteration; "auto" anneals its capped ratio (temp_ratio = 1e3) over n_iter = 40
+# iterations, a rate of 1e3^(-1/40) = 0.84, so dense clouds, whose density-tied last
+# temperature reaches the cap, cool twice as fast as TPS-RPM's published schedule.
+# Disclosure: the round was prompted by a test-set diagnosis of one cloud (contour clean 500
+# seed 1: 4.16 % with 40 iterations, 0.064 % with 80) and by round v5's Barr ablation
+# (n_iter = 80: 0.96x on 16 Barr test cells), so it is not blind to the direction of the
+# change.  Tuning set v3 (both warp families, 96 + 96 clouds, as round v5), objective as round
+# v5 (geometric mean RMSE on the union; per family and counts above 1 % reported).  Base:
+# register()'s adopted defaults (V6_BASE = round v5's candidate 1).  Candidates (the number
+# of annealing iterations only; the rigid stage keeps its 20): 0 the current 40; 1 60 (rate
+# 0.89); 2 95 (rate 0.93 at the cap: ln(1e3) / -ln(0.93) = 95, TPS-RPM's rate).  Rule: the
+# lowest union score is adopted if it is at least 2 % below candidate 0's (the threshold of a
+# "better" cell in the checks above); its warm time is reported beside it (the anneal's cost
+# grows linearly with n_iter), then a test-set check as in round v5.
+V6_BASE = dict(V5_BASE, **V5_CANDIDATES[1])
+V6_CANDIDATES = (
+    dict(),
+    dict(n_iter=60),
+    dict(n_iter=95),
+)
+
 
 def run_auto(x, y, mx=None, my=None, **setting):
     """``register()``'s default method (``"auto"``) with ``setting`` as its overrides (Config
@@ -806,19 +830,29 @@ def tune_v5(out_dir, warp, quick=False, only=None):
                 warp=warp)
 
 
+def tune_v6(out_dir, warp, quick=False, only=None):
+    """Scores ``V6_CANDIDATES`` (changes to ``V6_BASE``) on tuning set v2 under ``warp``, one
+    half of tuning set v3 (``tuning_v6_<warp>[_<i>].json``; :func:`combine_v5` with
+    ``round_=6`` joins them)."""
+    _tune_round(out_dir, quick, only, V6_CANDIDATES, V6_BASE, f"tuning_v6_{warp}", choose=False,
+                warp=warp)
+
+
 def _gmean(errs):
     return float(np.exp(np.mean(np.log(np.asarray(errs, float)))))
 
 
-def combine_v5(out_dir, paths=None):
-    """Joins the per-warp logs of round v5 (``paths``: default every ``tuning_v5_<warp>*.json``
-    in ``out_dir``) into ``tuning_v5.json``: per candidate scored on both halves, the union's
-    geometric mean (equal weight: 96 clouds each), each family's, and the counts above 1 %;
-    ``chosen`` the lowest union score.  Returns the rows."""
+def combine_v5(out_dir, paths=None, round_=5):
+    """Joins the per-warp logs of round v5 (or v6: ``round_``; ``paths``: default every
+    ``tuning_v<round_>_<warp>*.json`` in ``out_dir``) into ``tuning_v<round_>.json``: per
+    candidate scored on both halves, the union's geometric mean (equal weight: 96 clouds
+    each), each family's, and the counts above 1 %; ``chosen`` the lowest union score.
+    Returns the rows."""
     import glob
 
-    paths = paths or sorted(p for w in V5_WARPS
-                            for p in glob.glob(os.path.join(out_dir, f"tuning_v5_{w}*.json")))
+    candidates, base = (V5_CANDIDATES, V5_BASE) if round_ == 5 else (V6_CANDIDATES, V6_BASE)
+    paths = paths or sorted(p for w in V5_WARPS for p in glob.glob(
+        os.path.join(out_dir, f"tuning_v{round_}_{w}*.json")))
     got = {}
     for path in paths:
         rec = json.load(open(path))
@@ -827,7 +861,7 @@ def combine_v5(out_dir, paths=None):
     rows = []
     for i in sorted(got):
         halves = got[i]
-        row = dict(index=i, change=V5_CANDIDATES[i], sources={w: h[1] for w, h in halves.items()})
+        row = dict(index=i, change=candidates[i], sources={w: h[1] for w, h in halves.items()})
         for w, (r, _) in halves.items():
             row[w] = dict(score=r["score"], above_1pct=r["above_1pct"], worst=r["worst"],
                           bad=r["bad"])
@@ -840,11 +874,11 @@ def combine_v5(out_dir, paths=None):
               + ", ".join(f"{w} {row[w]['score']:.3f} ({row[w]['above_1pct']} > 1 %)"
                           for w in V5_WARPS if w in row), flush=True)
     full = [r for r in rows if "score" in r]
-    out = dict(doc=combine_v5.__doc__, base=V5_BASE, warps=V5_WARPS, rows=rows)
+    out = dict(doc=combine_v5.__doc__, base=base, warps=V5_WARPS, rows=rows)
     if full:
         best = min(full, key=lambda r: r["score"])
         out.update(chosen=best["change"], score=best["score"])
-    _write_json(os.path.join(out_dir, "tuning_v5.json"), out)
+    _write_json(os.path.join(out_dir, f"tuning_v{round_}.json"), out)
     return rows
 
 
@@ -993,6 +1027,9 @@ def evaluate(args):
                 rows[row_key(row)] = row
             continue
         kw = {}
+        if args.v6_candidate is not None:  # a round-v6 candidate (changes to V6_BASE)
+            kw = dict(dict(bend_final=V6_BASE["bend_final"], n_iter=V6_BASE["n_iter"]),
+                      **V6_CANDIDATES[args.v6_candidate])
         if args.v5_candidate is not None:  # a tuning candidate instead of the defaults
             # relative to V5_BASE (the defaults the round started from), not today's defaults
             kw = dict(dict(bend_final=V5_BASE["bend_final"]), **V5_CANDIDATES[args.v5_candidate])
@@ -1042,6 +1079,8 @@ def evaluate(args):
     out = dict(machine=args.machine, jax=jax.__version__, protocol=__doc__, rows=list(rows.values()))
     if args.v5_candidate is not None:
         out["register_change"] = V5_CANDIDATES[args.v5_candidate]
+    if args.v6_candidate is not None:
+        out["register_change"] = V6_CANDIDATES[args.v6_candidate]
     tag = ("" if args.warp == "gauss" else f"_{args.warp}") + (
         "" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
         "_cpd" if args.cpd_only else "") + args.tag
@@ -1322,6 +1361,13 @@ def main(argv=None):
                         help="test set: register() with V5_CANDIDATES[i] instead of its defaults")
     parser.add_argument("--v5-combine", action="store_true",
                         help="join the tuning_v5_<warp>*.json halves into tuning_v5.json")
+    parser.add_argument("--v6", action="store_true",
+                        help="score V6_CANDIDATES (the annealing iterations) on tuning set v2 "
+                             "under --warp (with --tune)")
+    parser.add_argument("--v6-candidate", type=int, default=None,
+                        help="test set: register() with V6_CANDIDATES[i]")
+    parser.add_argument("--v6-combine", action="store_true",
+                        help="join the tuning_v6_<warp>*.json halves into tuning_v6.json")
     parser.add_argument("--candidates", default=None,
                         help="comma-separated indices of V3/V4/V5_CANDIDATES (with --tune)")
     parser.add_argument("--buckets", action="store_true",
@@ -1376,6 +1422,13 @@ def main(argv=None):
         return 0
     if args.v5_combine:
         combine_v5(args.out)
+        return 0
+    if args.v6_combine:
+        combine_v5(args.out, round_=6)
+        return 0
+    if args.tune and args.v6:
+        tune_v6(args.out, args.warp, args.quick, None if args.candidates is None else
+                [int(v) for v in args.candidates.split(",")])
         return 0
     if args.tune and args.v5:
         tune_v5(args.out, args.warp, args.quick, None if args.candidates is None else
