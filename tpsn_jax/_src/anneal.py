@@ -529,7 +529,7 @@ def tps_rpm_auto_core(x_nd, y_md, x_mask_n, y_mask_m, hp: AutoParams, *, n_iter:
     * the last temperature follows the clouds' sampling density:
       ``T_final = temp_spacing * h^2``, ``h`` the larger median
       nearest-neighbour spacing, but at most ``temp_ratio`` below the first,
-      annealed over 40 iterations (lfd: 20);
+      annealed over 95 iterations by default (lfd: 20);
     * the outlier row and column take any number of points
       (``outlier_frac=1``): the outlier fraction is estimated by the balancing
       against the prior, not fixed at 1 %;

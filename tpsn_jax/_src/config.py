@@ -34,7 +34,8 @@ class Config:
         ``"tps"``/``"tpsn"``: known correspondences; ``"tps-rpm"``,
         ``"tps-rpm-bij"``, ``"tpsn-rpm"``, ``"tps-rpm-then-tpsn"``,
         ``"tps-rpma"``: the annealed methods).
-      n_iter: outer annealing iterations (None: 40 for ``"auto"``, else lfd's 20).
+      n_iter: outer annealing iterations (None: 95 for ``"auto"``, TPS-RPM's
+        annealing rate 0.93 over its capped temperature ratio; else lfd's 20).
       em_iter: E/M steps per outer iteration.
       sinkhorn_iters: Sinkhorn sweeps per E-step.
       normalize: register in the unit box of the two clouds' union (centre
@@ -142,7 +143,7 @@ class Config:
         """``n_iter`` with the method's default filled in."""
         if self.n_iter is not None:
             return self.n_iter
-        return 40 if self.method == "auto" else 20
+        return AUTO_ITERATIONS if self.method == "auto" else 20
 
     @property
     def initial_map(self) -> str:
@@ -257,6 +258,10 @@ class Params:
                 out[key] = jnp.asarray(arr, old.dtype)
         return dataclasses.replace(self, **out)
 
+
+# "auto"'s annealing iterations: Chui-Rangarajan's rate 0.93 per iteration over the capped
+# temperature ratio 1e3 (chosen in round v6 of benchmarks/accuracy.py's tuning set)
+AUTO_ITERATIONS = 95
 
 # lfd's TPS-RPM defaults (metre-scale tabletop clouds), shared by the annealed methods
 _COMMON = dict(bend_init=0.1, bend_final=1e-4, temp_init=0.01, temp_final=1e-4, rot_coef="lfd",
