@@ -823,19 +823,18 @@ def tune_specs(warp="gauss", quick=False):
     return out
 
 
-def tune_v5(out_dir, warp, quick=False, only=None):
-    """Scores ``V5_CANDIDATES`` (changes to ``V5_BASE``) on tuning set v2 under ``warp``, one
-    half of tuning set v3 (``tuning_v5_<warp>[_<i>].json``; :func:`combine_v5` joins them)."""
-    _tune_round(out_dir, quick, only, V5_CANDIDATES, V5_BASE, f"tuning_v5_{warp}", choose=False,
-                warp=warp)
+def _round(round_):
+    """``(candidates, base)`` of tuning round v5 or v6 (both on tuning set v3)."""
+    return (V5_CANDIDATES, V5_BASE) if round_ == 5 else (V6_CANDIDATES, V6_BASE)
 
 
-def tune_v6(out_dir, warp, quick=False, only=None):
-    """Scores ``V6_CANDIDATES`` (changes to ``V6_BASE``) on tuning set v2 under ``warp``, one
-    half of tuning set v3 (``tuning_v6_<warp>[_<i>].json``; :func:`combine_v5` with
-    ``round_=6`` joins them)."""
-    _tune_round(out_dir, quick, only, V6_CANDIDATES, V6_BASE, f"tuning_v6_{warp}", choose=False,
-                warp=warp)
+def tune_v5(out_dir, warp, quick=False, only=None, round_=5):
+    """Scores round v5's (or v6's: ``round_``) candidates (changes to its base) on tuning set
+    v2 under ``warp``, one half of tuning set v3 (``tuning_v<round_>_<warp>[_<i>].json``;
+    :func:`combine_v5` joins them)."""
+    candidates, base = _round(round_)
+    _tune_round(out_dir, quick, only, candidates, base, f"tuning_v{round_}_{warp}",
+                choose=False, warp=warp)
 
 
 def _gmean(errs):
@@ -850,7 +849,7 @@ def combine_v5(out_dir, paths=None, round_=5):
     Returns the rows."""
     import glob
 
-    candidates, base = (V5_CANDIDATES, V5_BASE) if round_ == 5 else (V6_CANDIDATES, V6_BASE)
+    candidates, base = _round(round_)
     paths = paths or sorted(p for w in V5_WARPS for p in glob.glob(
         os.path.join(out_dir, f"tuning_v{round_}_{w}*.json")))
     got = {}
@@ -1426,21 +1425,15 @@ def main(argv=None):
     if args.v6_combine:
         combine_v5(args.out, round_=6)
         return 0
-    if args.tune and args.v6:
-        tune_v6(args.out, args.warp, args.quick, None if args.candidates is None else
-                [int(v) for v in args.candidates.split(",")])
-        return 0
-    if args.tune and args.v5:
-        tune_v5(args.out, args.warp, args.quick, None if args.candidates is None else
-                [int(v) for v in args.candidates.split(",")])
+    only = None if args.candidates is None else [int(v) for v in args.candidates.split(",")]
+    if args.tune and (args.v5 or args.v6):
+        tune_v5(args.out, args.warp, args.quick, only, round_=6 if args.v6 else 5)
         return 0
     if args.tune and args.v4:
-        tune_v4(args.out, args.quick, None if args.candidates is None else
-                [int(v) for v in args.candidates.split(",")])
+        tune_v4(args.out, args.quick, only)
         return 0
     if args.tune and args.v3:
-        tune_v3(args.out, args.quick, None if args.candidates is None else
-                [int(v) for v in args.candidates.split(",")])
+        tune_v3(args.out, args.quick, only)
         return 0
     if args.tune:
         tune(args.out, args.passes, args.quick, args.refine, args.v2)

@@ -106,20 +106,20 @@ def scratch_bytes_per_fit(n, m, n_iter=20, sinkhorn_iters=10, tile=32, recompute
     further Sinkhorn sweep's column and row products, the final column error, the targets of
     both directions).  Zero when the matrix is one block held in registers or is rebuilt at
     each read (``recompute``)."""
-    pad = lambda k: tile * -(-k // tile)  # noqa: E731
-    r, c = pad(n + 1), pad(m + 1)
-    if recompute or (r == tile and c == tile):
+    r, c = fused._padded(n + 1, tile), fused._padded(m + 1, tile)
+    if not fused._Layout(n, m, 3, tile, r, c, True, recompute).stores_k:
         return 0.0
     return float(n_iter * (1 + 2 * (sinkhorn_iters - 1) + 3) * 4 * r * c)
 
 
 def parse_configs(text):
     """``"32x4,64x4r"`` -> FusedConfigs (tile x num_warps; a trailing ``r``: recompute)."""
+    from benchmarks.fused_compile import parse_config
+
     out = []
     for item in text.split(","):
-        item = item.strip().lower()
-        tile, warps = (int(v) for v in item.rstrip("r").split("x"))
-        out.append(fused.FusedConfig(tile=tile, num_warps=warps, recompute=item.endswith("r")))
+        tile, warps, recompute = parse_config(item)
+        out.append(fused.FusedConfig(tile=tile, num_warps=warps, recompute=recompute))
     return out
 
 
@@ -216,7 +216,8 @@ def case_bank(n_demos, n, repeat, configs, uniform):
         stats.update(case=case, variant=_cfg_label(cfg), n=n, m=len(y), demos=n_demos,
                      uniform=uniform,
                      fits_per_s=n_demos / stats["median_s"], tile=cfg.tile,
-                     warps=cfg.num_warps, recompute=cfg.recompute, max_rel_cost_diff_vs_pure=_rel(cost, ref))
+                     warps=cfg.num_warps, recompute=cfg.recompute,
+                     max_rel_cost_diff_vs_pure=_rel(cost, ref))
         rows.append(stats)
     return rows
 
@@ -255,7 +256,8 @@ def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, with_pure=True):
     stats, cost = time_compiled(chunked(fused_test), (sources, targets), repeat)
     stats.update(case=case, variant=_cfg_label(cfg) + f", chunks of {chunk} tests", n=n,
                  demos=n_demos, tests=n_tests, uniform=uniform, tile=cfg.tile,
-                 warps=cfg.num_warps, recompute=cfg.recompute, fits_per_s=n_demos * n_tests / stats["median_s"])
+                 warps=cfg.num_warps, recompute=cfg.recompute,
+                 fits_per_s=n_demos * n_tests / stats["median_s"])
     if ref is not None:
         stats["max_rel_cost_diff_vs_pure"] = _rel(cost, ref)
     rows.append(stats)
