@@ -161,6 +161,27 @@ def _rel(a, b):
     return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-30)))
 
 
+def _cost_agreement(cost, ref, sources, targets, uniform):
+    """Fused vs pure-JAX float32 costs of a tests x demos batch: median, 99th percentile and
+    max relative difference, and, for the pair of the largest difference, each float32
+    cost's relative error against a float64 pure-JAX fit of that pair (does the largest
+    difference come from the kernels or from float32 rounding of an ill-conditioned pair?)."""
+    cost, ref = np.asarray(cost, float), np.asarray(ref, float)
+    rel = np.abs(cost - ref) / np.maximum(np.abs(ref), 1e-30)
+    t, k = np.unravel_index(int(np.argmax(rel)), rel.shape)
+    with jax.enable_x64(True):
+        src = tj.Cloud.create(np.asarray(sources.points[k], np.float64),
+                              mask=np.asarray(sources.mask[k]))
+        tgt = tj.Cloud.create(np.asarray(targets.points[t], np.float64),
+                              mask=np.asarray(targets.mask[t]))
+        c64 = float(tj.tps_rpm_bij(src, tgt, uniform_weights=uniform).total_cost)
+    return dict(median_rel_cost_diff_vs_pure=float(np.median(rel)),
+                p99_rel_cost_diff_vs_pure=float(np.quantile(rel, 0.99)),
+                worst_pair=dict(test=int(t), demo=int(k), cost_f64=c64,
+                                fused_rel_err_vs_f64=abs(cost[t, k] - c64) / abs(c64),
+                                pure_f32_rel_err_vs_f64=abs(ref[t, k] - c64) / abs(c64)))
+
+
 def case_single(n, repeat, configs):
     x, y, truth = scene(n)
     xa, ya = x.astype(np.float32), y.astype(np.float32)
@@ -222,9 +243,13 @@ def case_bank(n_demos, n, repeat, configs, uniform):
     return rows
 
 
-def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, with_pure=True):
+def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, pure_costs=None):
     """``n_tests`` tests x ``n_demos`` demonstrations, the tests in chunks (``lax.map``), each
-    chunk batched over tests x demonstrations."""
+    chunk batched over tests x demonstrations.
+
+    ``pure_costs``: a dict; the pure-JAX path is timed only when it holds no costs for this
+    weighting yet, and its costs are kept there for the next config's agreement check."""
+    pure_costs = {} if pure_costs is None else pure_costs
     sources = _bank_inputs(n_demos, n)
     tests = [scene(max(4, n - 10), seed=200 + b)[1] for b in range(n_tests)]
     y_bmd, ym_bm, _ = clouds.pad_clouds(tests, size=n)
@@ -246,9 +271,10 @@ def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, with_pure=True):
     def fused_test(src, t):
         return jax.vmap(one, in_axes=(0, None))(src, t).total_cost
 
-    rows, ref = [], None
-    if with_pure:
+    rows, ref = [], pure_costs.get(uniform)
+    if ref is None:
         stats, ref = time_compiled(chunked(pure_test), (sources, targets), repeat)
+        pure_costs[uniform] = ref
         stats.update(case=case, variant=f"pure JAX, chunks of {chunk} tests", n=n,
                      demos=n_demos, tests=n_tests, uniform=uniform,
                      fits_per_s=n_demos * n_tests / stats["median_s"])
@@ -258,8 +284,8 @@ def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, with_pure=True):
                  demos=n_demos, tests=n_tests, uniform=uniform, tile=cfg.tile,
                  warps=cfg.num_warps, recompute=cfg.recompute,
                  fits_per_s=n_demos * n_tests / stats["median_s"])
-    if ref is not None:
-        stats["max_rel_cost_diff_vs_pure"] = _rel(cost, ref)
+    stats["max_rel_cost_diff_vs_pure"] = _rel(cost, ref)
+    stats.update(_cost_agreement(cost, ref, sources, targets, uniform))
     rows.append(stats)
     return rows
 
@@ -338,6 +364,14 @@ def print_table(result):
         print(f"\nfused float32 vs pure-JAX float64 (N={acc['n']}, 3 scenes): warped points max "
               f"err / extent {max(acc['warp_rel']):.1e}, total cost rel err "
               f"{max(acc['cost_rel']):.1e}")
+    for r in result["rows"]:
+        if "worst_pair" in r:
+            w = r["worst_pair"]
+            print(f"{r['case']}, {r['variant']}: fused vs pure cost rel. diff median "
+                  f"{r['median_rel_cost_diff_vs_pure']:.1e}, p99 "
+                  f"{r['p99_rel_cost_diff_vs_pure']:.1e}, max {r['max_rel_cost_diff_vs_pure']:.1e}"
+                  f"; worst pair vs float64: fused {w['fused_rel_err_vs_f64']:.1e}, pure float32 "
+                  f"{w['pure_f32_rel_err_vs_f64']:.1e}")
     if "ceilings" in result:
         c = result["ceilings"]
         print(f"ceilings: f32 HIGHEST matmul {c['matmul_f32_highest_flops'] / 1e12:.1f} TFLOP/s, "
@@ -354,7 +388,7 @@ def _write(result, out):
 
 def run_all(*, n=150, demos=148, tests=None, chunk=64, configs=None, repeat=20,
             cases=("ceilings", "single", "bank", "uniform", "many", "accuracy"), out=None,
-            log=print):
+            log=print, many_configs=None):
     """Every case; the JSON is rewritten after each one (a cut-off run keeps what it did).
 
     A case that fails (a kernel that does not compile on this device, say) is
@@ -364,6 +398,8 @@ def run_all(*, n=150, demos=148, tests=None, chunk=64, configs=None, repeat=20,
     configs = configs or [fused.FusedConfig()]
     if not gpu:
         configs = [dataclasses.replace(c, interpret=True) for c in configs]
+        many_configs = many_configs and [dataclasses.replace(c, interpret=True)
+                                         for c in many_configs]
     tests = tests or (512 if gpu else 2)
     result = dict(info=device_info(), rows=[], lfd_anchor=LFD_ANCHOR,
                   interpret=not gpu, configs=[dataclasses.asdict(c) for c in configs])
@@ -414,11 +450,11 @@ def run_all(*, n=150, demos=148, tests=None, chunk=64, configs=None, repeat=20,
     if "uniform" in cases:
         step("uniform bank", lambda: case_bank(demos, n, repeat, configs, uniform=True))
     if "many" in cases:
-        rep = max(3, repeat // 4)
-        cfg_e = best(f"1 test vs {demos} demos, exact")
-        step("many exact", lambda: case_many(demos, tests, n, rep, cfg_e, False, chunk))
-        cfg_u = best(f"1 test vs {demos} demos, uniform")
-        step("many uniform", lambda: case_many(demos, tests, n, rep, cfg_u, True, chunk))
+        rep, pure_costs = max(3, repeat // 4), {}
+        for uniform, tag in ((False, "exact"), (True, "uniform")):
+            for cfg_m in many_configs or [best(f"1 test vs {demos} demos, {tag}")]:
+                step(f"many {tag}", lambda: case_many(demos, tests, n, rep, cfg_m, uniform,
+                                                      chunk, pure_costs))
     return result
 
 
@@ -429,6 +465,8 @@ def main(argv=None):
                         help="JSON file (default benchmarks/results/fused_<platform>.json)")
     parser.add_argument("--cases", default="ceilings,single,bank,uniform,many,accuracy")
     parser.add_argument("--configs", default="32x4", help="tile x warps, comma-separated")
+    parser.add_argument("--many-configs", default=None,
+                        help="configs of the many cases (default: the bank cases' fastest)")
     parser.add_argument("--n", type=int, default=150, help="points per cloud")
     parser.add_argument("--demos", type=int, default=148)
     parser.add_argument("--tests", type=int, default=None, help="test clouds (many cases)")
@@ -438,7 +476,8 @@ def main(argv=None):
                                    f"fused_{jax.devices()[0].platform}.json")
     result = run_all(n=args.n, demos=args.demos, tests=args.tests, chunk=args.chunk,
                      configs=parse_configs(args.configs), repeat=5 if args.quick else 20,
-                     cases=tuple(args.cases.split(",")), out=out)
+                     cases=tuple(args.cases.split(",")), out=out,
+                     many_configs=parse_configs(args.many_configs) if args.many_configs else None)
     print_table(result)
     _write(result, out)
     print("wrote", out)
