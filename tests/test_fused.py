@@ -112,9 +112,12 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
     rounding moves them by ~1e-4 of their scale in either implementation
     (the pure-JAX path's own float32-vs-float64 error is of that size); they
     are checked at 1e-3 of their largest entry, and what they produce, the
-    warped points of both directions, at 5e-5 of the cloud extent (summation
-    order differs between the two float32 paths and each iteration's refit
-    amplifies it; the pure-JAX path's own float32-vs-float64 error is
+    warped points of both directions, at 1e-4 of the cloud extent, the
+    issue's float32-vs-float64 bound (summation order differs between the two
+    float32 paths and each iteration's refit amplifies it: on an AMD EPYC CPU
+    the two paths differed by up to 7.9e-5 of the extent in the exact n < m
+    case with the rebuilt matrix, each 6.9e-5 (fused) and 1.9e-5 (pure JAX)
+    from a float64 run; the pure-JAX path's own float32-vs-float64 error is
     3.7e-5 of the extent at N = 150).  Correspondences are checked to 5e-5
     absolute: on these small pairs the pure-JAX float32 path's own error
     against its float64 run reaches 1.3e-4 (uniform weights, ``em_iter`` 2),
@@ -128,7 +131,7 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
         _close(a.aff_Dd, b.aff_Dd, rtol, atol, f"{what}: {name}.aff")
         pts = np.asarray(b.ctrl_nd)[np.asarray(mask)]
         ext = float(jnp.max(jnp.ptp(pts, axis=0)))
-        _close(a(pts), b(pts), 0.0, 5e-5 * ext, f"{what}: {name}(points)")
+        _close(a(pts), b(pts), 0.0, 1e-4 * ext, f"{what}: {name}(points)")
     _close(res.cost, ref.cost, 1e-3, 1e-9, f"{what}: cost")
     _close(res.trace.cost, ref.trace.cost, 1e-3, 1e-9, f"{what}: trace cost")
     _close(res.trace.temp, ref.trace.temp, 1e-6, 0.0, f"{what}: trace temp")

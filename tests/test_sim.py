@@ -263,7 +263,9 @@ def test_a_batched_model_field_under_vmap_equals_a_loop_of_single_rollouts(demo,
     """The MJX model is an argument: joint damping batched by ``vmap`` equals one run per value.
 
     The first second of the demo (grasp, lift: no sliding contact, so no chaos that would
-    amplify the rounding differences between a batched and an unbatched program).
+    amplify the rounding differences between a batched and an unbatched program).  Tolerance
+    1e-4: float32 rounding of the two programs accumulates over the steps (peak speed 2.4e-5
+    relative apart on an AMD EPYC CPU); a field the batch ignored would move it by ~1e-1.
     """
     q, _, _ = jax.jit(insertion.inverse_kinematics, static_argnums=0)(
         scene.chain, jnp.asarray(demo.poses[:20], jnp.float32))
@@ -280,7 +282,7 @@ def test_a_batched_model_field_under_vmap_equals_a_loop_of_single_rollouts(demo,
     for i, out in enumerate(looped):
         for field in ("grasped", "finite", "reason", "needle_pos", "needle_rot", "peak_speed"):
             np.testing.assert_allclose(getattr(batched, field)[i], getattr(out, field),
-                                       rtol=1e-5, atol=1e-5, err_msg=field)
+                                       rtol=1e-4, atol=1e-4, err_msg=field)
     assert np.all(batched.finite) and np.all(batched.grasped)
     # the field took effect: the damping changes how fast the arm moves and where the needle is
     assert abs(batched.peak_speed[0] - batched.peak_speed[1]) > 1e-3

@@ -152,3 +152,31 @@ def test_inputs_are_not_modified(rng):
 def test_bad_input_is_rejected_with_the_argument_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         tj.fit_tps(kwargs.pop("x"), kwargs.pop("y"), **kwargs)
+
+
+@pytest.mark.parametrize("bend", [1e-2, 1e-4])
+def test_uniform_fit_map_is_accurate_in_float32_on_targets_far_from_the_origin(bend, rng):
+    """The uniform-weight fit map ``G y + h`` (the bank's and the fused kernels' M-step) in
+    float32 against the float64 solve, targets 2.6 length units from the origin: at a small
+    bend ``G`` has entries ~30, which must not multiply the targets' common offset (applied
+    to the raw targets the error was 6e-5 at bend 1e-4, 50x the float32 solve's, and the
+    anneal amplified it into a different result)."""
+    from tpsn_jax._src import tps
+
+    n, d = 120, 3
+    x = rng.uniform(0, 0.3, (n, d))
+    y = x + 0.02 * rng.normal(size=x.shape) + np.array([2.0, -1.5, 0.8])
+    mask = np.ones(n, bool)
+    mask[-7:] = False
+    y[~mask] = 0.0
+    wt, rot = mask / mask.sum(), np.full(d, 1e-4)
+    with jax.enable_x64(True):
+        s64 = tps.prepare_tps_system(jnp.asarray(x), jnp.asarray(mask), jnp.asarray(rot))
+        w, a = tps.solve_tps_system(s64, jnp.asarray(y), jnp.asarray(wt), jnp.asarray(bend))
+        ref = np.asarray(tps.ThinPlateSpline(jnp.asarray(x), w, a)(jnp.asarray(x)))
+    x32 = jnp.asarray(x, jnp.float32)
+    s32 = tps.prepare_tps_system(x32, jnp.asarray(mask), jnp.asarray(rot, jnp.float32))
+    proj = tps.tps_projection(s32, jnp.asarray(wt, jnp.float32), jnp.asarray(bend, jnp.float32))
+    w, a = tps.apply_projection(s32, proj, jnp.asarray(y, jnp.float32))
+    got = np.asarray(tps.ThinPlateSpline(x32, w, a)(x32))
+    assert np.max(np.abs(got - ref)[mask]) <= 1e-5

@@ -175,7 +175,7 @@ def _insertion(args) -> int:
     task = insertion.Task(observe_needle=args.variant == "observe-needle")
     rot_prior = "lfd" if args.variant == "lfd-rot-prior" else "none"
     tables = experiment.run(mode, args.out, progress=tqdm, mesh=mesh, task=task,
-                            rot_prior=rot_prior, backend=args.backend)
+                            rot_prior=rot_prior, backend=args.backend, chunk=args.chunk)
     print(f"\nfinished in {time.perf_counter() - t0:.0f} s on {experiment.machine_name()}\n")
     for table in tables.values():
         print(experiment.table_markdown(table))
@@ -677,6 +677,9 @@ def main(argv=None) -> int:
     ins.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
                      help="physics: MuJoCo's threaded C simulator, MJX, or auto (MJX on an "
                           "accelerator, C MuJoCo on CPU)")
+    ins.add_argument("--chunk", type=_positive_int, default=None,
+                     help="episodes per compiled physics call (default: 256 on C MuJoCo, 512 "
+                          "on MJX on CPU, 2048 on MJX on a GPU)")
     ins.add_argument("--variant", choices=("paper", "observe-needle", "lfd-rot-prior"),
                      default="paper", help="scene/prior variant of the protocol (default: the "
                                            "paper's observation, no rotation prior)")

@@ -619,10 +619,20 @@ def _fit_projection(g_ref, h_ref, k_ref, it, targ_ref, wt_ref, pts_ref, pm_ref, 
     t, d = lay.tile, lay.d
     n_blocks, n_sol = rows // t, sys_rows // t
 
+    # as tps.apply_projection: G_t is applied to the targets minus their mean over the valid
+    # points, and the mean is added back to the translation
+    def masked_sums(i, acc):
+        on = pm_ref[_blk(i, t)] > 0
+        return [acc[a] + jnp.sum(jnp.where(on, targ_ref[a, _blk(i, t)], 0.0))
+                for a in range(d)] + [acc[d] + jnp.sum(jnp.where(on, 1.0, 0.0))]
+
+    sums = _loop(n_blocks, masked_sums, [jnp.zeros((), _F32)] * (d + 1))
+    mean = [sums[a] / jnp.maximum(sums[d], 1.0) for a in range(d)]
+
     def solve_block(q):
         def over(c, acc):
             g = g_ref[it, _blk(q, t), _blk(c, t)]
-            return [acc[a] + jnp.sum(g * targ_ref[a, _blk(c, t)][None, :], axis=1)
+            return [acc[a] + jnp.sum(g * (targ_ref[a, _blk(c, t)] - mean[a])[None, :], axis=1)
                     for a in range(d)]
         acc = _loop(n_blocks, over, [_zeros(t)] * d)
         for a in range(d):
@@ -638,6 +648,7 @@ def _fit_projection(g_ref, h_ref, k_ref, it, targ_ref, wt_ref, pts_ref, pm_ref, 
             for a in range(d):
                 aff_s[e][a] = aff_s[e][a] + jnp.sum(jnp.where(sid == count + e,
                                                               sol_ref[a, _blk(q, t)], 0.0))
+    aff_s[0] = [aff_s[0][a] + mean[a] for a in range(d)]
     lin = [[aff_s[1 + b][g] / scale[b] for g in range(d)] for b in range(d)]
     trans = [aff_s[0][g] - sum((centre[b] / scale[b]) * aff_s[1 + b][g] for b in range(d))
              for g in range(d)]

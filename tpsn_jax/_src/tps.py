@@ -281,9 +281,20 @@ def tps_projection(system: TPSSystem, wt_n: jax.Array, bend: jax.Array):
 
 
 def apply_projection(system: TPSSystem, proj, y_nd: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(w_nd, aff_Dd)`` of the fit to targets ``y_nd`` from :func:`tps_projection`."""
+    """``(w_nd, aff_Dd)`` of the fit to targets ``y_nd`` from :func:`tps_projection`.
+
+    The map is applied to the point targets minus their mean, and the mean is
+    added back to the translation: the same fit (the translation is not
+    regularised), but the large entries of ``G`` at small bends no longer
+    multiply the targets' common offset, whose float32 cancellation otherwise
+    makes the anneal's result sensitive to rounding.
+    """
     g_Nn, h_Nd = proj
-    return _unscale(system, mm(g_Nn, y_nd) + h_Nd, y_nd.shape[0])
+    n = y_nd.shape[0]
+    point_n = system.p_raw_ND[:, 0]  # 1 on valid point functionals, 0 elsewhere
+    mean_d = mm(point_n, y_nd) / jnp.maximum(jnp.sum(point_n), 1.0)
+    sol_Nd = mm(g_Nn, y_nd - point_n[:, None] * mean_d[None, :]) + h_Nd
+    return _unscale(system, sol_Nd.at[n].add(mean_d), n)
 
 
 def fit_tps_masked(x_nd: jax.Array, y_nd: jax.Array, wt_n: jax.Array, mask_n: jax.Array,

@@ -150,7 +150,8 @@ def _timed(fn, *args):
 def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TASK,
              rot_prior: str = "none", methods: Optional[list] = None, offsets=None, seeds=None,
              tune_seeds=None, progress=None, mesh=None, backend: str = "auto",
-             model: Optional[insertion.SceneModel] = None) -> dict:
+             model: Optional[insertion.SceneModel] = None,
+             chunk: Optional[int] = None) -> dict:
     """Runs every episode of a grid and returns the records (nothing is written).
 
     Args:
@@ -166,6 +167,9 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
         compile once per grid.
       model: the scene's :class:`~tpsn_jax.sim.insertion.SceneModel` for
         ``task`` (default: ``insertion.build_model(task)``).
+      chunk: episodes per compiled IK / physics call (default: 256 on C
+        MuJoCo, 512 on MJX on CPU, 2048 on MJX on an accelerator, where
+        larger batches run more episodes a second but compile longer).
 
     Returns:
       The ``episodes.json`` content: mode, task, offsets, seeds, grids,
@@ -184,7 +188,11 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
     model = insertion.build_model(task) if model is None else model
     backend = episodes.resolve_backend(backend, mesh)
     most = max(len(grid[m]) for m in methods) * len(offsets) * len(seeds)
-    chunk = min(256 if backend == "mujoco" else 512, most)
+    if chunk is None:
+        chunk = 256 if backend == "mujoco" else 512 if jax.default_backend() == "cpu" else 2048
+    elif isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    chunk = min(chunk, most)
     records = []
     rows_of = {m: [(c, o, s) for c in range(len(grid[m])) for o in range(len(offsets))
                    for s in seeds] for m in methods}
@@ -235,12 +243,12 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
 
 def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
         methods: Optional[list] = None, mesh=None, task: insertion.Task = insertion.DEFAULT_TASK,
-        rot_prior: str = "none", backend: str = "auto") -> dict:
+        rot_prior: str = "none", backend: str = "auto", chunk: Optional[int] = None) -> dict:
     """Runs the grid, writes every output to ``out_dir`` and returns the two tables.
 
     ``mesh`` (:func:`tpsn_jax.batch_mesh`) splits every batch of episodes
     across its devices; the results equal the single-device run.  ``task``,
-    ``rot_prior`` and ``backend`` as in :func:`run_grid`.
+    ``rot_prior``, ``backend`` and ``chunk`` as in :func:`run_grid`.
     """
     if rot_prior not in ROT_PRIORS:
         raise ValueError(f"rot_prior must be one of {sorted(ROT_PRIORS)}, got {rot_prior!r}")
@@ -251,7 +259,7 @@ def run(mode: str = "quick", out_dir: str = "insertion_results", progress=None,
         singles = {m: pool.submit(_single_registration, m, tuple(grid_all[m][0]), task, fixed)
                    for m in (list(grid_all) if methods is None else methods)}
         data = run_grid(mode, task=task, rot_prior=rot_prior, methods=methods,
-                        progress=progress, mesh=mesh, backend=backend)
+                        progress=progress, mesh=mesh, backend=backend, chunk=chunk)
         singles = {m: f.result() for m, f in singles.items()}
     os.makedirs(out_dir, exist_ok=True)
     _write_atomic(os.path.join(out_dir, "episodes.json"),
