@@ -49,3 +49,20 @@ def test_toy_grid_runs_through_the_cli_and_tables_come_from_the_records(tmp_path
     best = max(np.mean([r["success"] for r in tps if r["setting"] == s]) for s in (0, 1))
     held = json.loads((out / "table1_held-out.json").read_text())["methods"]["tps-rpm"]
     assert held["success_rate"] == pytest.approx(best)
+
+
+def test_an_explicit_chunk_splits_the_episodes_without_changing_them():
+    """``chunk`` smaller than a method's 4 toy episodes (3 + 1, the last chunk padded) gives the
+    default run's outcomes; a chunk that is no positive integer is refused up front."""
+    kw = dict(methods=["tps-rpm"], backend="mujoco")
+    whole = experiment.run_grid("toy", **kw)
+    split = experiment.run_grid("toy", chunk=3, **kw)
+    key = ("setting", "offset", "seed", "success", "reason")
+    outcomes = [[tuple(r[k] for k in key) for r in run["records"] if "success" in r]
+                for run in (whole, split)]
+    assert len(outcomes[0]) == 4 and outcomes[0] == outcomes[1]
+    depth = [[r["depth"] for r in run["records"] if "success" in r] for run in (whole, split)]
+    np.testing.assert_allclose(depth[0], depth[1], atol=1e-4)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="chunk"):
+            experiment.run_grid("toy", chunk=bad, **kw)

@@ -177,6 +177,8 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
     """
     if rot_prior not in ROT_PRIORS:
         raise ValueError(f"rot_prior must be one of {sorted(ROT_PRIORS)}, got {rot_prior!r}")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     grid = grids(mode)
     methods = list(grid) if methods is None else methods
     d_off, d_seeds, d_tune = settings(mode)
@@ -190,8 +192,6 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
     most = max(len(grid[m]) for m in methods) * len(offsets) * len(seeds)
     if chunk is None:
         chunk = 256 if backend == "mujoco" else 512 if jax.default_backend() == "cpu" else 2048
-    elif isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     chunk = min(chunk, most)
     records = []
     rows_of = {m: [(c, o, s) for c in range(len(grid[m])) for o in range(len(offsets))
