@@ -1084,6 +1084,8 @@ def evaluate(args):
         "" if not args.sizes else "_n" + "_".join(str(v) for v in sizes)) + (
         "_cpd" if args.cpd_only else "") + args.tag
     _write_json(os.path.join(args.out, f"accuracy{tag}.json"), out)
+    if os.path.exists(partial):  # the checkpoint of a cut-off run, superseded by the result
+        os.remove(partial)
     if args.cpd_only:
         return 0
     table = markdown(list(rows.values()))
