@@ -163,7 +163,7 @@ def _rel(a, b):
 
 def _cost_agreement(cost, ref, sources, targets, uniform):
     """Fused vs pure-JAX float32 costs of a tests x demos batch: median, 99th percentile and
-    max relative difference, and, for the pair of the largest difference, each float32
+    max relative difference (as :func:`_rel`), and, for the pair of the largest difference, each float32
     cost's relative error against a float64 pure-JAX fit of that pair (does the largest
     difference come from the kernels or from float32 rounding of an ill-conditioned pair?)."""
     cost, ref = np.asarray(cost, float), np.asarray(ref, float)
@@ -175,7 +175,8 @@ def _cost_agreement(cost, ref, sources, targets, uniform):
         tgt = tj.Cloud.create(np.asarray(targets.points[t], np.float64),
                               mask=np.asarray(targets.mask[t]))
         c64 = float(tj.tps_rpm_bij(src, tgt, uniform_weights=uniform).total_cost)
-    return dict(median_rel_cost_diff_vs_pure=float(np.median(rel)),
+    return dict(max_rel_cost_diff_vs_pure=float(rel.max()),
+                median_rel_cost_diff_vs_pure=float(np.median(rel)),
                 p99_rel_cost_diff_vs_pure=float(np.quantile(rel, 0.99)),
                 worst_pair=dict(test=int(t), demo=int(k), cost_f64=c64,
                                 fused_rel_err_vs_f64=abs(cost[t, k] - c64) / abs(c64),
@@ -284,7 +285,6 @@ def case_many(n_demos, n_tests, n, repeat, cfg, uniform, chunk, pure_costs=None)
                  demos=n_demos, tests=n_tests, uniform=uniform, tile=cfg.tile,
                  warps=cfg.num_warps, recompute=cfg.recompute,
                  fits_per_s=n_demos * n_tests / stats["median_s"])
-    stats["max_rel_cost_diff_vs_pure"] = _rel(cost, ref)
     stats.update(_cost_agreement(cost, ref, sources, targets, uniform))
     rows.append(stats)
     return rows

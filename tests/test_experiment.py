@@ -63,6 +63,8 @@ def test_an_explicit_chunk_splits_the_episodes_without_changing_them():
     assert len(outcomes[0]) == 4 and outcomes[0] == outcomes[1]
     depth = [[r["depth"] for r in run["records"] if "success" in r] for run in (whole, split)]
     np.testing.assert_allclose(depth[0], depth[1], atol=1e-4)
-    for bad in (0, 2.5, True):
-        with pytest.raises(ValueError, match="chunk"):
+    with pytest.raises(ValueError, match="chunk"):
+        experiment.run_grid("toy", chunk=0, **kw)
+    for bad in (2.5, True):
+        with pytest.raises(TypeError, match="chunk"):
             experiment.run_grid("toy", chunk=bad, **kw)

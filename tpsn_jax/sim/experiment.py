@@ -55,6 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tpsn_jax._src import validate
 from tpsn_jax.sim import episodes, insertion, mujoco_physics
 from tpsn_jax.sim import methods as method_table
 
@@ -177,8 +178,8 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
     """
     if rot_prior not in ROT_PRIORS:
         raise ValueError(f"rot_prior must be one of {sorted(ROT_PRIORS)}, got {rot_prior!r}")
-    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    if chunk is not None:
+        chunk = validate.count(chunk, "chunk")
     grid = grids(mode)
     methods = list(grid) if methods is None else methods
     d_off, d_seeds, d_tune = settings(mode)
