@@ -247,3 +247,29 @@ def test_uniform_weight_batch_equals_the_plain_uniform_loop_x64():
                                            plain.warp(jnp.asarray(x[k])), rtol=1e-9, atol=1e-10)
                 np.testing.assert_allclose(cost[k], plain.cost, rtol=1e-8, atol=1e-12)
                 assert np.all(np.asarray(got_warp.w_nd[k, len(demos[k]):]) == 0)
+
+
+def test_a_demonstration_onto_itself_through_the_uniform_fit_maps_in_float32():
+    """Each demonstration registered onto itself through the uniform-weight bank (its fit maps
+    ``G_t y + h_t``, float32, clouds 1-2 m from the origin) lands where the per-iteration solve
+    does, to 1e-4 of the extent (9e-6 to 5.5e-5 here; before the maps were applied to centred
+    targets, 8e-5 to 5.4e-4), and both stay as close to the identity as the exact-weight lfd
+    path (0.6-0.9 % of the extent: the soft assignment's shrinkage at lfd's final
+    temperature, not a fault of the maps)."""
+    demos = [d + np.array([1.5, -1.0, 0.7]) for d in _demo_set(seed=3, sizes=(60, 45, 52))]
+    x, m, _ = tj.clouds.pad_clouds(demos, dtype=np.float32)
+    rpm = _rpm_params(3, np.float32)
+    bends_t = linalg.loglinspace(rpm.bend_init, rpm.bend_final, 20)
+    bank = batch.prepare_demos_core(jnp.asarray(x), jnp.asarray(m), rpm.rot_d, bends_t)
+    run = jax.jit(lambda b, y, ym: batch.register_to_demos_core(
+        b, y, ym, rpm, n_iter=20, em_iter=1, sinkhorn_iters=10))
+    for k in range(len(demos)):
+        pts = x[k][m[k]]
+        ext = float(np.max(np.ptp(pts, axis=0)))
+        banked = jax.tree.map(lambda a: a[k], run(bank, jnp.asarray(x[k]), jnp.asarray(m[k])).f)
+        got = np.asarray(banked(jnp.asarray(pts)))
+        solved = np.asarray(tj.tps_rpm_bij(pts, pts, uniform_weights=True).transform(pts))
+        exact = np.asarray(tj.tps_rpm_bij(pts, pts).transform(pts))
+        assert np.max(np.abs(got - solved)) <= 1e-4 * ext
+        assert np.max(np.abs(got - pts)) <= 1.2 * np.max(np.abs(exact - pts)) + 1e-4 * ext
+        assert np.max(np.abs(exact - pts)) <= 1.2e-2 * ext
