@@ -74,8 +74,16 @@ OPTIONS = {
     "gradient_affine": dict(solver="gradient_affine", bandwidth_init=0.1, n_steps=400),
     "joint_rpm": dict(solver="joint_rpm"),
     "consensus": dict(solver="consensus"),
+    # the multi-start solver: every start descended by 20 majorise-minimise iterations (the
+    # bandwidth, the bending coefficient and eta are swept as traced arguments, see tune_options)
+    "multistart": dict(solver="multistart", n_steps=20),
 }
 VAR_GRID = (0.1, 0.3, 1.0, 3.0)
+# the third round's grid (benchmarks/results/multidemo3/PROTOCOL.md)
+TUNE3_GRID = [dict(bend_coef=b, var_coef=v, bandwidth_init=s) for b in (1e-4, 1e-3, 1e-2)
+              for v in (0.1, 0.3) for s in (0.01, 0.05)]
+# the function's defaults of the arguments that tune_options sweeps
+DEFAULT_TRACED = dict(var_coef=0.3, bend_coef=1e-4, bandwidth_init=0.05)
 REFERENCE = ("gradient", 0.3)  # the earlier solver and its default
 
 
@@ -143,33 +151,45 @@ def errors(ep, mean_std):
     return np.abs(along - ep["target"])
 
 
-def run_method(ep, mode, option, var_values, figure_data=False):
+def run_method(ep, mode, option, var_values, figure_data=False, extra=None):
     """Runs one method on every scene of ``ep``, once per ``var_coef`` in ``var_values``.
+
+    ``var_values`` entries may also be dicts of traced keyword arguments (``var_coef``,
+    ``bend_coef``, ``bandwidth_init``; one compilation for all).  ``extra``: also return the
+    objective fields of the result.
 
     Returns:
       list (one per var value) of ``(mean_trajectories (S, T, 3), extra)`` and the timing dict.
     """
     f32 = lambda a: np.asarray(a, np.float32)
-    opts = OPTIONS[option]
+    opts = dict(OPTIONS[option])
+    configs = [v if isinstance(v, dict) else dict(var_coef=v) for v in var_values]
+    keys = sorted({k for c in configs for k in c})
+    for k in keys:
+        opts.pop(k, None)
 
-    def one(dc, dm, dq, tc, tm, var_coef):
+    def one(dc, dm, dq, tc, tm, traced):
         res = tj.trajectory_aware_registration(dc, dq, tc, demo_cloud_masks=dm, test_mask=tm,
-                                               mode=mode, var_coef=var_coef, **opts)
+                                               mode=mode, **traced, **opts)
+        out = (res.mean_trajectory,)
         if figure_data:
-            return (res.mean_trajectory, res.warped_trajectories,
-                    jax.vmap(lambda f, x: f(x))(res.warps, dc))
-        return (res.mean_trajectory,)
+            out += (res.warped_trajectories, jax.vmap(lambda f, x: f(x))(res.warps, dc))
+        if extra:
+            out += (res.objective, res.start_objectives, res.descent_objectives,
+                    res.warped_trajectories)
+        return out
 
     fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, None)))
     args = (f32(ep["demo_clouds"]), ep["demo_masks"], f32(ep["demo_trajectories"]),
             f32(ep["test_clouds"]), ep["test_masks"])
+    traced_of = lambda c: {k: np.float32(c.get(k, DEFAULT_TRACED[k])) for k in keys}
     t0 = time.perf_counter()
-    compiled = fn.lower(*args, np.float32(var_values[0])).compile()
+    compiled = fn.lower(*args, traced_of(configs[0])).compile()
     compile_s = time.perf_counter() - t0
     outs, run_s = [], []
-    for v in var_values:
+    for v in configs:
         t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args, np.float32(v)))
+        out = jax.block_until_ready(compiled(*args, traced_of(v)))
         run_s.append(time.perf_counter() - t0)
         outs.append(tuple(np.asarray(o) for o in out))
     n = len(ep["test_clouds"])
@@ -245,6 +265,81 @@ def tune(out_dir, seeds, n_tests):
     _write(os.path.join(out_dir, "tuning.json"), json.dumps(result, indent=1))
     _write(os.path.join(out_dir, "tuning.md"), tuning_table(result))
     print(tuning_table(result))
+    return result
+
+
+def _config_label(c):
+    return ", ".join(f"{k} {c[k]:g}" for k in sorted(c))
+
+
+def tune_options(out_dir, seeds, n_tests, options, configs, pairs=None, tag="tuning3"):
+    """The solver-option comparison of :func:`tune` restricted to ``options`` x ``configs``
+    (dicts of ``var_coef``, ``bend_coef``, ``bandwidth_init``; one compilation per option and
+    (row, task)), with the single demo alongside, one part file per (row, task) under
+    ``parts/`` so that a stopped run keeps what it finished, merged into ``<tag>.{json,md}``;
+    the choice is made as in :func:`tune` (mean trajectory-aware success over the four tuning
+    sets, ties to the lower mean median error)."""
+    os.makedirs(os.path.join(out_dir, "parts"), exist_ok=True)
+    for row, task in (pairs or _pairs()):
+        path = _part_path(out_dir, tag, row, task)
+        if os.path.exists(path):
+            continue
+        rows = []
+        ep = episodes(row, task, seeds, n_tests)
+        outs, timing = run_method(ep, "single_demo", "gradient", [0.0])
+        err = errors(ep, outs[0][0])
+        rows.append(dict(row=row, task=task, option="-", method="single_demo", config=None,
+                         errors=err.tolist(), **summary(err), **_timing(timing)))
+        for option in options:
+            outs, timing = run_method(ep, "trajectory_aware", option, configs, extra=True)
+            for i, c in enumerate(configs):
+                err = errors(ep, outs[i][0])
+                rows.append(dict(row=row, task=task, option=option, method="trajectory_aware",
+                                 config=c, errors=err.tolist(),
+                                 objective=outs[i][1].tolist(),
+                                 start_objectives=outs[i][2].tolist(),
+                                 descent_objectives=outs[i][3].tolist(), **summary(err),
+                                 **_timing(timing, i)))
+                _log(f"{tag} {row} {task} {option} {_config_label(c)}: "
+                     f"{rows[-1]['successes']}/{rows[-1]['scenes']} "
+                     f"(single demo {rows[0]['successes']}/{rows[0]['scenes']})")
+        _write(path, json.dumps(dict(machine=machine(), rows=rows)))
+    rows = []
+    for row, task in _pairs():
+        path = _part_path(out_dir, tag, row, task)
+        if os.path.exists(path):
+            with open(path) as fh:
+                rows += json.load(fh)["rows"]
+    scores = {}
+    for option in options:
+        for c in configs:
+            sel = [r for r in rows if r["option"] == option and r["config"] == c]
+            if len(sel) == len(_pairs()):
+                scores[(option, _config_label(c))] = (
+                    np.mean([r["success_rate"] for r in sel]),
+                    -np.mean([r["error_median"] for r in sel]), c)
+    choice = max(scores, key=lambda k: scores[k][:2]) if scores else None
+    result = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests, rows=rows,
+                  scores=[dict(option=o, config=sc[2], mean_success=sc[0],
+                               mean_median_error=-sc[1]) for (o, _), sc in scores.items()],
+                  choice=None if choice is None else dict(option=choice[0],
+                                                          config=scores[choice][2]))
+    _write(os.path.join(out_dir, f"{tag}.json"), json.dumps(result, indent=1))
+    lines = ["| row | task | option | method | config | success | error median (cm) | "
+             "p90 (cm) | ms / scene |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c = "-" if r["config"] is None else _config_label(r["config"])
+        lines.append(f"| {r['row']} | {r['task']} | {r['option']} | {r['method']} | {c} | "
+                     f"{r['successes']}/{r['scenes']} | {r['error_median'] * 100:.2f} | "
+                     f"{r['error_p90'] * 100:.2f} | {r['per_scene_ms']:.0f} |")
+    lines += ["", "| option | config | mean success | mean median error (cm) |", "|---|---|---|---|"]
+    for sc in result["scores"]:
+        lines.append(f"| {sc['option']} | {_config_label(sc['config'])} | "
+                     f"{sc['mean_success'] * 100:.0f} % | {sc['mean_median_error'] * 100:.2f} |")
+    if choice is not None:
+        lines += ["", f"Chosen: {choice[0]}, {choice[1]}."]
+    _write(os.path.join(out_dir, f"{tag}.md"), "\n".join(lines) + "\n")
+    print("\n".join(lines))
     return result
 
 
@@ -704,7 +799,8 @@ def _run_parallel(args, stages, option, var_coef):
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--stage", choices=("tune", "heldout", "diagnose", "final", "all"),
+    parser.add_argument("--stage", choices=("tune", "tune3", "heldout", "diagnose", "final",
+                                            "all"),
                         default="all", help="final: heldout and diagnose")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "multidemo2"))
     parser.add_argument("--sets", type=int, default=None, help="demo sets per stage (smoke runs)")
@@ -717,6 +813,8 @@ def main():
                         help="heldout/diagnose: run each (stage, row, task) as a process, this "
                              "many at a time, then merge")
     parser.add_argument("--no-merge", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--options", default="multistart",
+                        help="tune3: comma-separated solver options")
     parser.add_argument("--method-index", type=int, action="append", default=None,
                         help="heldout: only these methods (indices into heldout_methods)")
     args = parser.parse_args()
@@ -727,6 +825,10 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     _log(f"machine: {machine()}")
     cut = lambda seeds: seeds if args.sets is None else seeds[:args.sets]
+    if args.stage == "tune3":
+        tune_options(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS,
+                     args.options.split(","), TUNE3_GRID, pairs=_pairs(args.only))
+        return
     if args.stage in ("tune", "all"):
         tuned = tune(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS)["choice"]
     elif args.option is None or args.var_coef is None:

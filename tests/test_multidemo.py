@@ -8,8 +8,8 @@ from jax.test_util import check_grads
 import tpsn_jax as tj
 from tpsn_jax._src import multidemo, multidemo_scenes
 
-# the solver option fixed on the tuning scenes (benchmarks/results/multidemo2/tuning.md)
-CHOSEN = dict(solver="gradient_affine", kw=dict(bandwidth_init=0.1, n_steps=400, var_coef=0.1))
+# the solver option of the second round (benchmarks/results/multidemo2/tuning.md)
+ROUND2 = dict(solver="gradient_affine", kw=dict(bandwidth_init=0.1, n_steps=400, var_coef=0.1))
 
 
 def _tiny(n_demos=3, seed=0, n_tests=4):
@@ -335,13 +335,19 @@ def test_the_chosen_solver_leaves_a_wrong_start_that_the_earlier_one_keeps():
     f32 = lambda a: np.asarray(a, np.float32)
     grasp_error = lambda res: np.linalg.norm(np.asarray(res.warped_trajectories)[:, 20], axis=1)
     start = tj.tps_rpm_bij(f32(demos[0]), f32(test)).warp(f32(trajs[0, 20:21]))
-    earlier = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test))
+    earlier = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test),
+                                               solver="gradient", bandwidth_init=0.05)
     chosen = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test),
-                                              solver=CHOSEN["solver"], **CHOSEN["kw"])
+                                              solver=ROUND2["solver"], **ROUND2["kw"])
+    default = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test))
     assert np.linalg.norm(start) > 0.10  # the wrong start: demo 0's grasp on the hammer
     assert grasp_error(earlier)[0] > 0.04 and np.linalg.norm(earlier.mean_trajectory[20]) > 0.02
     assert np.all(grasp_error(chosen) < 0.02), grasp_error(chosen)
     assert np.linalg.norm(chosen.mean_trajectory[20]) < 0.02
+    # the multi-start default leaves it too, and never ends above its starts
+    assert np.all(grasp_error(default) < 0.02), grasp_error(default)
+    assert float(default.objective) <= float(np.min(default.start_objectives))
+    assert float(default.objective) < float(default.start_objectives[0])  # below "independent"
 
 
 @pytest.mark.slow
@@ -368,3 +374,185 @@ def test_full_heldout_run_reproduces_the_committed_table(tmp_path):
         a = got_rows[key(b)]
         assert a["scenes"] == b["scenes"] == 50
         assert abs(a["successes"] - b["successes"]) <= 2, key(b)
+
+
+# ---- the multi-start solver (solver="multistart", the default) ------------------------------
+
+def _np_softmin(d2, temp, axis):
+    m = np.min(d2, axis=axis, keepdims=True)
+    return np.squeeze(m - temp * np.log(np.sum(np.exp(-(d2 - m) / temp), axis=axis,
+                                               keepdims=True)), axis=axis)
+
+
+def _reference_objective(clouds, masks, traj, w_t, test, w, aff, reg, bend, var, s):
+    """Objective (3.3) with the soft-chamfer registration term, in float64 NumPy, from the
+    published definitions (the temperature ``2 s^2``; ``tr Cov`` the ML covariance's trace)."""
+    from scipy.spatial.distance import cdist
+
+    from reference import tps_kernel
+
+    total, warped = 0.0, []
+    for k in range(len(clouds)):
+        x = clouds[k][masks[k]]
+        wk = w[k][masks[k]]
+        kxx = tps_kernel(cdist(x, x), x.shape[1])
+        fx = kxx @ wk + x @ aff[k][1:] + aff[k][0]
+        d2 = cdist(fx, test) ** 2
+        temp = 2.0 * s * s
+        total += reg * (_np_softmin(d2, temp, 1).mean() + _np_softmin(d2, temp, 0).mean())
+        total += bend * np.sum(wk * (kxx @ wk))
+        warped.append(tps_kernel(cdist(traj[k], x), x.shape[1]) @ wk + traj[k] @ aff[k][1:]
+                      + aff[k][0])
+    warped = np.stack(warped)
+    total += var * np.sum(w_t * np.sum(np.var(warped, axis=0), axis=-1))
+    return total, warped
+
+
+def _box_instance():
+    bottles = np.array([[-0.147, -0.034], [-0.024, 0.103], [0.021, -0.053]])
+    hammers = [((-0.077, 0.078), 0.71), ((-0.113, -0.042), 1.841), ((0.038, 0.092), 1.161)]
+    demos = np.stack([_box_2d(b, np.array(h), y) for b, (h, y) in zip(bottles, hammers)])
+    test = _box_2d(np.zeros(2), np.array([-0.15, -0.1]), 2.643)
+    return demos, np.stack([_pick_2d(b) for b in bottles]), test
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_multistart_never_ends_above_any_start_and_reports_its_objective(case):
+    """The guarantee, on random instances of both tasks: the returned objective is the lowest
+    of every start and every descent, and it is (3.3) of the returned warps, checked against a
+    float64 NumPy evaluation."""
+    rng = np.random.default_rng(case)
+    if case < 2:  # the towel, random tape positions
+        task = multidemo_scenes.towel_fold_task(n_demos=3, n_tests=1, seed=case + 10, t_len=16)
+        clouds, masks = task["demo_clouds"], task["demo_masks"]
+        trajs, test = task["demo_trajectories"], task["test_clouds"][0][task["test_masks"][0]]
+    else:  # the 2-D box, a random test bottle
+        clouds, trajs, _ = _box_instance()
+        masks = np.ones(clouds.shape[:2], bool)
+        test = _box_2d(rng.uniform(-0.1, 0.1, 2), np.array([0.15, 0.1]), 0.4)
+    kw = dict(var_coef=float(rng.choice([0.1, 0.3, 1.0])), bend_coef=1e-3, n_steps=8,
+              init_n_iter=8, bandwidth_init=0.03)
+    with jax.enable_x64(True):
+        res = tj.trajectory_aware_registration(clouds, trajs, test, demo_cloud_masks=masks, **kw)
+        res = jax.tree_util.tree_map(np.asarray, res)
+    j = float(res.objective)
+    assert res.start_objectives.shape == (len(multidemo.start_labels(len(clouds))),)
+    assert j <= float(np.min(res.start_objectives))
+    assert j <= float(np.min(res.descent_objectives))
+    ref, warped = _reference_objective(np.asarray(clouds, float), masks,
+                                       np.asarray(res.aligned_trajectories),
+                                       np.asarray(res.weights), np.asarray(test, float),
+                                       np.asarray(res.warps.w_nd), np.asarray(res.warps.aff_Dd),
+                                       1.0, kw["bend_coef"], kw["var_coef"], 0.01)
+    np.testing.assert_allclose(j, ref, rtol=1e-8)
+    np.testing.assert_allclose(res.warped_trajectories, warped, atol=1e-9)
+    np.testing.assert_allclose(res.mean_trajectory, warped.mean(axis=0), atol=1e-9)
+    # every descent kept the objective at or below its start (the majorise-minimise check)
+    starts = np.asarray(res.start_objectives)[np.asarray(res.descent_starts)]
+    assert np.all(np.asarray(res.descent_objectives) <= starts * (1 + 1e-12))
+
+
+def test_multistart_trace_never_increases_at_a_fixed_bandwidth():
+    task = _tiny()
+    with jax.enable_x64(True):
+        res = _run(task, dtype=np.float64, n_steps=12, bandwidth_init=0.01,
+                   bandwidth_final=0.01)
+        res = jax.tree_util.tree_map(np.asarray, res)
+    total = np.asarray(res.trace.total)
+    assert np.all(np.diff(total) <= 1e-15 * np.abs(total[:-1])), total
+    assert np.all(np.isfinite(total))
+
+
+def test_trajectory_fit_matches_a_float64_constrained_least_squares():
+    from scipy.spatial.distance import cdist
+
+    from reference import tps_kernel
+
+    rng = np.random.default_rng(3)
+    n, t, d = 12, 5, 3
+    x = rng.uniform(0, 0.4, (n, d))
+    mask = np.ones(n, bool)
+    mask[-2:] = False
+    q = rng.uniform(0, 0.4, (t, d))
+    targ = x + 0.02 * rng.normal(size=(n, d))
+    wt = rng.uniform(0.5, 1.5, n) / n
+    tw = rng.uniform(0.0, 0.3, t)
+    c = q + 0.03 * rng.normal(size=(t, d))
+    bend = 1e-3
+    with jax.enable_x64(True):
+        w0, a0, w_nt, a_dt, b_td, m_tt = multidemo.trajectory_fit(
+            jnp.asarray(x), jnp.asarray(mask), jnp.asarray(q), jnp.asarray(targ),
+            jnp.asarray(wt), jnp.asarray(tw), bend)
+        w = np.asarray(w0) + np.asarray(w_nt) @ c
+        aff = np.asarray(a0) + np.asarray(a_dt) @ c
+    # reference: minimise over (w, a) with [1 X]^T w = 0 on the valid points, by eliminating
+    # the side conditions with an SVD null-space basis and solving the normal equations
+    xv = x[mask]
+    kxx = tps_kernel(cdist(xv, xv), d)
+    kqx = tps_kernel(cdist(q, xv), d)
+    p = np.hstack([np.ones((len(xv), 1)), xv])
+    null = np.linalg.svd(p.T)[2][d + 1:].T  # (n_valid, n_valid - D)
+    rows = np.vstack([np.hstack([kxx @ null, p]), np.hstack([kqx @ null, np.hstack(
+        [np.ones((t, 1)), q])])])
+    om = np.concatenate([wt[mask], tw])
+    y = np.vstack([targ[mask], c])
+    bend_blk = np.zeros((rows.shape[1],) * 2)
+    bend_blk[:null.shape[1], :null.shape[1]] = null.T @ kxx @ null
+    sol = np.linalg.solve(rows.T @ (om[:, None] * rows) + bend * bend_blk,
+                          rows.T @ (om[:, None] * y))
+    w_ref = null @ sol[:null.shape[1]]
+    np.testing.assert_allclose(w[mask], w_ref, atol=1e-8)
+    np.testing.assert_allclose(w[~mask], 0.0, atol=1e-12)
+    np.testing.assert_allclose(aff, sol[null.shape[1]:], atol=1e-8)
+    np.testing.assert_allclose(np.asarray(b_td) + np.asarray(m_tt) @ c,
+                               kqx @ w_ref + np.hstack([np.ones((t, 1)), q]) @ sol[null.shape[1]:],
+                               atol=1e-8)
+
+
+def test_soft_chamfer_targets_are_its_tangent_majoriser():
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0, 0.3, (9, 3))
+    y = rng.uniform(0, 0.3, (11, 3))
+    xm, ym = np.ones(9, bool), np.ones(11, bool)
+    xm[-1] = ym[-2] = False
+    s = 0.04
+    with jax.enable_x64(True):
+        targ, wt = multidemo.soft_chamfer_targets(jnp.asarray(x), jnp.asarray(xm), jnp.asarray(y),
+                                                  jnp.asarray(ym), s)
+        value = lambda p: float(multidemo.soft_chamfer(jnp.asarray(p), jnp.asarray(xm),
+                                                       jnp.asarray(y), jnp.asarray(ym), s))
+        surrogate = lambda p: float(np.sum(np.asarray(wt)[:, None] * (p - np.asarray(targ)) ** 2))
+        const = value(x) - surrogate(x)
+        for scale in (0.003, 0.03, 0.3):
+            p = x + scale * rng.normal(size=x.shape)
+            assert value(p) <= surrogate(p) + const + 1e-12
+        # the tangent touches at the point: equal first-order change
+        e = 1e-6 * rng.normal(size=x.shape)
+        np.testing.assert_allclose(value(x + e) - value(x), surrogate(x + e) - surrogate(x),
+                                   rtol=1e-4, atol=1e-14)
+    assert np.all(np.asarray(wt)[~xm] == 0)
+
+
+def test_identical_demonstrations_of_the_test_scene_transfer_the_trajectory_unchanged():
+    task = _tiny(n_demos=1)
+    cloud = task["demo_clouds"][0][task["demo_masks"][0]]
+    traj = task["demo_trajectories"][0]
+    clouds, trajs = np.stack([cloud] * 3), np.stack([traj] * 3)
+    with jax.enable_x64(True):
+        res = tj.trajectory_aware_registration(clouds, trajs, cloud, n_steps=10)
+        res = jax.tree_util.tree_map(np.asarray, res)
+    np.testing.assert_allclose(res.mean_trajectory, traj, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(res.trace.variance), 0.0, atol=1e-12)
+
+
+def test_multistart_is_the_same_under_vmap_and_jit():
+    task = _tiny(n_tests=2)
+    f32 = lambda a: np.asarray(a, np.float32)
+    call = lambda c, m: tj.trajectory_aware_registration(
+        f32(task["demo_clouds"]), f32(task["demo_trajectories"]), c,
+        demo_cloud_masks=task["demo_masks"], test_mask=m, n_steps=6, init_n_iter=6)
+    batched = jax.jit(jax.vmap(call))(f32(task["test_clouds"]), task["test_masks"])
+    for i in range(2):
+        one = call(f32(task["test_clouds"][i]), task["test_masks"][i])
+        np.testing.assert_allclose(batched.mean_trajectory[i], one.mean_trajectory, atol=2e-5)
+        np.testing.assert_allclose(batched.objective[i], one.objective, rtol=1e-4)

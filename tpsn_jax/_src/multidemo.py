@@ -84,7 +84,7 @@ from tpsn_jax._src import anneal, annealing, dtw, kernels, tps, validate
 from tpsn_jax._src.linalg import homogeneous, loglinspace, lu_solve_square, mm
 
 MODES = ("trajectory_aware", "ablated", "single_demo")
-SOLVERS = ("gradient", "gradient_affine", "joint_rpm", "consensus")
+SOLVERS = ("multistart", "gradient", "gradient_affine", "joint_rpm", "consensus")
 
 
 class MultiDemoTrace(NamedTuple):
@@ -123,7 +123,22 @@ class MultiDemoResult(NamedTuple):
       trace: :class:`MultiDemoTrace` (zeros of length ``n_steps`` for
         ``single_demo``, which runs no optimisation; one row per EM iteration
         for the joint EM solvers, whose ``registration`` is TPS-RPM's forward
-        data term and ``bandwidth`` the square root of the temperature).
+        data term and ``bandwidth`` the square root of the temperature; for
+        ``solver="multistart"`` the descent from the best start).
+      objective: objective (3.3) of the returned warps with the registration
+        term at ``bandwidth_final`` (without the variance term in the
+        ablation; for ``single_demo`` that of the K independent
+        registrations), scalar.
+      start_objectives: ``(S,)`` the same objective at every start the solver
+        evaluated (:func:`start_labels` names the S starts of
+        ``"multistart"``; the other solvers have one start: the independent
+        registrations for ``"gradient"``, ``"consensus"`` and
+        ``single_demo``, the affine start for ``"gradient_affine"`` and
+        ``"joint_rpm"``); ``objective <= min(start_objectives)`` holds for
+        ``"multistart"`` by construction.
+      descent_starts: ``(M,)`` indices into ``start_objectives`` of the starts
+        that were descended.
+      descent_objectives: ``(M,)`` the objective at the end of each descent.
     """
 
     warps: tps.ThinPlateSpline
@@ -134,6 +149,10 @@ class MultiDemoResult(NamedTuple):
     init_cost: jax.Array
     chosen: jax.Array
     trace: MultiDemoTrace
+    objective: jax.Array
+    start_objectives: jax.Array
+    descent_starts: jax.Array
+    descent_objectives: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -221,13 +240,17 @@ def align_to_first(traj_ktd, lengths_k):
 
 
 def make_objective(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_mask_m,
-                   params: MultiDemoParams, mode: str, registration: str):
+                   params: MultiDemoParams, mode: str, registration: str,
+                   per_demo: bool = False, rot_d=None):
     """The terms of objective (3.3) as a function of the K warps' parameters.
 
     Returns:
       ``(terms, weights_of)``: ``terms((g_knd, aff_kDd), bandwidth)`` gives
-      ``(registration, bending, variance, warped_trajectories_ktd)``, and
-      ``weights_of(g_knd)`` the projected kernel weights.
+      ``(registration, bending, variance, warped_trajectories_ktd)`` (``per_demo``: the
+      registration and bending terms of each demo, ``(K,)`` each, instead of their sums), and
+      ``weights_of(g_knd)`` the projected kernel weights.  ``rot_d`` given: the bending term
+      also holds TPS-RPM's rotation term ``sum_a r_a sum_g (B_ga - delta_ga)^2`` of each warp
+      (part of the pairwise registration cost of TPS-RPM that (3.3) sums).
     """
     dt = clouds_knd.dtype
     proj_knn = jax.vmap(_projector)(clouds_knd, cloud_masks_kn)
@@ -250,12 +273,16 @@ def make_objective(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_m
         reg = jax.vmap(REGISTRATION_TERMS[registration], in_axes=(0, 0, None, None, None))(
             warped_cloud, cloud_masks_kn, test_md, test_mask_m, bandwidth)
         bend = jnp.einsum("kid,kij,kjd->k", w, k_knn, w, precision=hp)
+        if rot_d is not None:
+            lin_dev = aff[:, 1:] - jnp.eye(aff.shape[-1], dtype=dt)
+            bend = bend + jnp.sum(rot_d[None, :, None] * lin_dev * lin_dev,
+                                  axis=(1, 2)) / params.bend_coef
         warped_traj = (jnp.einsum("ktn,knd->ktd", k_ktn, w, precision=hp)
                        + jnp.einsum("ktD,kDd->ktd", hom_ktD, aff, precision=hp))
         dev = warped_traj - jnp.mean(warped_traj, axis=0, keepdims=True)
         var_t = jnp.sum(jnp.mean(dev * dev, axis=0), axis=-1)
-        reg_term = params.reg_coef * jnp.sum(reg)
-        bend_term = params.bend_coef * jnp.sum(bend)
+        reg_term = params.reg_coef * (reg if per_demo else jnp.sum(reg))
+        bend_term = params.bend_coef * (bend if per_demo else jnp.sum(bend))
         var_term = params.var_coef * jnp.sum(w_t * var_t) if use_var else jnp.zeros((), dt)
         return reg_term, bend_term, var_term, warped_traj
 
@@ -269,6 +296,7 @@ class JointSystems(NamedTuple):
     sys_f: tps.TPSSystem  # leading axis K
     sys_g: tps.TPSSystem  # of the test cloud (shared by the K backward fits)
     traj_weight_kt: jax.Array  # eta * w_t / K, 0 in the ablation
+    masks_kN: jax.Array  # valid centres: the cloud mask, then the steps of positive weight
 
 
 def joint_systems(clouds_knd, cloud_masks_kn, aligned_ktd, step_mask_t, w_t, test_md,
@@ -287,7 +315,7 @@ def joint_systems(clouds_knd, cloud_masks_kn, aligned_ktd, step_mask_t, w_t, tes
     masks = jnp.concatenate([cloud_masks_kn, jnp.broadcast_to(tw_t > 0, (n_demo, t_len))], axis=1)
     sys_f = jax.vmap(tps.prepare_tps_system, in_axes=(0, 0, None))(centres, masks, rot_d)
     sys_g = tps.prepare_tps_system(test_md, test_mask_m, rot_d)
-    return JointSystems(centres, sys_f, sys_g, jnp.broadcast_to(tw_t, (n_demo, t_len)))
+    return JointSystems(centres, sys_f, sys_g, jnp.broadcast_to(tw_t, (n_demo, t_len)), masks)
 
 
 def joint_fit(js: JointSystems, targ_knd, wt_kn, bend, reg_coef, consensus_td=None):
@@ -420,11 +448,12 @@ def consensus_trajectory(warped_ktd, w_t):
 
 def multidemo_core(clouds_knd, cloud_masks_kn, traj_ktd, lengths_k, test_md, test_mask_m, rpm,
                    params: MultiDemoParams, optimizer, *, n_steps: int, n_iter: int, mode: str,
-                   registration: str = "soft_chamfer", solver: str = "gradient",
-                   em_steps: int = 10, sinkhorn_iters: int = 10):
+                   registration: str = "soft_chamfer", solver: str = "multistart",
+                   em_steps: int = 10, sinkhorn_iters: int = 10, n_descents=None):
     """Traceable trajectory-aware registration; arguments already validated."""
     n_demo, n, d = clouds_knd.shape
     dt = clouds_knd.dtype
+    t_len = traj_ktd.shape[1]
     aligned, step_mask = align_to_first(traj_ktd, lengths_k)
     w_t = variance_weights(aligned, clouds_knd, cloud_masks_kn, step_mask, params.weight_sigma)
     use_var = mode == "trajectory_aware"
@@ -436,18 +465,37 @@ def multidemo_core(clouds_knd, cloud_masks_kn, traj_ktd, lengths_k, test_md, tes
             return res.f, res.g, res.corr, res.total_cost
 
         f0, g0, corr0, init_cost = jax.vmap(init_one)(clouds_knd, cloud_masks_kn)
-    if mode == "single_demo" or solver in ("gradient", "gradient_affine"):
-        return _gradient_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m,
-                               params, optimizer, f0, init_cost, n_steps=n_steps, mode=mode,
-                               registration=registration, solver=solver)
+    if solver == "multistart" and mode != "single_demo":
+        return _multistart_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m,
+                                 params, f0, corr0, init_cost, rpm.rot_d, n_steps=n_steps,
+                                 mode=mode, registration=registration, n_descents=n_descents)
     js = joint_systems(clouds_knd, cloud_masks_kn, aligned, step_mask, w_t, test_md, test_mask_m,
                        rpm.rot_d, params.var_coef, use_var)
-    if solver == "joint_rpm":
-        def affine_start(x, xm):
-            scale_d, trans_d = anneal.median_scale_init(x, test_md, xm, test_mask_m)
-            return x * scale_d + trans_d, (test_md - trans_d) / scale_d
+    pad_t = jnp.zeros((n_demo, t_len, d), dt)
 
-        fx0, gy0 = jax.vmap(affine_start)(clouds_knd, cloud_masks_kn)
+    def affine_part(x, xm):
+        scale_d, trans_d = anneal.median_scale_init(x, test_md, xm, test_mask_m)
+        return jnp.concatenate([trans_d[None, :], jnp.diag(scale_d)], axis=0)
+
+    if mode == "single_demo" or solver in ("gradient", "gradient_affine"):
+        res = _gradient_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m,
+                              params, optimizer, f0, init_cost, n_steps=n_steps, mode=mode,
+                              registration=registration, solver=solver)
+        w_res = jnp.concatenate([res.warps.w_nd, pad_t], axis=1)
+        if solver == "gradient_affine" and mode != "single_demo":
+            start = (jnp.zeros_like(w_res), jax.vmap(affine_part)(clouds_knd, cloud_masks_kn))
+        else:
+            start = (jnp.concatenate([f0.w_nd, pad_t], axis=1), f0.aff_Dd)
+        if mode == "single_demo":  # (no optimisation: the result's warps are the start's)
+            w_res = start[0]
+        return _with_objectives(res, js, n, cloud_masks_kn, w_t, test_md, test_mask_m, params,
+                                use_var, registration, start, (w_res, res.warps.aff_Dd),
+                                rpm.rot_d)
+    if solver == "joint_rpm":
+        aff0 = jax.vmap(affine_part)(clouds_knd, cloud_masks_kn)
+        fx0 = jax.vmap(lambda x, a: homogeneous(x) @ a)(clouds_knd, aff0)
+        gy0 = jax.vmap(lambda a: (test_md - a[0]) / jnp.diag(a[1:]))(aff0)
+        start = (jnp.zeros((n_demo, n + t_len, d), dt), aff0)
         bends = loglinspace(rpm.bend_init, rpm.bend_final, n_iter)
         temps = loglinspace(rpm.temp_init, rpm.temp_final, n_iter)
     else:  # consensus
@@ -459,6 +507,7 @@ def multidemo_core(clouds_knd, cloud_masks_kn, traj_ktd, lengths_k, test_md, tes
                                      consensus_td=c0)
         fx0 = values0[:, :n]
         gy0 = jax.vmap(lambda g: g(test_md))(g0)
+        start = (jnp.concatenate([f0.w_nd, pad_t], axis=1), f0.aff_Dd)
         # the second half of TPS-RPM's schedule (geometric mid-point to the final values)
         bends = loglinspace(jnp.sqrt(rpm.bend_init * rpm.bend_final), rpm.bend_final, em_steps)
         temps = loglinspace(jnp.sqrt(rpm.temp_init * rpm.temp_final), rpm.temp_final, em_steps)
@@ -470,8 +519,25 @@ def multidemo_core(clouds_knd, cloud_masks_kn, traj_ktd, lengths_k, test_md, tes
     warps = tps.ThinPlateSpline(js.centres_kNd, w, aff)
     warped_traj = jax.vmap(lambda f, q: f(q))(warps, aligned)
     chosen = jnp.argmin(init_cost)
-    return MultiDemoResult(warps, warped_traj, jnp.mean(warped_traj, axis=0), w_t, aligned,
-                           init_cost, chosen, trace)
+    zero = jnp.zeros((), dt)
+    res = MultiDemoResult(warps, warped_traj, jnp.mean(warped_traj, axis=0), w_t, aligned,
+                          init_cost, chosen, trace, zero, zero[None], jnp.zeros((1,), jnp.int32),
+                          zero[None])
+    return _with_objectives(res, js, n, cloud_masks_kn, w_t, test_md, test_mask_m, params,
+                            use_var, registration, start, (w, aff), rpm.rot_d)
+
+
+def _with_objectives(res, js, n, cloud_masks_kn, w_t, test_md, test_mask_m, params, use_var,
+                     registration, start, final, rot_d):
+    """Fills the objective fields of a one-start solver's result (``start``/``final``: kernel
+    weights on the centres of ``js`` and affine parts)."""
+    terms, _ = make_centre_objective(js, n, cloud_masks_kn, w_t, test_md, test_mask_m, params,
+                                     use_var, registration, rot_d)
+    j_of = lambda theta: sum(terms(theta, params.bandwidth_final)[:3])
+    j_final = j_of(final)
+    return res._replace(objective=j_final, start_objectives=j_of(start)[None],
+                        descent_starts=jnp.zeros((1,), jnp.int32),
+                        descent_objectives=j_final[None])
 
 
 def _gradient_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m, params,
@@ -524,14 +590,359 @@ def _gradient_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask
         mean = warped_traj[chosen]
     else:
         mean = jnp.mean(warped_traj, axis=0)
-    return MultiDemoResult(warps, warped_traj, mean, w_t, aligned, init_cost, chosen, trace)
+    zero = jnp.zeros((), dt)
+    return MultiDemoResult(warps, warped_traj, mean, w_t, aligned, init_cost, chosen, trace, zero,
+                           zero[None], jnp.zeros((1,), jnp.int32), zero[None])
+
+
+def make_centre_objective(js: JointSystems, n_cloud: int, cloud_masks_kn, w_t, test_md,
+                          test_mask_m, params: MultiDemoParams, use_var: bool, registration: str,
+                          rot_d=None):
+    """Objective (3.3) for warps whose centres are the demo cloud *and* its aligned trajectory.
+
+    ``js`` (:func:`joint_systems`) gives the centres ``(K, N, d)`` (cloud rows first, then the
+    ``T`` trajectory rows) and their mask.  By the representer theorem the minimiser of (3.3)
+    over all thin plate splines is of this form: the objective evaluates each warp only at its
+    cloud and at its trajectory.  The parameters are ``theta = (g_kNd, aff_kDd)`` with kernel
+    weights ``w = Proj g`` (:func:`_projector` over the valid centres).
+
+    Returns:
+      ``(terms, weights_of)``: ``terms(theta, bandwidth)`` gives ``(registration, bending,
+      variance, warped_trajectories_ktd)``; ``weights_of(g_kNd)`` the projected weights.
+    """
+    dt = js.centres_kNd.dtype
+    hp = jax.lax.Precision.HIGHEST
+    proj_kNN = jax.vmap(_projector)(js.centres_kNd, js.masks_kN)
+    # evaluation rows at every centre (a masked trajectory step is still evaluated); columns of
+    # masked centres carry no weight
+    k_kNN = jax.vmap(lambda c, m: jnp.where(m[None, :], kernels.kernel_matrix(c, c), 0.0))(
+        js.centres_kNd, js.masks_kN)
+    hom_kND = jax.vmap(homogeneous)(js.centres_kNd)
+
+    def weights_of(g_kNd):
+        return jnp.einsum("kij,kjd->kid", proj_kNN, g_kNd, precision=hp)
+
+    def terms(theta, bandwidth):
+        g, aff = theta
+        w = weights_of(g)
+        values = (jnp.einsum("kij,kjd->kid", k_kNN, w, precision=hp)
+                  + jnp.einsum("kiD,kDd->kid", hom_kND, aff, precision=hp))
+        warped_cloud, warped_traj = values[:, :n_cloud], values[:, n_cloud:]
+        reg = jax.vmap(REGISTRATION_TERMS[registration], in_axes=(0, 0, None, None, None))(
+            warped_cloud, cloud_masks_kn, test_md, test_mask_m, bandwidth)
+        bend = jnp.einsum("kid,kij,kjd->k", w, k_kNN, w, precision=hp)
+        if rot_d is not None:  # (as in make_objective)
+            lin_dev = aff[:, 1:] - jnp.eye(aff.shape[-1], dtype=dt)
+            bend = bend + jnp.sum(rot_d[None, :, None] * lin_dev * lin_dev,
+                                  axis=(1, 2)) / params.bend_coef
+        dev = warped_traj - jnp.mean(warped_traj, axis=0, keepdims=True)
+        var_t = jnp.sum(jnp.mean(dev * dev, axis=0), axis=-1)
+        reg_term = params.reg_coef * jnp.sum(reg)
+        bend_term = params.bend_coef * jnp.sum(bend)
+        var_term = params.var_coef * jnp.sum(w_t * var_t) if use_var else jnp.zeros((), dt)
+        return reg_term, bend_term, var_term, warped_traj
+
+    return terms, weights_of
+
+
+def trajectory_fit(x_nd, mask_n, q_td, targ_nd, wt_n, traj_wt_t, bend, rot_d=None):
+    r"""A cloud-centred TPS fit with extra trajectory rows, as an affine function of their targets.
+
+    The thin plate spline with centres on the cloud ``x`` minimising
+
+    .. math:: \sum_i \omega_i |f(x_i) - \hat y_i|^2 + \sum_t \tau_t |f(q_t) - c_t|^2
+              + \lambda \operatorname{tr}(W^T K W) + \sum_a r_a \sum_g (B_{ga} - \delta_{ga})^2
+
+    is affine in the trajectory targets ``c``: this returns that affine map.  The trajectory
+    points are evaluation points, not centres (the parametrisation of the optax solvers).
+    Solved through the normal equations in centred coordinates, the side conditions as
+    constraints (one ``(n + 2D)`` factorisation); a ridge at float rounding on the affine block
+    maps an axis along which neither the cloud nor the trajectory extends by the identity.
+
+    Args:
+      x_nd, mask_n: the cloud (centres) and its mask.
+      q_td: the trajectory points.
+      targ_nd, wt_n: targets and weights ``omega`` of the cloud rows.
+      traj_wt_t: ``tau``, weights of the trajectory rows (0 on invalid steps).
+      bend: ``lambda``.
+      rot_d: ``r``, TPS-RPM's rotation coefficients (default 0).
+
+    Returns:
+      ``(w0_nd, aff0_Dd, w_nt, aff_Dt, b_td, m_tt)``: for targets ``c`` (``(T, d)``) the fit
+      is ``w = w0 + w_nt c`` and ``aff = aff0 + aff_Dt c`` (raw coordinates:
+      ``f(x) = K(x) w + [1, x] aff``), and its values on the trajectory are ``b + m_tt c``.
+    """
+    dt = x_nd.dtype
+    hp = jax.lax.Precision.HIGHEST
+    n, d = x_nd.shape
+    big_d = d + 1
+    tol = 100.0 * jnp.finfo(dt).eps
+    mf = mask_n.astype(dt)
+    centre = jnp.sum(mf[:, None] * x_nd, axis=0) / jnp.maximum(jnp.sum(mf), 1.0)
+    k_xx = jnp.where(mask_n[:, None] & mask_n[None, :], kernels.kernel_matrix(x_nd, x_nd), 0.0)
+    k_qx = jnp.where(mask_n[None, :], kernels.kernel_matrix(q_td, x_nd), 0.0)
+    p_x = homogeneous(x_nd - centre) * mf[:, None]
+    p_q = homogeneous(q_td - centre)
+    om = wt_n * mf
+    rows_a = jnp.concatenate([k_xx, k_qx])  # (n + T, n)
+    rows_b = jnp.concatenate([p_x, p_q])  # (n + T, D)
+    om_r = jnp.concatenate([om, traj_wt_t])
+    wa = rows_a * om_r[:, None]
+    wb = rows_b * om_r[:, None]
+    ata = mm(wa.T, rows_a) + bend * k_xx
+    atb = mm(wa.T, rows_b)
+    btb = mm(wb.T, rows_b)
+    ridge = tol * jnp.maximum(jnp.trace(btb), jnp.finfo(dt).tiny)
+    a_id = jnp.concatenate([centre[None, :], jnp.eye(d, dtype=dt)])  # the identity, centred
+    rot_D = jnp.zeros((big_d,), dt) if rot_d is None else jnp.concatenate(
+        [jnp.zeros((1,), dt), jnp.asarray(rot_d, dt)])
+    zeros_dd = jnp.zeros((big_d, big_d), dt)
+    lhs = jnp.block([[ata + jnp.diag(1.0 - mf), atb, p_x],
+                     [atb.T, btb + jnp.diag(ridge + rot_D), zeros_dd],
+                     [p_x.T, zeros_dd, -tol * jnp.eye(big_d, dtype=dt)]])
+    w_targ = om[:, None] * targ_nd
+    rhs_targ = jnp.concatenate([mm(k_xx.T, w_targ), mm(p_x.T, w_targ)
+                                + (ridge + rot_D)[:, None] * a_id,
+                                jnp.zeros((big_d, d), dt)])
+    rhs_traj = jnp.concatenate([k_qx.T * traj_wt_t[None, :], p_q.T * traj_wt_t[None, :],
+                                jnp.zeros((big_d, q_td.shape[0]), dt)])
+    sol = lu_solve_square(lhs, jnp.concatenate([rhs_targ, rhs_traj], axis=1))
+    w_all = sol[:n] * mf[:, None]
+    a_all = sol[n:n + big_d]
+    # centred -> raw: f(x) = [1, x - centre] a = [1, x] (a with row 0 shifted)
+    a_all = a_all.at[0].add(-mm(centre[None, :], a_all[1:])[0])
+    vals = mm(k_qx, w_all) + mm(homogeneous(q_td), a_all)
+    return (w_all[:, :d], a_all[:, :d], w_all[:, d:], a_all[:, d:], vals[:, :d], vals[:, d:])
+
+
+def consensus_refit(clouds_knd, cloud_masks_kn, aligned_ktd, targ_knd, wt_kn, traj_wt_kt,
+                    bend, consensus_htd, rot_d=None):
+    """Each demo refit (:func:`trajectory_fit`) with its trajectory rows held at each of the H
+    consensus trajectories ``consensus_htd``: the M-step of (3.3) for fixed correspondences and
+    a fixed consensus.
+
+    Returns:
+      ``(w_hknd, aff_hkDd)``.
+    """
+    hp = jax.lax.Precision.HIGHEST
+    w0, a0, w_nt, a_dt, _, _ = jax.vmap(trajectory_fit,
+                                        in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+        clouds_knd, cloud_masks_kn, aligned_ktd, targ_knd, wt_kn, traj_wt_kt, bend, rot_d)
+    w = w0[None] + jnp.einsum("knt,htd->hknd", w_nt, consensus_htd, precision=hp)
+    aff = a0[None] + jnp.einsum("kDt,htd->hkDd", a_dt, consensus_htd, precision=hp)
+    return w, aff
+
+
+def soft_chamfer_targets(fx_nd, x_mask_n, y_md, y_mask_m, bandwidth):
+    """The tangent majoriser of :func:`soft_chamfer` at the warped cloud ``fx``.
+
+    :func:`soft_chamfer` is a sum of soft minima, each concave in the squared distances, so it
+    lies below its tangent ``sum_ij a_ij |f(x_i) - y_j|^2 + const`` with ``a_ij`` the
+    row-softmax over ``n`` plus the column-softmax over ``m`` at ``fx``; equality holds at
+    ``fx``.  Returns ``(targ_nd, wt_n)``: ``wt_i = sum_j a_ij`` and ``targ_i = sum_j a_ij y_j /
+    wt_i``, so the tangent is ``sum_i wt_i |f(x_i) - targ_i|^2`` up to a constant.
+    """
+    dt = fx_nd.dtype
+    d2 = kernels.pairwise_sqdist(fx_nd, y_md)
+    pair = x_mask_n[:, None] & y_mask_m[None, :]
+    temp = 2.0 * bandwidth * bandwidth
+    logits = jnp.where(pair, -d2 / temp, -jnp.inf)
+    row = jnp.where(pair, jax.nn.softmax(logits, axis=1, where=pair), 0.0)
+    col = jnp.where(pair, jax.nn.softmax(logits, axis=0, where=pair), 0.0)
+    n_valid = jnp.maximum(jnp.sum(x_mask_n.astype(dt)), 1.0)
+    m_valid = jnp.maximum(jnp.sum(y_mask_m.astype(dt)), 1.0)
+    a_nm = row / n_valid + col / m_valid
+    wt_n = jnp.sum(a_nm, axis=1)
+    pos = wt_n > 0
+    targ = mm(a_nm, y_md) / jnp.where(pos, wt_n, jnp.ones_like(wt_n))[:, None]
+    return jnp.where(pos[:, None], targ, jnp.zeros_like(targ)), jnp.where(pos, wt_n, 0.0)
+
+
+def mm_descent(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_mask_m,
+               params: MultiDemoParams, objective, project, theta0, bandwidths_s, *,
+               use_var: bool, rot_d=None):
+    r"""Majorise-minimise descent of objective (3.3) with the soft-chamfer registration term.
+
+    Each iteration replaces the registration term by its tangent majoriser at the current warps
+    (:func:`soft_chamfer_targets`: a weighted least-squares fit, exact at the current point)
+    and minimises the resulting quadratic in ``(f^1 .. f^K)`` exactly and jointly: with
+    ``tr Cov = min_c (1/K) sum_k |f^k(q^k_t) - c_t|^2``, each warp is affine in ``c``
+    (:func:`trajectory_fit`), and stationarity in ``c`` is the ``(T, T)`` system
+    ``(I - mean_k M_k) c = mean_k b_k``.  A step is kept only if ``objective`` (the exact (3.3)
+    at the final bandwidth) does not increase, so the objective never increases along the
+    iterations (in exact arithmetic every step decreases it; the check guards float rounding).
+    ``project`` maps kernel weights onto the side conditions (the optax solvers'
+    parametrisation), so the warps the objective judges are the ones carried on.
+    ``bandwidths_s``: the bandwidth of each iteration (coarse to fine, as TPS-RPM's
+    temperature); ``objective(theta, bandwidth)`` gives the per-demo registration and bending
+    terms ``(K,)`` and the variance term, checked at the iteration's bandwidth.  Without the
+    variance term (``use_var`` false) the demos are independent problems and each keeps or
+    rejects its own step, so the ablation is exactly K independent descents.
+
+    Returns:
+      ``((w_knd, aff_kDd), trace)``: the last accepted warps and a :class:`MultiDemoTrace`
+      row per iteration (the terms after the iteration, at its bandwidth).
+    """
+    n_demo, n, d = clouds_knd.shape
+    dt = clouds_knd.dtype
+    t_len = aligned_ktd.shape[1]
+    hp = jax.lax.Precision.HIGHEST
+    tw = params.var_coef * w_t / n_demo if use_var else jnp.zeros_like(w_t)
+    tw_kt = jnp.broadcast_to(tw, (n_demo, t_len))
+    k_knn = jax.vmap(lambda x, m: jnp.where(m[None, :], kernels.kernel_matrix(x, x), 0.0))(
+        clouds_knd, cloud_masks_kn)
+    hom_knD = jax.vmap(homogeneous)(clouds_knd)
+
+    def step(theta, bandwidth):
+        w, aff = theta
+        fx = (jnp.einsum("kij,kjd->kid", k_knn, w, precision=hp)
+              + jnp.einsum("kiD,kDd->kid", hom_knD, aff, precision=hp))
+        targ, wt = jax.vmap(soft_chamfer_targets, in_axes=(0, 0, None, None, None))(
+            fx, cloud_masks_kn, test_md, test_mask_m, bandwidth)
+        w0, a0, w_nt, a_dt, b_td, m_tt = jax.vmap(
+            trajectory_fit, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+                clouds_knd, cloud_masks_kn, aligned_ktd, targ, params.reg_coef * wt, tw_kt,
+                params.bend_coef, rot_d)
+        a_tt = jnp.eye(t_len, dtype=dt) - jnp.mean(m_tt, axis=0)
+        c = lu_solve_square(a_tt, jnp.mean(b_td, axis=0))
+        w_new = w0 + jnp.einsum("knt,td->knd", w_nt, c, precision=hp)
+        aff_new = a0 + jnp.einsum("kDt,td->kDd", a_dt, c, precision=hp)
+        w_new = project(w_new)
+        reg_o, bend_o, var_o = objective(theta, bandwidth)
+        reg_n, bend_n, var_n = objective((w_new, aff_new), bandwidth)
+        if use_var:  # one objective couples the demos: one decision
+            j_old = jnp.sum(reg_o) + jnp.sum(bend_o) + var_o
+            j_new = jnp.sum(reg_n) + jnp.sum(bend_n) + var_n
+            keep = jnp.broadcast_to(jnp.isfinite(j_new) & (j_new <= j_old), (n_demo,))
+        else:  # without the variance term the demos are independent: one decision each
+            j_old, j_new = reg_o + bend_o, reg_n + bend_n
+            keep = jnp.isfinite(j_new) & (j_new <= j_old)
+        theta = (jnp.where(keep[:, None, None], w_new, w),
+                 jnp.where(keep[:, None, None], aff_new, aff))
+        reg_t, bend_t = jnp.where(keep, reg_n, reg_o), jnp.where(keep, bend_n, bend_o)
+        var_t = jnp.where(keep[0], var_n, var_o)
+        return theta, MultiDemoTrace(bandwidth, jnp.sum(reg_t), jnp.sum(bend_t), var_t,
+                                     jnp.sum(reg_t) + jnp.sum(bend_t) + var_t)
+
+    return jax.lax.scan(step, theta0, bandwidths_s)
+
+
+# multipliers of the trajectory rows' weights of (3.3) in the consensus refits: 1 is the M-step of
+# (3.3) itself; a strong pull moves a demo whose registration landed on the wrong object
+CONSENSUS_PULLS = (1.0,)
+
+
+def start_labels(n_demos: int) -> tuple[str, ...]:
+    """Names of the starts of ``solver="multistart"``, in the order of
+    :attr:`MultiDemoResult.start_objectives`."""
+    return ("independent", "affine") + tuple(
+        f"consensus_{h}" + ("" if pull == 1 else f"_pull{pull:g}")
+        for pull in CONSENSUS_PULLS for h in range(n_demos))
+
+
+def multistart_starts(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m, params,
+                      f0, corr0, *, mode, registration, rot_d=None):
+    """The starts of ``solver="multistart"`` and the objective they are judged by.
+
+    Returns:
+      ``(terms, weights_of, starts)``: the :func:`make_objective` pair (per-demo registration
+      and bending terms) and ``starts = (w_SkNd, aff_SkDd)`` in the order of
+      :func:`start_labels`.
+    """
+    n_demo = clouds_knd.shape[0]
+    use_var = mode == "trajectory_aware"
+    terms, weights_of = make_objective(clouds_knd, cloud_masks_kn, aligned, w_t, test_md,
+                                       test_mask_m, params, mode, registration, per_demo=True,
+                                       rot_d=rot_d)
+
+    def affine_start(x, xm):
+        scale_d, trans_d = anneal.median_scale_init(x, test_md, xm, test_mask_m)
+        return jnp.concatenate([trans_d[None, :], jnp.diag(scale_d)], axis=0)
+
+    aff_aff = jax.vmap(affine_start)(clouds_knd, cloud_masks_kn)
+    targ0, wt0 = jax.vmap(anneal.forward_targets, in_axes=(0, None, 0))(corr0, test_md,
+                                                                       cloud_masks_kn)
+    warped0 = jax.vmap(lambda f, q: f(q))(f0, aligned)
+    # the weights of objective (3.3): its variance term is eta w_t (1/K) sum_k |f^k - c|^2
+    tw = params.var_coef * w_t / n_demo if use_var else jnp.zeros_like(w_t)
+    w_con, aff_con = [], []
+    for pull in CONSENSUS_PULLS:
+        w_p, aff_p = consensus_refit(clouds_knd, cloud_masks_kn, aligned, targ0,
+                                     params.reg_coef * wt0,
+                                     jnp.broadcast_to(pull * tw, aligned.shape[:2]),
+                                     params.bend_coef, warped0, rot_d)
+        w_con.append(w_p)
+        aff_con.append(aff_p)
+    # a start's kernel weights already satisfy the side conditions: Proj w = w
+    starts = (jnp.concatenate([f0.w_nd[None], jnp.zeros_like(f0.w_nd)[None]] + w_con),
+              jnp.concatenate([f0.aff_Dd[None], aff_aff[None]] + aff_con))
+    return terms, weights_of, starts
+
+
+def _multistart_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m, params,
+                      f0, corr0, init_cost, rot_d, *, n_steps, mode, registration, n_descents):
+    """Objective (3.3) at several batched starts, descent from the best, lowest objective wins.
+
+    Starts (:func:`multistart_starts`, each a full set of K warps): the K independent
+    bidirectional TPS-RPM registrations; TPS-RPM's affine start; for every demo ``h`` a
+    consensus start (each demo refit with its own last correspondences and the trajectory rows
+    of (3.3) held at demo ``h``'s independently warped trajectory, :func:`consensus_refit`).
+    The objective is evaluated at the final bandwidth at every start; the ``n_descents`` lowest
+    are descended (``n_steps`` optimiser steps, bandwidth annealed from ``bandwidth_init`` to
+    ``bandwidth_final``), and the lowest of starts and descents is returned, so
+    ``J(result) <= min_s J(start_s)`` by construction.
+    """
+    terms, weights_of, starts = multistart_starts(
+        clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m, params, f0, corr0,
+        mode=mode, registration=registration, rot_d=rot_d)
+    s_final = params.bandwidth_final
+    use_var = mode == "trajectory_aware"
+    finite = lambda j: jnp.where(jnp.isfinite(j), j, jnp.full_like(j, jnp.inf))
+
+    def per_demo_objective(theta):
+        reg_k, bend_k, var_term, _ = terms(theta, s_final)
+        return finite(reg_k + bend_k), var_term
+
+    j_starts_k, var_starts = jax.vmap(per_demo_objective)(starts)
+    j_starts = finite(jnp.sum(j_starts_k, axis=1) + var_starts)
+
+    # -- descents from the best starts
+    order = jnp.argsort(j_starts)[:n_descents]  # (None: every start)
+    theta0 = jax.tree_util.tree_map(lambda a: a[order], starts)
+    bandwidths = loglinspace(params.bandwidth_init, params.bandwidth_final, n_steps)
+    parts_of = lambda th, s: terms(th, s)[:3]
+    descend = lambda th: mm_descent(clouds_knd, cloud_masks_kn, aligned, w_t, test_md,
+                                    test_mask_m, params, parts_of, weights_of, th, bandwidths,
+                                    use_var=use_var, rot_d=rot_d)
+    theta_d, traces = jax.vmap(descend)(theta0)
+    j_desc_k, var_desc = jax.vmap(per_demo_objective)(theta_d)
+    j_desc = finite(jnp.sum(j_desc_k, axis=1) + var_desc)
+    # -- the lowest of every start and every descent
+    cand = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), starts, theta_d)
+    if use_var:
+        j_cand = jnp.concatenate([j_starts, j_desc])
+        best_k = jnp.broadcast_to(jnp.argmin(j_cand), (clouds_knd.shape[0],))
+        objective = jnp.min(j_cand)
+    else:  # (3.3) without the variance term is a sum of independent problems: the best of each
+        j_cand_k = jnp.concatenate([j_starts_k, j_desc_k])
+        best_k = jnp.argmin(j_cand_k, axis=0)
+        objective = jnp.sum(jnp.min(j_cand_k, axis=0))
+    pick = lambda a: jax.vmap(lambda a_k, b: a_k[b], in_axes=(1, 0))(a, best_k)
+    g, aff = pick(cand[0]), pick(cand[1])
+    w = weights_of(g)
+    _, _, _, warped_traj = terms((g, aff), s_final)
+    trace = jax.tree_util.tree_map(lambda a: a[0], traces)
+    return MultiDemoResult(tps.ThinPlateSpline(clouds_knd, w, aff), warped_traj,
+                           jnp.mean(warped_traj, axis=0), w_t, aligned, init_cost,
+                           jnp.argmin(init_cost), trace, objective, j_starts, order, j_desc)
 
 
 REGISTRATION_TERMS = {"gmm_l2": gmm_l2, "soft_chamfer": soft_chamfer}
 _DEFAULT_OPTIMIZER = optax.adam(3e-3)
 
 _multidemo_jit = jax.jit(multidemo_core, static_argnames=("optimizer", "n_steps", "n_iter", "mode",
-                                                         "registration", "solver", "em_steps"))
+                                                         "registration", "solver", "em_steps",
+                                                         "n_descents"))
 
 
 def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
@@ -541,8 +952,8 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
                                   bandwidth_init=0.05, bandwidth_final=0.01, weight_sigma=0.1,
                                   init_n_iter=20, init_bend=(0.1, 1e-4), init_temp=(0.01, 1e-4),
                                   init_rot_coef=None,
-                                  registration="soft_chamfer", solver="gradient",
-                                  em_steps=10) -> MultiDemoResult:
+                                  registration="soft_chamfer", solver="multistart",
+                                  em_steps=10, n_descents=None) -> MultiDemoResult:
     r"""Jointly registers K demonstrations to a test scene so their warped trajectories agree.
 
     See the module docstring for the objective, parametrisation and solver.
@@ -620,6 +1031,15 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
     lengths = validate.lengths(demo_lengths, n_demo, t_len, "demo_lengths")
     n_steps = validate.count(n_steps, "n_steps")
     em_steps = validate.count(em_steps, "em_steps")
+    n_starts = 2 + len(CONSENSUS_PULLS) * n_demo
+    if solver == "multistart" and registration != "soft_chamfer":
+        raise ValueError(f"solver='multistart' descends the soft-chamfer objective; registration "
+                         f"must be 'soft_chamfer', got {registration!r}")
+    if n_descents is not None:
+        n_descents = validate.count(n_descents, "n_descents")
+    if solver == "multistart" and n_descents is not None and n_descents > n_starts:
+        raise ValueError(f"n_descents must be at most the number of starts ({n_starts} for "
+                         f"{n_demo} demos), got {n_descents}")
     params = MultiDemoParams(
         validate.scalar(reg_coef, "reg_coef", dt, allow_zero=True),
         validate.positive_scalar(bend_coef, "bend_coef", dt),
@@ -629,4 +1049,5 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
     optimizer = _DEFAULT_OPTIMIZER if optimizer is None else optimizer
     return _multidemo_jit(clouds, masks, traj, lengths, y_md, test_mask_m, rpm, params, optimizer,
                           n_steps=n_steps, n_iter=counts["n_iter"], mode=mode,
-                          registration=registration, solver=solver, em_steps=em_steps)
+                          registration=registration, solver=solver, em_steps=em_steps,
+                          n_descents=n_descents)
