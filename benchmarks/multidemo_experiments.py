@@ -76,12 +76,13 @@ OPTIONS = {
     "consensus": dict(solver="consensus"),
     # the multi-start solver: every start descended by 20 majorise-minimise iterations (the
     # bandwidth, the bending coefficient and eta are swept as traced arguments, see tune_options)
-    "multistart": dict(solver="multistart", n_steps=20),
+    "multistart": dict(solver="multistart", n_steps=10, n_descents=3),
 }
 VAR_GRID = (0.1, 0.3, 1.0, 3.0)
 # the third round's grid (benchmarks/results/multidemo3/PROTOCOL.md)
-TUNE3_GRID = [dict(bend_coef=b, var_coef=v, bandwidth_init=s) for b in (1e-4, 1e-3, 1e-2)
-              for v in (0.1, 0.3) for s in (0.01, 0.05)]
+TUNE3_GRID = [dict(bend_coef=b, var_coef=0.1, bandwidth_init=s) for b in (1e-4, 1e-3, 1e-2)
+              for s in (0.01, 0.05)]
+TUNE3_SETS = 2  # demo sets 1-2 of the tuning seeds (8 scenes per task and row)
 # the function's defaults of the arguments that tune_options sweeps
 DEFAULT_TRACED = dict(var_coef=0.3, bend_coef=1e-4, bandwidth_init=0.05)
 REFERENCE = ("gradient", 0.3)  # the earlier solver and its default
@@ -742,6 +743,187 @@ def merge_diagnosis(out_dir):
     return result
 
 
+ROUND3_OPTION = "multistart"
+
+
+def round3_methods(config):
+    """``(label, mode, solver option, config)`` of the third round's held-out methods."""
+    return [("single_demo", "single_demo", "gradient", {}),
+            ("ablated", "ablated", ROUND3_OPTION, config),
+            ("trajectory_aware", "trajectory_aware", ROUND3_OPTION, config)]
+
+
+def heldout3(out_dir, seeds, n_tests, config, pairs=None, method_indices=None, merge=True):
+    """The held-out scoring of the third round (:func:`round3_methods`; part files and merge as
+    :func:`heldout`, with each result's objective fields)."""
+    methods = round3_methods(config)
+    indices = range(len(methods)) if method_indices is None else method_indices
+    os.makedirs(os.path.join(out_dir, "parts"), exist_ok=True)
+    for row, task in (pairs or _pairs()):
+        ep = episodes(row, task, seeds, n_tests)
+        for i in indices:
+            label, mode, opt, cfg = methods[i]
+            path = _part_path(out_dir, "heldout", row, task, i)
+            if os.path.exists(path):
+                continue
+            multistart = opt == ROUND3_OPTION
+            outs, timing = run_method(ep, mode, opt, [cfg] if cfg else [0.0], figure_data=True,
+                                      extra=multistart)
+            mean, warped, warped_clouds = outs[0][:3]
+            err = errors(ep, mean)
+            result = dict(row=row, task=task, method=label,
+                          option=opt if mode != "single_demo" else "-",
+                          var_coef=cfg.get("var_coef") if mode == "trajectory_aware" else None,
+                          config=cfg or None, errors=err.tolist(), **summary(err),
+                          **_timing(timing))
+            if multistart:
+                result.update(objective=outs[0][3].tolist(), start_objectives=outs[0][4].tolist(),
+                              descent_objectives=outs[0][5].tolist())
+            part = dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
+                        choice=dict(option=ROUND3_OPTION, config=config), row=result,
+                        figure=dict(mean=mean[0].tolist(), warped=warped[0].tolist(),
+                                    warped_clouds=warped_clouds[0].tolist(),
+                                    demo_masks=ep["demo_masks"][0].tolist(),
+                                    test_cloud=ep["test_clouds"][0].tolist(),
+                                    test_mask=ep["test_masks"][0].tolist()))
+            _write(path, json.dumps(part))
+            _log(f"heldout3 {row} {task} {label}: {result['successes']}/{result['scenes']}")
+    return merge_heldout(out_dir) if merge else None
+
+
+def diagnose3(out_dir, seeds, n_tests, config, pairs=None, pull=100.0, merge=True):
+    """Does the multi-start solver return the minimum of (3.3), and where it fails, which term
+    makes the wrong transfer cheaper?
+
+    For every tuning scene: A = the solver's result; B = every demo refit onto the right
+    transfer (:func:`oracle_trajectories`) with the trajectory rows of (3.3) weighted ``pull``
+    times, then released: the same majorise-minimise descent on (3.3) itself.  Both are scored
+    by the error and by (3.3)'s terms (registration, bending with the rotation term, variance)
+    at the final bandwidth."""
+    import jax.numpy as jnp
+
+    from tpsn_jax._src import anneal, multidemo
+    from tpsn_jax._src.linalg import loglinspace
+
+    opts = dict(OPTIONS[ROUND3_OPTION], **config)
+    f32 = lambda a: np.asarray(a, np.float32)
+    os.makedirs(os.path.join(out_dir, "parts"), exist_ok=True)
+    for row, task in (pairs or _pairs()):
+        ep = episodes(row, task, seeds, n_tests)
+
+        def one(dc, dm, dq, tc, tm, c_star):
+            res = tj.trajectory_aware_registration(dc, dq, tc, demo_cloud_masks=dm, test_mask=tm,
+                                                   **opts)
+            _, y_md, _, tmask, rpm, _ = anneal.validate_rpm_args(
+                dc[0], tc, None, tm, 20, 1, 0.1, 1e-4, 0.01, 1e-4, None, 0.1, 1e-2, 10)
+            params = multidemo.MultiDemoParams(*(jnp.float32(v) for v in (
+                1.0, opts["bend_coef"], opts["var_coef"], opts["bandwidth_init"], 0.01, 0.1)))
+            aligned, w_t = res.aligned_trajectories, res.weights
+
+            def init_one(x, xm):
+                r = anneal.tps_rpm_core(x, y_md, xm, tmask, rpm, None, n_iter=20, em_iter=1,
+                                        sinkhorn_iters=10, bidirectional=True)
+                return r.corr
+
+            corr0 = jax.vmap(init_one)(dc, dm)
+            terms, weights_of = multidemo.make_objective(
+                dc, dm, aligned, w_t, y_md, tmask, params, "trajectory_aware", "soft_chamfer",
+                per_demo=True, rot_d=rpm.rot_d)
+            targ0, wt0 = jax.vmap(anneal.forward_targets, in_axes=(0, None, 0))(corr0, y_md, dm)
+            tw = params.var_coef * w_t / dc.shape[0]
+            w_b, aff_b = multidemo.consensus_refit(dc, dm, aligned, targ0, wt0,
+                                                   jnp.broadcast_to(pull * tw, aligned.shape[:2]),
+                                                   params.bend_coef, c_star[None], rpm.rot_d)
+            anchored = (weights_of(w_b[0]), aff_b[0])
+            sched = loglinspace(params.bandwidth_final, params.bandwidth_final, opts["n_steps"])
+            theta_b, _ = multidemo.mm_descent(dc, dm, aligned, w_t, y_md, tmask, params,
+                                              lambda th, s: terms(th, s)[:3], weights_of,
+                                              anchored, sched, use_var=True, rot_d=rpm.rot_d)
+            out = []
+            for th in ((res.warps.w_nd, res.warps.aff_Dd), anchored, theta_b):
+                reg, bend, var, warped = terms(th, params.bandwidth_final)
+                out += [jnp.sum(reg), jnp.sum(bend), var, jnp.mean(warped, axis=0)]
+            return tuple(out) + (res.objective,)
+
+        probe = jax.jit(jax.vmap(lambda dc, dm, dq, tc, tm: tj.trajectory_aware_registration(
+            dc, dq, tc, demo_cloud_masks=dm, test_mask=tm, mode="single_demo",
+            n_steps=1).aligned_trajectories))
+        aligned = np.asarray(probe(f32(ep["demo_clouds"]), ep["demo_masks"],
+                                   f32(ep["demo_trajectories"]), f32(ep["test_clouds"]),
+                                   ep["test_masks"]))
+        c_star = oracle_trajectories(ep, aligned)
+        t0 = time.perf_counter()
+        outs = [np.asarray(o) for o in jax.jit(jax.vmap(one))(
+            f32(ep["demo_clouds"]), ep["demo_masks"], f32(ep["demo_trajectories"]),
+            f32(ep["test_clouds"]), ep["test_masks"], f32(c_star))]
+        (reg_a, bend_a, var_a, mean_a, reg_n, bend_n, var_n, mean_n, reg_b, bend_b, var_b,
+         mean_b, j_reported) = outs
+        j_a, j_b = reg_a + bend_a + var_a, reg_b + bend_b + var_b
+        err_a, err_b, err_n = errors(ep, mean_a), errors(ep, mean_b), errors(ep, mean_n)
+        fail_a = err_a >= TOLERANCE
+        row_out = dict(
+            row=row, task=task, scenes=len(err_a), pull=pull,
+            success_a=int(np.sum(~fail_a)), success_anchored=int(np.sum(err_n < TOLERANCE)),
+            success_b=int(np.sum(err_b < TOLERANCE)), b_lower=int(np.sum(j_b < j_a)),
+            a_failures=int(np.sum(fail_a)),
+            b_lower_among_a_failures=int(np.sum((j_b < j_a) & fail_a)),
+            b_right_and_lower_among_a_failures=int(np.sum((j_b < j_a) & fail_a
+                                                          & (err_b < TOLERANCE))),
+            # where the objective prefers A although A fails and B succeeds: which term is lower
+            # for A (A cheaper in registration / bending / variance)
+            wrong_preferred=int(np.sum((j_a <= j_b) & fail_a & (err_b < TOLERANCE))),
+            wrong_cheaper_in=dict(
+                registration=int(np.sum((j_a <= j_b) & fail_a & (err_b < TOLERANCE)
+                                        & (reg_a < reg_b))),
+                bending=int(np.sum((j_a <= j_b) & fail_a & (err_b < TOLERANCE)
+                                   & (bend_a < bend_b))),
+                variance=int(np.sum((j_a <= j_b) & fail_a & (err_b < TOLERANCE)
+                                    & (var_a < var_b)))),
+            reported_equals_recomputed=float(np.max(np.abs(j_reported - j_a) / j_a)),
+            terms_a=dict(registration=reg_a.tolist(), bending=bend_a.tolist(),
+                         variance=var_a.tolist()),
+            terms_b=dict(registration=reg_b.tolist(), bending=bend_b.tolist(),
+                         variance=var_b.tolist()),
+            errors_a=err_a.tolist(), errors_b=err_b.tolist(), errors_anchored=err_n.tolist(),
+            seconds=time.perf_counter() - t0)
+        _log(f"diagnose3 {row} {task}: A {row_out['success_a']}/{len(err_a)}, B "
+             f"{row_out['success_b']}, J_B < J_A in {row_out['b_lower']} "
+             f"({row_out['b_lower_among_a_failures']} of A's {row_out['a_failures']} failures)")
+        _write(_part_path(out_dir, "diagnosis3", row, task),
+               json.dumps(dict(machine=machine(), seeds=list(seeds), tests_per_set=n_tests,
+                               config=config, rows=[row_out]), indent=1))
+    return merge_diagnosis3(out_dir) if merge else None
+
+
+def merge_diagnosis3(out_dir):
+    """Combines the part files of :func:`diagnose3` into ``diagnosis.{json,md}``."""
+    parts = []
+    for row, task in _pairs():
+        path = _part_path(out_dir, "diagnosis3", row, task)
+        if os.path.exists(path):
+            with open(path) as fh:
+                parts.append(json.load(fh))
+    if not parts:
+        raise FileNotFoundError(f"no diagnosis3 part files under {out_dir}/parts")
+    result = dict(parts[0])
+    result["rows"] = [r for p in parts for r in p["rows"]]
+    _write(os.path.join(out_dir, "diagnosis.json"), json.dumps(result, indent=1))
+    lines = ["| row | task | scenes | solver (A) within 2 cm | anchored within 2 cm | released (B) "
+             "within 2 cm | J(B) < J(A) | of A's failures: J(B) < J(A) | of A's failures: B "
+             "right, J(A) <= J(B) | ... A cheaper in registration / bending / variance |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        c = r["wrong_cheaper_in"]
+        lines.append(f"| {r['row']} | {r['task']} | {r['scenes']} | {r['success_a']} | "
+                     f"{r['success_anchored']} | {r['success_b']} | {r['b_lower']} | "
+                     f"{r['b_lower_among_a_failures']} of {r['a_failures']} | "
+                     f"{r['wrong_preferred']} | {c['registration']} / {c['bending']} / "
+                     f"{c['variance']} |")
+    _write(os.path.join(out_dir, "diagnosis.md"), "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
 def _run_parallel(args, stages, option, var_coef):
     """Runs every (stage, row, task[, held-out method]) of ``stages`` as its own process,
     ``args.jobs`` at a time (each compiles its own functions, side by side on the machine's
@@ -799,8 +981,8 @@ def _run_parallel(args, stages, option, var_coef):
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--stage", choices=("tune", "tune3", "heldout", "diagnose", "final",
-                                            "all"),
+    parser.add_argument("--stage", choices=("tune", "tune3", "heldout3", "diagnose3", "heldout",
+                                            "diagnose", "final", "all"),
                         default="all", help="final: heldout and diagnose")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "multidemo2"))
     parser.add_argument("--sets", type=int, default=None, help="demo sets per stage (smoke runs)")
@@ -825,8 +1007,19 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     _log(f"machine: {machine()}")
     cut = lambda seeds: seeds if args.sets is None else seeds[:args.sets]
+    if args.stage in ("heldout3", "diagnose3"):
+        with open(os.path.join(args.out, "tuning3.json")) as fh:
+            config = json.load(fh)["choice"]["config"]
+        if args.stage == "heldout3":
+            heldout3(args.out, cut(HELDOUT_SEEDS), args.tests or HELDOUT_TESTS, config,
+                     pairs=_pairs(args.only), method_indices=args.method_index,
+                     merge=not args.no_merge)
+        else:
+            diagnose3(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS, config,
+                      pairs=_pairs(args.only), merge=not args.no_merge)
+        return
     if args.stage == "tune3":
-        tune_options(args.out, cut(TUNE_SEEDS), args.tests or TUNE_TESTS,
+        tune_options(args.out, TUNE_SEEDS[:args.sets or TUNE3_SETS], args.tests or TUNE_TESTS,
                      args.options.split(","), TUNE3_GRID, pairs=_pairs(args.only))
         return
     if args.stage in ("tune", "all"):

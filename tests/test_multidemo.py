@@ -384,9 +384,10 @@ def _np_softmin(d2, temp, axis):
                                                keepdims=True)), axis=axis)
 
 
-def _reference_objective(clouds, masks, traj, w_t, test, w, aff, reg, bend, var, s):
+def _reference_objective(clouds, masks, traj, w_t, test, w, aff, reg, bend, var, s, rot):
     """Objective (3.3) with the soft-chamfer registration term, in float64 NumPy, from the
-    published definitions (the temperature ``2 s^2``; ``tr Cov`` the ML covariance's trace)."""
+    published definitions (the temperature ``2 s^2``; ``tr Cov`` the ML covariance's trace;
+    TPS-RPM's rotation term ``sum_a r_a sum_g (B_ga - delta_ga)^2``)."""
     from scipy.spatial.distance import cdist
 
     from reference import tps_kernel
@@ -401,6 +402,7 @@ def _reference_objective(clouds, masks, traj, w_t, test, w, aff, reg, bend, var,
         temp = 2.0 * s * s
         total += reg * (_np_softmin(d2, temp, 1).mean() + _np_softmin(d2, temp, 0).mean())
         total += bend * np.sum(wk * (kxx @ wk))
+        total += np.sum(np.asarray(rot)[:, None] * (aff[k][1:] - np.eye(x.shape[1])) ** 2)
         warped.append(tps_kernel(cdist(traj[k], x), x.shape[1]) @ wk + traj[k] @ aff[k][1:]
                       + aff[k][0])
     warped = np.stack(warped)
@@ -443,7 +445,9 @@ def test_multistart_never_ends_above_any_start_and_reports_its_objective(case):
                                        np.asarray(res.aligned_trajectories),
                                        np.asarray(res.weights), np.asarray(test, float),
                                        np.asarray(res.warps.w_nd), np.asarray(res.warps.aff_Dd),
-                                       1.0, kw["bend_coef"], kw["var_coef"], 0.01)
+                                       1.0, kw["bend_coef"], kw["var_coef"], 0.01,
+                                       (1e-4, 1e-4, 0.1)[:clouds.shape[-1]] if clouds.shape[-1] == 3
+                                       else (1e-4, 1e-4))
     np.testing.assert_allclose(j, ref, rtol=1e-8)
     np.testing.assert_allclose(res.warped_trajectories, warped, atol=1e-9)
     np.testing.assert_allclose(res.mean_trajectory, warped.mean(axis=0), atol=1e-9)
@@ -479,10 +483,11 @@ def test_trajectory_fit_matches_a_float64_constrained_least_squares():
     tw = rng.uniform(0.0, 0.3, t)
     c = q + 0.03 * rng.normal(size=(t, d))
     bend = 1e-3
+    rot = np.array([1e-4, 1e-3, 0.1])
     with jax.enable_x64(True):
         w0, a0, w_nt, a_dt, b_td, m_tt = multidemo.trajectory_fit(
             jnp.asarray(x), jnp.asarray(mask), jnp.asarray(q), jnp.asarray(targ),
-            jnp.asarray(wt), jnp.asarray(tw), bend)
+            jnp.asarray(wt), jnp.asarray(tw), bend, jnp.asarray(rot))
         w = np.asarray(w0) + np.asarray(w_nt) @ c
         aff = np.asarray(a0) + np.asarray(a_dt) @ c
     # reference: minimise over (w, a) with [1 X]^T w = 0 on the valid points, by eliminating
@@ -498,8 +503,14 @@ def test_trajectory_fit_matches_a_float64_constrained_least_squares():
     y = np.vstack([targ[mask], c])
     bend_blk = np.zeros((rows.shape[1],) * 2)
     bend_blk[:null.shape[1], :null.shape[1]] = null.T @ kxx @ null
-    sol = np.linalg.solve(rows.T @ (om[:, None] * rows) + bend * bend_blk,
-                          rows.T @ (om[:, None] * y))
+    # the rotation term: rows of the linear block pulled to the identity with weights r_a
+    rot_blk = np.zeros_like(bend_blk)
+    rot_rhs = np.zeros((rows.shape[1], d))
+    for a in range(d):
+        rot_blk[null.shape[1] + 1 + a, null.shape[1] + 1 + a] = rot[a]
+        rot_rhs[null.shape[1] + 1 + a, a] = rot[a]
+    sol = np.linalg.solve(rows.T @ (om[:, None] * rows) + bend * bend_blk + rot_blk,
+                          rows.T @ (om[:, None] * y) + rot_rhs)
     w_ref = null @ sol[:null.shape[1]]
     np.testing.assert_allclose(w[mask], w_ref, atol=1e-8)
     np.testing.assert_allclose(w[~mask], 0.0, atol=1e-12)
@@ -556,3 +567,29 @@ def test_multistart_is_the_same_under_vmap_and_jit():
         one = call(f32(task["test_clouds"][i]), task["test_masks"][i])
         np.testing.assert_allclose(batched.mean_trajectory[i], one.mean_trajectory, atol=2e-5)
         np.testing.assert_allclose(batched.objective[i], one.objective, rtol=1e-4)
+
+
+def test_the_defaults_are_the_configuration_chosen_on_the_tuning_scenes():
+    """``benchmarks/results/multidemo3/tuning3.json`` holds the third round's choice (made on
+    the tuning scenes only); a call with no options must run exactly that."""
+    import inspect
+    import json
+    import os
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "benchmarks", "results", "multidemo3", "tuning3.json")) as fh:
+        choice = json.load(fh)["choice"]
+    sys_path = os.path.join(root, "benchmarks")
+    import sys
+
+    sys.path.insert(0, sys_path)
+    try:
+        import multidemo_experiments as me
+    finally:
+        sys.path.remove(sys_path)
+    defaults = {k: p.default for k, p in inspect.signature(
+        tj.trajectory_aware_registration).parameters.items()}
+    chosen = dict(me.OPTIONS[choice["option"]], **choice["config"])
+    for key, value in chosen.items():
+        assert defaults[key] == value, (key, defaults[key], value)
+    assert defaults["bandwidth_final"] == 0.01 and defaults["mode"] == "trajectory_aware"

@@ -1,4 +1,6 @@
-r"""Trajectory-aware registration of several demonstrations (seed 001 §3.3).
+r"""Trajectory-aware registration of several demonstrations.
+
+"Learning Manipulation of Deformable Objects from Multiple Demonstrations" (H. Lu), §3.3.
 
 K thin plate splines ``f^1 .. f^K`` (demo ``k``'s cloud to the test cloud) are
 optimised jointly:
@@ -41,7 +43,19 @@ weight on padded centres, so every iterate is a valid spline.
 
 **Solvers** (``solver=``; all keep every iterate a valid spline):
 
-* ``"gradient"`` (default): one fixed-count ``lax.scan`` over the optax updates
+* ``"multistart"`` (default): (3.3), with TPS-RPM's rotation term in each registration cost,
+  evaluated at ``2 + K`` starts in one batched call -- the K independent bidirectional TPS-RPM
+  registrations, TPS-RPM's affine start, and for every demo ``h`` a consensus start (each demo
+  refit with its own last correspondences and its trajectory held at demo ``h``'s warped
+  trajectory, :func:`consensus_refit`) -- then every start descended by majorise-minimise
+  iterations (:func:`mm_descent`: the soft-chamfer term replaced by its tangent, a weighted
+  least-squares majoriser, and the resulting quadratic in the K warps minimised exactly and
+  jointly; a step is kept only if (3.3) does not increase), and the lowest objective among
+  starts and descents returned: ``J(result) <= min_s J(start_s)`` by construction.  The
+  result records every start's objective and every descent's (``start_objectives``,
+  ``descent_objectives``) and the trace of the best start's descent.  Without the variance
+  term (``mode="ablated"``) every demo is its own problem and picks its own best candidate.
+* ``"gradient"``: one fixed-count ``lax.scan`` over the optax updates
   of all K warps at once (any ``optax.GradientTransformation``; L-BFGS's line
   search receives the objective), the bandwidth annealed geometrically inside
   the scan; initialised from K independent bidirectional TPS-RPM
@@ -52,7 +66,7 @@ weight on padded centres, so every iterate is a valid spline.
   alignment, no independent registrations), so that with a coarse
   ``bandwidth_init`` the variance term acts from the first, smooth step.
 * ``"joint_rpm"``: TPS-RPM's deterministic annealing applied to (3.3) itself,
-  with the registration term ``d`` of TPS-RPM (seed 001: "minimizing pairwise
+  with the registration term ``d`` of TPS-RPM (the document: "minimizing pairwise
   registration costs from 2.3.1").  Each iteration runs the bidirectional
   soft-assignment E-step of every demo and then the M-step for the fixed
   correspondences, which is a quadratic in ``(f^1 .. f^K)`` and solved exactly
@@ -953,7 +967,7 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
                                   init_n_iter=20, init_bend=(0.1, 1e-4), init_temp=(0.01, 1e-4),
                                   init_rot_coef=None,
                                   registration="soft_chamfer", solver="multistart",
-                                  em_steps=10, n_descents=None) -> MultiDemoResult:
+                                  em_steps=10, n_descents=3) -> MultiDemoResult:
     r"""Jointly registers K demonstrations to a test scene so their warped trajectories agree.
 
     See the module docstring for the objective, parametrisation and solver.
@@ -987,7 +1001,12 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
       registration: ``"soft_chamfer"`` (default) or ``"gmm_l2"`` (see the
         module docstring); the registration term of the optax solvers.
       solver: how (3.3) is solved (static; see the module docstring):
-        ``"gradient"`` (default, optax from the K independent registrations),
+        ``"multistart"`` (default: batched starts, majorise-minimise descents,
+        the lowest objective returned; ``n_steps`` iterations per descent,
+        the bandwidth log-spaced from ``bandwidth_init`` to
+        ``bandwidth_final``; its objective holds TPS-RPM's rotation term with
+        ``init_rot_coef``; ``optimizer`` unused),
+        ``"gradient"`` (optax from the K independent registrations),
         ``"gradient_affine"`` (optax from TPS-RPM's affine start, for a coarse
         ``bandwidth_init``), ``"joint_rpm"`` (deterministic annealing with the
         exact joint M-step, from the affine start, ``init_n_iter`` iterations)
@@ -998,6 +1017,8 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
         ``optimizer``; their warps have the demo cloud *and* the aligned
         trajectory as centres (``(K, n + T, d)``).
       em_steps: joint EM steps of ``solver="consensus"`` (static).
+      n_descents: ``solver="multistart"``: how many of the starts, lowest
+        objective first, are descended (static; ``None``: every one).
 
     Returns:
       :class:`MultiDemoResult`.
