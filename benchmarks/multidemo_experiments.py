@@ -441,8 +441,9 @@ def merge_heldout(out_dir, jobs=1):
     if not parts:
         raise FileNotFoundError(f"no held-out part files under {out_dir}/parts")
     first = next(iter(parts.values()))[0]
+    last = next(iter(parts.values()))[-1]  # (the trajectory-aware row's part holds the choice)
     result = dict(machine=first["machine"], seeds=first["seeds"],
-                  tests_per_set=first["tests_per_set"], choice=first["choice"],
+                  tests_per_set=first["tests_per_set"], choice=last["choice"],
                   rows=[p["row"] for ps in parts.values() for p in ps],
                   machines=sorted({json.dumps(p["machine"], sort_keys=True)
                                    for ps in parts.values() for p in ps}),

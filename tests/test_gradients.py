@@ -167,8 +167,24 @@ def test_trajectory_aware_registration_wrt_test_cloud_and_coefficients():
         def fn(y, bend, var):
             res = tj.trajectory_aware_registration(
                 clouds, trajs, y, optimizer=opt, n_steps=3, bend_coef=bend, var_coef=var,
-                init_n_iter=2)
+                init_n_iter=2, solver="gradient", bandwidth_init=0.05)
             return res.mean_trajectory, res.warped_trajectories
+        check_grads(fn, (y, 1e-3, 0.3), order=1, modes=["rev"], rtol=1e-4)
+
+
+def test_multistart_trajectory_aware_registration_wrt_test_cloud_and_coefficients():
+    # through the batched starts, the majorise-minimise descents (linear solves) and the
+    # selection of the lowest objective (piecewise constant)
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(2)
+        x, y = _scene(n=6)
+        clouds = np.stack([x, x + 0.01 * rng.normal(size=x.shape)])
+        trajs = np.stack([np.linspace([0.0, 0.0], [0.3, 0.3], 4)] * 2)
+
+        def fn(y, bend, var):
+            res = tj.trajectory_aware_registration(clouds, trajs, y, n_steps=3, bend_coef=bend,
+                                                   var_coef=var, init_n_iter=2)
+            return res.mean_trajectory, res.objective
         check_grads(fn, (y, 1e-3, 0.3), order=1, modes=["rev"], rtol=1e-4)
 
 

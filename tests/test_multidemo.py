@@ -336,9 +336,11 @@ def test_the_chosen_solver_leaves_a_wrong_start_that_the_earlier_one_keeps():
     grasp_error = lambda res: np.linalg.norm(np.asarray(res.warped_trajectories)[:, 20], axis=1)
     start = tj.tps_rpm_bij(f32(demos[0]), f32(test)).warp(f32(trajs[0, 20:21]))
     earlier = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test),
-                                               solver="gradient", bandwidth_init=0.05)
+                                               solver="gradient", bandwidth_init=0.05,
+                                               n_steps=200, var_coef=0.3, bend_coef=1e-4)
     chosen = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test),
-                                              solver=ROUND2["solver"], **ROUND2["kw"])
+                                              solver=ROUND2["solver"], bend_coef=1e-4,
+                                              **ROUND2["kw"])
     default = tj.trajectory_aware_registration(f32(demos), f32(trajs), f32(test))
     assert np.linalg.norm(start) > 0.10  # the wrong start: demo 0's grasp on the hammer
     assert grasp_error(earlier)[0] > 0.04 and np.linalg.norm(earlier.mean_trajectory[20]) > 0.02
@@ -557,16 +559,19 @@ def test_identical_demonstrations_of_the_test_scene_transfer_the_trajectory_unch
 
 
 def test_multistart_is_the_same_under_vmap_and_jit():
+    """Batched over test scenes == one call per scene (float64, where rounding is far below the
+    tolerance; in float32 the normal equations of the descents differ by up to 0.4 mm)."""
     task = _tiny(n_tests=2)
-    f32 = lambda a: np.asarray(a, np.float32)
     call = lambda c, m: tj.trajectory_aware_registration(
-        f32(task["demo_clouds"]), f32(task["demo_trajectories"]), c,
+        task["demo_clouds"], task["demo_trajectories"], c,
         demo_cloud_masks=task["demo_masks"], test_mask=m, n_steps=6, init_n_iter=6)
-    batched = jax.jit(jax.vmap(call))(f32(task["test_clouds"]), task["test_masks"])
-    for i in range(2):
-        one = call(f32(task["test_clouds"][i]), task["test_masks"][i])
-        np.testing.assert_allclose(batched.mean_trajectory[i], one.mean_trajectory, atol=2e-5)
-        np.testing.assert_allclose(batched.objective[i], one.objective, rtol=1e-4)
+    with jax.enable_x64(True):
+        batched = jax.jit(jax.vmap(call))(task["test_clouds"], task["test_masks"])
+        for i in range(2):
+            one = call(task["test_clouds"][i], task["test_masks"][i])
+            np.testing.assert_allclose(batched.mean_trajectory[i], one.mean_trajectory,
+                                       atol=1e-9)
+            np.testing.assert_allclose(batched.objective[i], one.objective, rtol=1e-9)
 
 
 def test_the_defaults_are_the_configuration_chosen_on_the_tuning_scenes():
