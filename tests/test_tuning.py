@@ -21,9 +21,31 @@ def _terms(demo, poses, offset=0.0):
                                          grasp_index=gi, insert_index=ii)
 
 
+# The float32 floors of the terms of a transfer that is exact in real arithmetic (u = eps / 2,
+# float32's unit roundoff), from the operations, not from one machine's results:
+# * angle = (1 - c^2) / sin^2(15 deg) with c = (needle axis) . (hole axis): the needle axis is
+#   normalised in float32 (its norm is 1 within 3u: sum of squares, sqrt, division), the hole
+#   axis is an eigenvector from eigh (unit within about 4u) and the 3-term dot adds 3u, so
+#   |c| >= 1 - 10u and 1 - c^2 <= 20u = 10 eps (direction errors of a few u change c only in
+#   the second order); allowed: 16 eps.  One ulp below 1 (c = 1 - u) already gives 1.8e-6.
+# * lateral = mean over waypoints of |offset / clearance|^2 (2 components): the offset is a
+#   difference of positions of magnitude M (metres) after two 4x4 products, an inverse pose and
+#   the mid-plane intersection, each component within 16 u M; allowed: 2 (16 u M / clearance)^2.
+# * depth: exactly 0 when the needle is deeper than 2 MIN_DEPTH (a relu).
+U32 = float(np.finfo(np.float32).eps) / 2
+ANGLE_FLOOR = 32 * U32 / np.sin(np.radians(insertion.MAX_ANGLE_DEG)) ** 2
+
+
+def _lateral_floor(poses, offset=0.0):
+    pts = insertion.scene_observation(offset)[0]
+    magnitude = max(np.abs(np.asarray(poses)[:, :3, 3]).max(), np.abs(pts).max())
+    return 2 * (16 * U32 * magnitude / scene.HOLE_CLEARANCE) ** 2
+
+
 def test_surrogate_of_the_demonstration_in_its_own_scene_is_zero(demo):
     t = _terms(demo, demo.poses)
-    assert float(t.loss) < 1e-6 and bool(t.success)
+    assert float(t.depth) == 0.0 and float(t.angle) <= ANGLE_FLOOR
+    assert float(t.loss) <= ANGLE_FLOOR + _lateral_floor(demo.poses) and bool(t.success)
     # the demo inserts the needle's lower end 6 cm below the pad top: 4 cm below its bottom
     np.testing.assert_allclose(float(t.depth_m), 0.06 - 2 * scene.PAD_THICK_HALF, atol=1e-5)
 
@@ -35,13 +57,13 @@ def test_surrogate_terms_match_closed_forms(demo):
     poses[ii:, 1, 3] += 0.004
     t = _terms(demo, poses)
     np.testing.assert_allclose(float(t.lateral), (0.004 / scene.HOLE_CLEARANCE) ** 2, rtol=1e-4)
-    assert not bool(t.success) and float(t.angle) < 1e-8
+    assert not bool(t.success) and float(t.angle) <= ANGLE_FLOOR
     # (b) the whole path translated with the hole (pad offset 10 cm): still zero
     poses = demo.poses.copy()
     poses[gi:, 0, 3] -= 0.1 * np.clip((np.arange(len(poses))[gi:] - gi) / (ii - gi), 0, 1)
     poses[ii:, 0, 3] = demo.poses[ii:, 0, 3] - 0.1
     t = _terms(demo, poses, offset=0.1)
-    assert float(t.lateral) < 1e-6 and bool(t.success)
+    assert float(t.lateral) <= _lateral_floor(poses, offset=0.1) and bool(t.success)
     # (c) final pose tilted by 10 degrees about the hole's x axis, about the needle centre
     ang = np.radians(10.0)
     rx = np.array([[1, 0, 0], [0, np.cos(ang), -np.sin(ang)], [0, np.sin(ang), np.cos(ang)]])

@@ -436,8 +436,9 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
 def _trim(reg: Registration, n, m, k, l, method) -> Registration:
     """A batched result with the unbatched side's padding rows (``n``, ``k``) or columns
     (``m``, ``l``) removed (None keeps that side)."""
-    # sliced on the host: a new size inside a compiled bucket compiles nothing
-    cut = lambda a, r, c: jnp.asarray(np.asarray(a)[..., :r, :c])  # noqa: E731
+    # sliced on the host and sent back with device_put: a new size inside a compiled bucket
+    # compiles nothing (jnp.asarray of a NumPy array compiles per shape on jax >= 0.11)
+    cut = lambda a, r, c: jax.device_put(np.asarray(a)[..., :r, :c])  # noqa: E731
     corr = cut(reg.correspondence, n, m)
     ncorr = reg.normal_correspondence
     if ncorr is not None:
@@ -445,6 +446,6 @@ def _trim(reg: Registration, n, m, k, l, method) -> Registration:
             k = k if k is not None else l
             l = k
         ncorr = cut(ncorr, k, l)
-    mask = reg.source_mask if n is None else jnp.asarray(np.asarray(reg.source_mask)[..., :n])
+    mask = reg.source_mask if n is None else jax.device_put(np.asarray(reg.source_mask)[..., :n])
     return dataclasses.replace(reg, correspondence=corr, normal_correspondence=ncorr,
                                source_mask=mask)
