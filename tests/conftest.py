@@ -9,6 +9,11 @@ peak (Linux: the high-water mark is reset when a file starts), ``start_mb`` and
 ``end_mb`` what the process held before and after it (what earlier files left
 behind: compiled programs in jax's caches), ``children_peak_mb`` the largest
 subprocess it waited for, where that grew during the file.
+
+After each test file, jax's compiled programs are dropped (``jax.clear_caches``)
+and freed memory handed back to the system: a worker's memory is then bounded by
+its largest file, not by the sum of every file it ran (``--keep-jax-caches`` keeps
+them, to measure the difference).
 """
 
 import json
@@ -41,6 +46,33 @@ def pytest_addoption(parser):
     parser.addoption("--rss-report", default=os.environ.get("TPSN_JAX_RSS_REPORT") or None,
                      metavar="PATH",
                      help="write each test file's peak resident memory (MB) to PATH as JSON")
+    parser.addoption("--keep-jax-caches", action="store_true",
+                     help="keep jax's compiled programs from one test file to the next")
+
+
+def _release_memory():
+    """Drops jax's compiled programs and returns freed heap memory to the system."""
+    import gc
+
+    jax = sys.modules.get("jax")
+    if jax is not None:
+        jax.clear_caches()
+    gc.collect()
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        except (OSError, AttributeError):  # not glibc
+            pass
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+    yield  # the file's module fixtures are torn down by now when nextitem is in another file
+    if nextitem is None or nextitem.path != item.path:
+        if not item.config.getoption("--keep-jax-caches"):
+            _release_memory()
 
 
 def _status_kb(field):

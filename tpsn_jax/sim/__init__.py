@@ -24,3 +24,8 @@ with the arm's IK in ``tpsn_jax.sim.kinematics``.
 from tpsn_jax.sim import _xla_flags as _xla_flags  # noqa: E402
 
 _xla_flags.apply()
+
+# MJX's "Failed to import warp" lines when its optional Warp backend is absent (see _quiet_mjx)
+from tpsn_jax.sim import _quiet_mjx as _quiet_mjx  # noqa: E402
+
+_quiet_mjx.install()
