@@ -105,7 +105,7 @@ def test_estep_matches_float64_numpy_on_padded_masked_pairs(rng, uniform, tile, 
     assert np.isfinite(float(err))
 
 
-def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
+def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5, corr_atol=5e-5):
     """Fused vs pure-JAX float32 results.
 
     The kernel weights ``w`` solve a system of condition ~1e3-1e4, so float32
@@ -121,9 +121,9 @@ def _compare_results(res, ref, what, masks, rtol=2e-4, atol=2e-5):
     3.7e-5 of the extent at N = 150).  Correspondences are checked to 5e-5
     absolute: on these small pairs the pure-JAX float32 path's own error
     against its float64 run reaches 1.3e-4 (uniform weights, ``em_iter`` 2),
-    and the two float32 paths sum in different orders.
+    and the two float32 paths sum in different orders (``corr_atol``).
     """
-    _close(res.corr, ref.corr, rtol, 5e-5, f"{what}: corr")
+    _close(res.corr, ref.corr, rtol, corr_atol, f"{what}: corr")
     for name, mask in zip(("f", "g"), masks):
         a, b = getattr(res, name), getattr(ref, name)
         _close(a.w_nd, b.w_nd, 0.0, 1e-3 * max(1e-3, float(jnp.max(jnp.abs(b.w_nd)))),
@@ -159,7 +159,15 @@ def test_fused_core_equals_pure_jax_loop(rng, uniform, sizes, tile, recompute):
 
     res = jax.jit(run_fused)(x, y, xm, ym)
     ref = jax.jit(run_ref)(x, y, xm, ym)
-    _compare_results(res, ref, f"uniform={uniform}", (xm, ym))
+    # the two float32 paths may differ by up to twice the float32 error of either, measured
+    # here on this device (GPU reductions sum in other orders than the CPU's), and 5e-5 at least
+    with jax.enable_x64(True):
+        p64 = jax.tree_util.tree_map(lambda v: np.asarray(v, np.float64), params)
+        ref64 = jax.jit(lambda *a: anneal.tps_rpm_core(
+            *a, p64, None, bidirectional=True, uniform_weights=uniform, **counts))(
+                x.astype(np.float64), y.astype(np.float64), xm, ym)
+        own = float(np.max(np.abs(np.asarray(ref.corr, np.float64) - np.asarray(ref64.corr))))
+    _compare_results(res, ref, f"uniform={uniform}", (xm, ym), corr_atol=max(5e-5, 2 * own))
 
 
 def test_public_fused_entry_matches_float64_reference(rng):
