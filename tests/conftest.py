@@ -8,7 +8,8 @@ first; the terminal summary lists the largest ten.  ``peak_mb`` is the file's ow
 peak (Linux: the high-water mark is reset when a file starts), ``start_mb`` and
 ``end_mb`` what the process held before and after it (what earlier files left
 behind: compiled programs in jax's caches), ``children_peak_mb`` the largest
-subprocess it waited for, where that grew during the file.
+subprocess it waited for, where that grew during the file.  Until the run ends,
+``PATH.partial.jsonl`` gets one line per finished file (what is left of a killed run).
 
 After each test file, jax's compiled programs are dropped (``jax.clear_caches``)
 and freed memory handed back to the system: a worker's memory is then bounded by
@@ -105,10 +106,11 @@ def _reset_peak():
 
 
 class _RssRecorder:
-    def __init__(self, worker):
+    def __init__(self, worker, partial):
         import resource
 
         self.worker = worker
+        self.partial = partial  # one JSON line per finished file, kept if the run is killed
         self.children = resource.RUSAGE_CHILDREN
         self.records = []
         self.current = None
@@ -139,6 +141,11 @@ class _RssRecorder:
             end_mb=round((end if end is not None else 0) / 1024, 1),
             children_peak_mb=round(children / 1024, 1) if children > cur["children0"] else None,
             peak_is="this file" if cur["exact"] else "process lifetime"))
+        try:
+            with open(self.partial, "a") as f:  # one short line: a single append
+                f.write(json.dumps(self.records[-1]) + "\n")
+        except OSError:
+            pass
 
 
 class _XdistController:
@@ -156,7 +163,11 @@ class _XdistController:
 def pytest_configure(config):
     if config.getoption("--rss-report"):
         worker = getattr(config, "workerinput", {}).get("workerid", "main")
-        config._tpsn_rss = _RssRecorder(worker)
+        partial = config.getoption("--rss-report") + ".partial.jsonl"
+        if not hasattr(config, "workerinput") and os.path.exists(partial):
+            os.remove(partial)  # an earlier run's
+        os.makedirs(os.path.dirname(os.path.abspath(partial)), exist_ok=True)
+        config._tpsn_rss = _RssRecorder(worker, partial)
         config._tpsn_rss_all = []
         if config.pluginmanager.hasplugin("xdist") and not hasattr(config, "workerinput"):
             config.pluginmanager.register(_XdistController(config), "tpsn_rss_controller")
@@ -202,6 +213,8 @@ def pytest_sessionfinish(session, exitstatus):
     with open(tmp, "w") as f:
         json.dump(report, f, indent=1)
     os.replace(tmp, path)
+    if os.path.exists(rec.partial):
+        os.remove(rec.partial)
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):

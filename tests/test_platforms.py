@@ -123,6 +123,7 @@ def test_rss_report_records_each_files_own_peak(tmp_path, workers):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "peak resident memory per test file" in proc.stdout
     data = json.loads(report.read_text())
+    assert not (tmp_path / "out" / "rss.json.partial.jsonl").exists()  # removed once written
     files = {r["file"]: r for r in data["files"]}
     assert set(files) == {"test_a_big.py", "test_b_small.py"}
     big, small = files["test_a_big.py"], files["test_b_small.py"]
