@@ -109,7 +109,7 @@ def test_lbfgs_runs_and_lowers_the_objective():
     task = _tiny()
     # a fixed bandwidth, so that the objective is the same function at every step
     res = _run(task, n_steps=10, optimizer=optax.lbfgs(), bandwidth_init=0.02,
-               bandwidth_final=0.02)
+               bandwidth_final=0.02, solver="gradient")
     total = np.asarray(res.trace.total)
     assert np.all(np.isfinite(total)) and total[-1] < total[0]
 

@@ -961,16 +961,21 @@ _multidemo_jit = jax.jit(multidemo_core, static_argnames=("optimizer", "n_steps"
 
 def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
                                   demo_cloud_masks=None, demo_lengths=None, test_mask=None,
-                                  mode="trajectory_aware", optimizer=None, n_steps=200,
-                                  reg_coef=1.0, bend_coef=1e-4, var_coef=0.3,
-                                  bandwidth_init=0.05, bandwidth_final=0.01, weight_sigma=0.1,
+                                  mode="trajectory_aware", optimizer=None, n_steps=10,
+                                  reg_coef=1.0, bend_coef=1e-4, var_coef=0.1,
+                                  bandwidth_init=0.01, bandwidth_final=0.01, weight_sigma=0.1,
                                   init_n_iter=20, init_bend=(0.1, 1e-4), init_temp=(0.01, 1e-4),
                                   init_rot_coef=None,
                                   registration="soft_chamfer", solver="multistart",
                                   em_steps=10, n_descents=3) -> MultiDemoResult:
     r"""Jointly registers K demonstrations to a test scene so their warped trajectories agree.
 
-    See the module docstring for the objective, parametrisation and solver.
+    See the module docstring for the objective, parametrisation and solver.  The defaults are
+    the configuration chosen on the tuning scenes of ``benchmarks/results/multidemo3``
+    (``solver="multistart"``, ``n_steps=10``, ``n_descents=3``, ``var_coef=0.1``,
+    ``bend_coef=1e-4``, a fixed 1 cm bandwidth); the optax solvers need their own schedule
+    (``"gradient"``: e.g. ``n_steps=200, bandwidth_init=0.05``; ``"gradient_affine"``:
+    ``n_steps=400, bandwidth_init=0.1``).
 
     Args:
       demo_clouds: ``(K, n, d)`` demonstration clouds (padded; ``demo_cloud_masks``).
@@ -985,7 +990,8 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
       optimizer: an ``optax.GradientTransformation`` (default
         ``optax.adam(3e-3)``).  It is a static argument: build it once and
         reuse the same object, or every call recompiles.
-      n_steps: optimiser steps (static).
+      n_steps: optimiser steps, or majorise-minimise iterations per descent of
+        ``"multistart"`` (static).
       reg_coef: ``rho``, weight of the registration term.
       bend_coef: ``lambda``.
       var_coef: ``eta`` (with ``"soft_chamfer"`` both terms are squared
