@@ -236,8 +236,7 @@ def run_grid(mode: str = "quick", *, task: insertion.Task = insertion.DEFAULT_TA
                             physics_steps=batch.physics_steps))
     if pool is not None:
         pool.shutdown()
-    return dict(mode=mode, backend=backend, task=dict(working_height=task.working_height,
-                                     observe_needle=task.observe_needle),
+    return dict(mode=mode, backend=backend, task=task.describe(),
                 rot_prior=rot_prior, offsets=offsets.tolist(), seeds=seeds,
                 tune_seeds=tune_seeds, grids={m: grid[m] for m in methods}, records=records)
 
@@ -405,6 +404,7 @@ def grid_summary_markdown(data) -> str:
     """:func:`grid_summary` as markdown tables."""
     data = load_records(data)
     summ = grid_summary(data)
+    clearance = (data.get("task") or {}).get("clearance", insertion.DEFAULT_TASK.clearance)
     offsets_cm = [f"{o * 100:g}" for o in data["offsets"]]
     lines = ["Settings that succeed in every episode at an offset (of the grid's settings):", "",
              "| method | settings | " + " | ".join(f"{o} cm" for o in offsets_cm) + " |",
@@ -414,7 +414,7 @@ def grid_summary_markdown(data) -> str:
                      + " | ".join(str(b["settings_succeeding"]) for b in e["by_offset"]) + " |")
     lines += ["", "Median commanded needle errors over the grid: final tilt / yaw (deg), axis "
               "offset at the pad's top face as the leading end enters / in-hand grasp offset "
-              "(mm); the hole's clearance is 2.5 mm:", "",
+              f"(mm); the hole's clearance is {1000 * clearance:g} mm:", "",
               "| method | " + " | ".join(f"{o} cm" for o in offsets_cm) + " |",
               "|---|" + "---|" * len(offsets_cm)]
     for name, e in summ.items():

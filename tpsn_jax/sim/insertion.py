@@ -73,7 +73,7 @@ tilted.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -88,7 +88,7 @@ STEPS_PER_WAYPOINT = int(round(CONTROL_DT / DT))
 GRASP_TIME = 0.45
 MIN_DEPTH = 0.01
 MAX_ANGLE_DEG = 15.0
-LATERAL_TOL = scene.HOLE_CLEARANCE + 0.001
+LATERAL_TOL = scene.HOLE_CLEARANCE + 0.001  # the default task's (Task.lateral_tol)
 # a joint or free-body speed above this (rad/s or m/s) at any step is a penetration blow-up
 MAX_SPEED = 100.0
 # a needle whose lowest corner stays above the pad's top face minus this never entered the hole
@@ -105,6 +105,48 @@ IK_SEED = (-0.14, 1.176, -0.704, -1.798, 2.418, -0.822, 3.972)
 
 
 @dataclasses.dataclass(frozen=True)
+class Compliance:
+    """A compliant final descent: Cartesian impedance of the tool with a soft lateral direction.
+
+    From ``start_time`` on (the demo's pre-insertion waypoint, the leading end
+    5 mm above the pad's top face) the joint servos keep ``joint_scale`` of
+    their gains (posture only) and six site actuators pull the tool frame
+    towards the tool pose the joint targets command (forward kinematics of
+    the waypoints, interpolated), with stiffness ``axial`` along the tool's z
+    (the needle axis), ``lateral`` along its x and y, ``rotational`` about all
+    three, each with damping ``2 sqrt(k m)`` (``m`` = ``mass`` for
+    translations, ``inertia`` for rotations: the arm's tool-frame inertia at
+    the insertion pose is 5-6 kg and 0.05-0.35 kg m^2) and the target's
+    velocity fed forward.  C MuJoCo only.
+
+    Attributes (N/m, N m/rad, kg, kg m^2, s): axial, lateral, rotational,
+    joint_scale, mass, inertia, start_time.
+    """
+
+    axial: float = 25000.0
+    lateral: float = 250.0
+    rotational: float = 200.0
+    joint_scale: float = 0.001
+    mass: float = 5.0
+    inertia: float = 0.3
+    start_time: float = 2.05
+
+    def __post_init__(self):
+        for name in ("axial", "lateral", "rotational", "mass", "inertia", "start_time"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"Compliance.{name} must be a positive number, got {v!r}")
+        if not (isinstance(self.joint_scale, (int, float)) and 0 <= self.joint_scale <= 1):
+            raise ValueError(f"Compliance.joint_scale must be in [0, 1], got {self.joint_scale!r}")
+
+    def gains(self):
+        """``(kp (6,), kv (6,))`` of the site actuators: x, y, z, then rotations about x, y, z."""
+        kp = np.array([self.lateral, self.lateral, self.axial] + [self.rotational] * 3)
+        m = np.array([self.mass] * 3 + [self.inertia] * 3)
+        return kp, 2.0 * np.sqrt(kp * m)
+
+
+@dataclasses.dataclass(frozen=True)
 class Task:
     """One variant of the insertion task (hashable; a static argument).
 
@@ -115,10 +157,46 @@ class Task:
         ``working_height + GRASP_ABOVE_BASE + INSERT_DEPTH`` (14 cm by default).
       observe_needle: whether the observation includes the needle box's own
         8 corners (three normals each) at its start pose.
+      clearance: the hole's clearance per side around the 2 cm needle (m;
+        2.5 mm by default): the pad's square hole is ``2 (1 cm + clearance)``
+        wide, its outer size and the needle are kept; the observed hole
+        corners and the success test's lateral tolerance (``clearance +
+        1 mm``) follow it.
+      compliance: ``None`` (stiff joint servos throughout) or a
+        :class:`Compliance` for the final descent.
     """
 
     working_height: float = 0.04
     observe_needle: bool = False
+    clearance: float = scene.HOLE_CLEARANCE
+    compliance: Optional[Compliance] = None
+
+    def __post_init__(self):
+        try:
+            scene.hole_half_width(self.clearance)
+        except (TypeError, ValueError):
+            raise ValueError(f"clearance must be a hole clearance per side in (0, "
+                             f"{scene.MAX_CLEARANCE:g}] m, got {self.clearance!r}") from None
+        if self.compliance is not None and not isinstance(self.compliance, Compliance):
+            raise TypeError(f"compliance must be None or a Compliance, got {self.compliance!r}")
+
+    @property
+    def hole_half(self) -> float:
+        """Half width of the hole (m)."""
+        return scene.hole_half_width(self.clearance)
+
+    @property
+    def lateral_tol(self) -> float:
+        """The success test's lateral tolerance of the needle axis (m): clearance + 1 mm."""
+        return self.clearance + 0.001
+
+    def describe(self) -> dict:
+        """The variant as a JSON-able dict (written with every result)."""
+        out = dict(working_height=self.working_height, observe_needle=self.observe_needle,
+                   clearance=self.clearance)
+        if self.compliance is not None:
+            out["compliance"] = dataclasses.asdict(self.compliance)
+        return out
 
     @property
     def needle_half(self) -> tuple:
@@ -210,7 +288,7 @@ def scene_observation(offset=0.0, pad_shift=(0.0, 0.0), task: Task = DEFAULT_TAS
     hole = np.asarray(scene.RIGHT_PAD_CENTRE) + [-offset + pad_shift[0], pad_shift[1], 0.0]
     corners, signs = _box_corners(hole, (scene.PAD_HALF, scene.PAD_HALF, scene.PAD_THICK_HALF))
     add("right_pad", corners, _corner_normals(signs))
-    corners, signs = _box_corners(hole, (scene.HOLE_HALF, scene.HOLE_HALF, scene.PAD_THICK_HALF))
+    corners, signs = _box_corners(hole, (task.hole_half, task.hole_half, scene.PAD_THICK_HALF))
     add("hole", corners, _corner_normals(signs, flip=(0, 1)))  # walls face into the opening
     return Observation(np.asarray(points), np.asarray(sites), np.asarray(normals), hole, groups)
 
@@ -389,7 +467,7 @@ def build_model(task: Task = DEFAULT_TASK) -> SceneModel:
     from tpsn_jax.sim import _xla_flags
 
     _xla_flags.warn_if_missing()
-    m = scene.load_model(task.needle_half)
+    m = scene.load_model(task.needle_half, task.clearance, task.compliance is not None)
     with jax.ensure_compile_time_eval():  # concrete arrays even when first called under jit
         mx = mjx.put_model(m)
     return SceneModel(m, mx, kinematics.arm_chain(m))
@@ -469,17 +547,19 @@ class Outcome(NamedTuple):
     yaw: jax.Array
 
 
-def classify(finite, peak_speed, grasped, depth, top_depth, lateral, angle):
+def classify(finite, peak_speed, grasped, depth, top_depth, lateral, angle,
+             task: Task = DEFAULT_TASK):
     """Index into :data:`REASONS` of the first failed check (0 = success); traceable.
 
     ``top_depth`` is the lowest needle corner's depth below the pad's *top*
-    face (m); the other arguments as in :class:`Outcome`.
+    face (m); the other arguments as in :class:`Outcome`; ``task`` sets the
+    hole's size and the lateral tolerance.
     """
-    in_opening = lateral <= scene.HOLE_HALF
+    in_opening = lateral <= task.hole_half
     through = (depth >= MIN_DEPTH) & in_opening
     entered = (top_depth >= BLOCKED_DEPTH) & in_opening
     checks = [~finite, ~(peak_speed <= MAX_SPEED), ~grasped, ~(through | entered), ~through,
-              ~(lateral <= LATERAL_TOL), ~(angle <= np.radians(MAX_ANGLE_DEG))]
+              ~(lateral <= task.lateral_tol), ~(angle <= np.radians(MAX_ANGLE_DEG))]
     reason = jnp.zeros(jnp.shape(finite), jnp.int32)
     for code in range(len(checks), 0, -1):
         reason = jnp.where(checks[code - 1], jnp.int32(code), reason)
@@ -516,7 +596,7 @@ def success_margins(needle_pos, needle_rot, hole_centre, task: Task = DEFAULT_TA
     yaw = jnp.mod(jnp.arctan2(side[1], side[0]), np.pi / 2)
     yaw = jnp.minimum(yaw, np.pi / 2 - yaw)
     finite = jnp.all(jnp.isfinite(needle_pos)) & jnp.all(jnp.isfinite(needle_rot))
-    ok = ((depth >= MIN_DEPTH) & (lateral <= LATERAL_TOL)
+    ok = ((depth >= MIN_DEPTH) & (lateral <= task.lateral_tol)
           & (angle <= np.radians(MAX_ANGLE_DEG)))
     return ok & finite, depth, top_depth, lateral, angle, yaw, finite
 
@@ -549,6 +629,8 @@ def simulate(mx, q_w7, hole_offset, grasp_step, task: Task = DEFAULT_TASK):
     """
     from mujoco import mjx
 
+    if task.compliance is not None:
+        raise ValueError("task.compliance runs on C MuJoCo only (backend='mujoco')")
     ids = _ids(mx)
     n_way = q_w7.shape[0]
     dt = q_w7.dtype
@@ -598,7 +680,7 @@ def simulate(mx, q_w7, hole_offset, grasp_step, task: Task = DEFAULT_TASK):
     rot = d.xmat[ids["needle"]].reshape(3, 3)
     _, depth, top_depth, lateral, angle, yaw, finite = success_margins(pos, rot, hole, task)
     finite = finite & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-    reason = classify(finite, peak, grasped, depth, top_depth, lateral, angle)
+    reason = classify(finite, peak, grasped, depth, top_depth, lateral, angle, task)
     safe = lambda a: jnp.where(jnp.isfinite(a), a, jnp.zeros_like(a))
     return Outcome(reason == 0, safe(depth), safe(lateral), safe(angle), finite, grasped,
                    safe(pos), safe(rot), reason, safe(peak), safe(yaw))

@@ -19,7 +19,7 @@ Design choices (and why):
   slip along the approach axis during the 180-degree roll and costs ~30 more
   constraint rows.  Fingers are drawn (visual capsules) but do not collide.
 * **Right pad = mocap body** built from four boxes around a square hole 2.5 mm
-  wider than the needle on each side; a test offset moves it by ``mocap_pos``,
+  wider than the needle on each side by default (``hole_clearance``); a test offset moves it by ``mocap_pos``,
   which is ``Data``, so every offset shares one compiled model.
 * **Contacts**: only the needle collides (with both pads and the table); the
   arm does not, which keeps ~20 contacts and ~90 constraint rows.  Contact
@@ -38,6 +38,7 @@ Design choices (and why):
 from __future__ import annotations
 
 import json
+import math
 import os
 from typing import Optional
 
@@ -56,6 +57,7 @@ HOLE_CLEARANCE = 0.0025  # per side
 HOLE_HALF = NEEDLE_HALF[0] + HOLE_CLEARANCE
 PAD_HALF = 0.06  # right pad outer half width
 PAD_THICK_HALF = 0.01
+MAX_CLEARANCE = round(PAD_HALF - NEEDLE_HALF[0] - 0.005, 9)  # keeps 5 mm of pad around the hole
 RIGHT_PAD_CENTRE = (0.70, -0.35, 0.86)  # hole centre in the demo scene; top face 0.87
 
 JOINT_GAINS = {  # kp (N m / rad), kv (N m s / rad)
@@ -67,6 +69,9 @@ JOINT_GAINS = {  # kp (N m / rad), kv (N m s / rad)
     "r_wrist_flex_joint": (1000.0, 50.0),
     "r_wrist_roll_joint": (1000.0, 50.0),
 }
+# the compliant variant's six site actuators, in the target frame: translations, then rotations
+CARTESIAN_AXES = ("x", "y", "z", "rx", "ry", "rz")
+_UNIT_6 = [[float(i == j) for j in range(6)] for i in range(6)]
 # right-arm "untucked" posture (the left-arm posture of the tabletop scene, mirrored)
 HOME_QPOS = (-0.4, 1.0, 0.0, -2.05, 0.0, -0.1, 0.0)
 
@@ -100,18 +105,37 @@ def _capsule(link, rgba="0.7 0.7 0.75 1"):
             f'size="{cap["radius"]:.4g}" rgba="{rgba}"/>')
 
 
+def hole_half_width(hole_clearance: float = HOLE_CLEARANCE) -> float:
+    """Half width of the right pad's square hole (m) for a clearance per side (m).
+
+    Raises ``ValueError`` unless ``0 < hole_clearance`` and the pad keeps a
+    wall at least 5 mm wide around the hole.
+    """
+    c = float(hole_clearance)
+    if not (math.isfinite(c) and 0.0 < c <= MAX_CLEARANCE):
+        raise ValueError(f"hole_clearance must be in (0, {MAX_CLEARANCE:g}] m, got "
+                         f"{hole_clearance!r}")
+    return round(NEEDLE_HALF[0] + c, 9)
+
+
 def needle_start(needle_half=NEEDLE_HALF):
     """Centre ``(3,)`` of the upright needle standing on the left pad (m)."""
     return (LEFT_PAD_CENTRE[0], LEFT_PAD_CENTRE[1], TABLE_TOP + 0.02 + float(needle_half[2]))
 
 
-def build_mjcf(facts: Optional[dict] = None, needle_half=NEEDLE_HALF) -> str:
+def build_mjcf(facts: Optional[dict] = None, needle_half=NEEDLE_HALF,
+               hole_clearance: float = HOLE_CLEARANCE, compliant: bool = False) -> str:
     """The scene's MJCF text, generated from the kinematic facts.
 
-    ``needle_half`` gives the needle box's half sizes (m); the shipped file is
-    the default needle.
+    ``needle_half`` gives the needle box's half sizes (m) and
+    ``hole_clearance`` the right pad's hole clearance per side around the
+    default needle's 2 cm square (m; the pad's outer size is kept); the
+    shipped file is the default needle and clearance.  ``compliant`` adds the
+    Cartesian impedance of :mod:`tpsn_jax.sim.compliance` (a mocap target
+    frame and six site actuators, off until its rollout switches them on).
     """
     facts = kinematics_facts() if facts is None else facts
+    hole_half = hole_half_width(hole_clearance)
     start = needle_start(needle_half)
     joints = {j["name"]: j for j in facts["arm_joints"]}
     fixed = {j["name"]: j for j in facts["fixed_joints"]}
@@ -158,15 +182,23 @@ def build_mjcf(facts: Optional[dict] = None, needle_half=NEEDLE_HALF) -> str:
         f'<position name="{name}_servo" joint="{name}" kp="{kp:g}" kv="{kv:g}"/>'
         for name, (kp, kv) in JOINT_GAINS.items())
     hx, hy, hz = (float(h) for h in needle_half)
-    strip = (PAD_HALF - HOLE_HALF) / 2
-    off = HOLE_HALF + strip
+    strip = (PAD_HALF - hole_half) / 2
+    off = hole_half + strip
     pad_geoms = [
         f'<geom name="pad_py" type="box" pos="0 {off:.5f} 0" size="{PAD_HALF} {strip:.5f} {PAD_THICK_HALF}"/>',
         f'<geom name="pad_my" type="box" pos="0 {-off:.5f} 0" size="{PAD_HALF} {strip:.5f} {PAD_THICK_HALF}"/>',
-        f'<geom name="pad_px" type="box" pos="{off:.5f} 0 0" size="{strip:.5f} {HOLE_HALF:.5f} {PAD_THICK_HALF}"/>',
-        f'<geom name="pad_mx" type="box" pos="{-off:.5f} 0 0" size="{strip:.5f} {HOLE_HALF:.5f} {PAD_THICK_HALF}"/>',
+        f'<geom name="pad_px" type="box" pos="{off:.5f} 0 0" size="{strip:.5f} {hole_half:.5f} {PAD_THICK_HALF}"/>',
+        f'<geom name="pad_mx" type="box" pos="{-off:.5f} 0 0" size="{strip:.5f} {hole_half:.5f} {PAD_THICK_HALF}"/>',
     ]
     pads = "\n".join("      " + g.replace("<geom ", '<geom class="collide" ') for g in pad_geoms)
+    target, cartesian = "", ""
+    if compliant:  # a tool-target frame (mocap) and a 6-D spring of the tool site to it, gains 0
+        target = ('\n    <body name="tool_target" mocap="true" pos="0 0 0">\n'
+                  '      <site name="tool_target" size="0.004"/>\n    </body>')
+        cartesian = "".join(
+            f'\n<general name="cartesian_{axis}" site="tool" refsite="tool_target" '
+            f'gear="{_vec(gear)}" gaintype="fixed" gainprm="0" biastype="affine" biasprm="0 0 0"/>'
+            for axis, gear in zip(CARTESIAN_AXES, _UNIT_6))
     return f"""<mujoco model="pr2_insertion">
   <!-- Generated by tpsn_jax.sim.model.build_mjcf from assets/pr2_arm_kinematics.json. -->
   <compiler angle="radian" autolimits="true"/>
@@ -193,13 +225,13 @@ def build_mjcf(facts: Optional[dict] = None, needle_half=NEEDLE_HALF) -> str:
     </body>
     <body name="right_pad" mocap="true" pos="{_vec(RIGHT_PAD_CENTRE)}">
 {pads}
-    </body>
+    </body>{target}
   </worldbody>
   <equality>
     <weld name="grasp" body1="r_gripper_palm_link" body2="needle" active="false" solref="0.01 1"/>
   </equality>
   <actuator>
-{actuators}
+{actuators}{cartesian}
   </actuator>
   <keyframe>
     <key name="home" qpos="{_vec(HOME_QPOS)} {_vec(start)} 1 0 0 0"/>
@@ -213,13 +245,21 @@ def model_path():
     return asset_path("pr2_insertion.xml")
 
 
-def load_model(needle_half=NEEDLE_HALF):
-    """The scene as a ``mujoco.MjModel``: the shipped file, or generated for another needle."""
+def load_model(needle_half=NEEDLE_HALF, hole_clearance: float = HOLE_CLEARANCE,
+               compliant: bool = False):
+    """The scene as a ``mujoco.MjModel``: the shipped file, or generated for another variant.
+
+    Arguments as in :func:`build_mjcf`.
+    """
     import mujoco
 
-    if tuple(float(h) for h in needle_half) == tuple(NEEDLE_HALF):
+    default = (tuple(float(h) for h in needle_half) == tuple(NEEDLE_HALF)
+               and float(hole_clearance) == HOLE_CLEARANCE and not compliant)
+    if default:
         return mujoco.MjModel.from_xml_string(model_path().read_text())
-    return mujoco.MjModel.from_xml_string(build_mjcf(needle_half=needle_half))
+    return mujoco.MjModel.from_xml_string(build_mjcf(needle_half=needle_half,
+                                                     hole_clearance=hole_clearance,
+                                                     compliant=compliant))
 
 
 if __name__ == "__main__":

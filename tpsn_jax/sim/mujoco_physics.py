@@ -155,7 +155,8 @@ def _outcome_fn(task: insertion.Task):
             pos, rot, holes)
         _, depth, top_depth, lateral, angle, yaw, finite = margins
         finite = finite & states_finite
-        reason = insertion.classify(finite, peak, grasp_ok, depth, top_depth, lateral, angle)
+        reason = insertion.classify(finite, peak, grasp_ok, depth, top_depth, lateral, angle,
+                                    task)
         return depth, lateral, angle, yaw, finite, reason
 
     return jax.jit(outcome)
