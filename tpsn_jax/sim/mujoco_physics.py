@@ -146,6 +146,197 @@ def _rollout_chunks(m, ids, datas, spec, q_bw7, holes, ctrl_all, grasp_step, chu
         grasped.append(between)
 
 
+def _tool_targets(m, q_bw7, first_way=0):
+    """Tool-site poses the joint waypoints command: ``(B, W, 3)`` positions, ``(B, W, 4)`` quats.
+
+    Waypoints before ``first_way`` are left zero (not needed).
+    """
+    import mujoco
+
+    b, w, _ = q_bw7.shape
+    d = mujoco.MjData(m)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
+    pos, quat = np.zeros((b, w, 3)), np.zeros((b, w, 4))
+    for i in range(b):
+        for k in range(first_way, w):
+            d.qpos[:7] = q_bw7[i, k]
+            mujoco.mj_kinematics(m, d)
+            pos[i, k] = d.site_xpos[site]
+            mujoco.mju_mat2Quat(quat[i, k], d.site_xmat[site])
+            if k > first_way and np.dot(quat[i, k], quat[i, k - 1]) < 0:  # one hemisphere along the path
+                quat[i, k] *= -1
+    return pos, quat
+
+
+def _inertia_feed_forward(m, q_bw7, first_step, n_steps):
+    """``(B, S, nv)`` joint torques of the joint targets' motion (N m): passive damping + inertia.
+
+    ``D qd*`` (the joints' passive damping at the target velocity) plus
+    ``M(q_w) (qd_w - qd_{w-1}) / CONTROL_DT``: the joint targets are piecewise linear, so
+    their acceleration is a velocity jump at each waypoint ``w``, whose rigid-body torque (the
+    arm's mass matrix at the waypoint, armature included, no Coriolis terms) is spread over
+    the physics steps centred on the waypoint.  Gravity needs none (the arm's bodies are
+    gravity-compensated).
+    """
+    import mujoco
+
+    b, w, _ = q_bw7.shape
+    spw = insertion.STEPS_PER_WAYPOINT
+    qd = np.concatenate([np.diff(q_bw7, axis=1), np.zeros((b, 1, 7))], axis=1)
+    qd /= insertion.CONTROL_DT
+    jump = np.diff(qd, axis=1, prepend=qd[:, :1]) / insertion.CONTROL_DT  # (B, W, 7)
+    out = np.zeros((b, n_steps - first_step, m.nv))
+    way = np.minimum(np.arange(first_step, n_steps) // spw, w - 1)
+    out[..., :7] = m.dof_damping[:7] * qd[:, way]
+    d = mujoco.MjData(m)
+    full = np.zeros((m.nv, m.nv))
+    for k in range(max(1, first_step // spw), w):
+        lo, hi = max(k * spw - spw // 2, first_step), min(k * spw + spw - spw // 2, n_steps)
+        if lo >= hi:
+            continue
+        for i in range(b):
+            d.qpos[:7] = q_bw7[i, k]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_crb(m, d)
+            mujoco.mj_fullM(m, d, full)
+            out[i, lo - first_step:hi - first_step, :7] += full[:7, :7] @ jump[i, k]
+    return out
+
+
+def _cartesian_phase(m, q_bw7, first_step, n_steps, compliance):
+    """Site-actuator controls, target frames and feed-forward of steps ``first_step..n_steps-1``.
+
+    Returns ``(ctrl (B, S, 6), target_pos (B, S, 3), target_quat (B, S, 4), qfrc (B, S, nv))``:
+    the waypoints' tool poses interpolated per step as the joint targets are (linear;
+    normalised linear for the quaternions), the control ``(kv / kp) v*`` feeding the target's
+    linear velocity (in the target frame) forward (rotations get no velocity feed-forward),
+    and the joint targets' inertial torque (:func:`_inertia_feed_forward`).
+    """
+    b, w, _ = q_bw7.shape
+    spw = insertion.STEPS_PER_WAYPOINT
+    pos_w, quat_w = _tool_targets(m, q_bw7, first_step // spw)
+    k = np.arange(first_step, n_steps)
+    way = np.minimum(k // spw, w - 1)
+    nxt = np.minimum(way + 1, w - 1)
+    frac = ((k % spw) / spw)[None, :, None]
+    pos = pos_w[:, way] + frac * (pos_w[:, nxt] - pos_w[:, way])
+    quat = quat_w[:, way] + frac * (quat_w[:, nxt] - quat_w[:, way])
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    vel_w = np.concatenate([np.diff(pos_w, axis=1), np.zeros((b, 1, 3))], axis=1)
+    vel_w /= insertion.CONTROL_DT
+    rot = _quat_to_mat(quat)  # (B, S, 3, 3)
+    vel = np.einsum("bsji,bsj->bsi", rot, vel_w[:, way])  # world -> target frame
+    kp, kv = compliance.gains()
+    ctrl = np.zeros((b, len(k), 6))
+    ctrl[..., :3] = (kv[:3] / kp[:3]) * vel
+    return ctrl, pos, quat, _inertia_feed_forward(m, q_bw7, first_step, n_steps)
+
+
+def _compliant_models(models, compliance, n_servo=7):
+    """Copies of per-episode models with the final descent's gains (joint servos scaled)."""
+    kp, kv = compliance.gains()
+    out = []
+    for mi in models:
+        mc = copy.copy(mi)
+        mc.actuator_gainprm[:n_servo, 0] *= compliance.joint_scale
+        mc.actuator_biasprm[:n_servo, 1:3] *= compliance.joint_scale
+        mc.actuator_gainprm[n_servo:n_servo + 6, 0] = kp
+        mc.actuator_biasprm[n_servo:n_servo + 6, 1] = -kp
+        mc.actuator_biasprm[n_servo:n_servo + 6, 2] = -kv
+        out.append(mc)
+    return out
+
+
+def _rollout_phases(m, ids, datas, q_bw7, holes, ctrl_all, grasp_step, switch_step, task, push,
+                    chunk, finals, peaks, grasped, keep):
+    """Episodes in three rollouts: to the grasp, to ``switch_step``, then the final descent.
+
+    The final descent runs with the compliant gains when ``task.compliance`` is set, and with
+    ``push`` (``(B, 3)`` world force on the needle, N, or None) applied throughout it.
+    """
+    import mujoco
+    from mujoco import rollout
+
+    b = q_bw7.shape[0]
+    n_steps = ctrl_all.shape[1]
+    nq, nv = m.nq, m.nv
+    n_servo = len(scene.JOINT_GAINS)
+    n_cart = m.nu - n_servo  # 6 site actuators in the compliant model, else 0
+    n_mocap = m.nmocap
+    st = mujoco.mjtState
+    spec = st.mjSTATE_CTRL | st.mjSTATE_EQ_ACTIVE | st.mjSTATE_MOCAP_POS | st.mjSTATE_MOCAP_QUAT
+    spec_c = spec | (st.mjSTATE_XFRC_APPLIED if push is not None else 0)
+    if task.compliance is not None:
+        spec_c |= st.mjSTATE_QFRC_APPLIED
+    needle = ids["needle"]
+    for lo in range(0, b, chunk):
+        sl = slice(lo, min(lo + chunk, b))
+        nb = sl.stop - sl.start
+        init = np.zeros((nb, 1 + nq + nv))
+        init[:, 1:1 + nq] = m.qpos0
+        init[:, 1:8] = q_bw7[sl, 0]
+
+        def controls(a, z, eq_on, cart=None, target=None, xfrc=None, qfrc=None):
+            n = z - a
+            parts = [ctrl_all[sl, a:z], np.zeros((nb, n, n_cart)) if cart is None else cart]
+            if qfrc is not None:
+                parts.append(qfrc)
+            if xfrc is not None:
+                parts.append(xfrc)
+            parts.append(np.repeat(np.asarray(eq_on, float).reshape(-1, 1, 1), n, axis=1)
+                         * np.ones((nb, n, 1)))
+            mpos = np.zeros((nb, n, 3 * n_mocap))
+            mpos[..., :3] = holes[sl][:, None, :]
+            mquat = np.zeros((nb, n, 4 * n_mocap))
+            mquat[..., 0::4] = 1.0
+            if target is not None:
+                mpos[..., 3:6], mquat[..., 4:8] = target
+            parts += [mpos, mquat]
+            return np.concatenate(parts, axis=2)
+
+        states_a, _ = rollout.rollout(m, datas, init, controls(0, grasp_step, 0.0),
+                                      control_spec=spec)
+        relpos, relquat, between = _grasp_poses(m, ids, states_a[:, -1])
+        models = []
+        for i in range(nb):
+            mi = copy.copy(m)
+            if between[i]:
+                mi.eq_data[0, 3:6] = relpos[i]
+                mi.eq_data[0, 6:10] = relquat[i]
+            models.append(mi)
+        states_b, _ = rollout.rollout(models, datas, states_a[:, -1],
+                                      controls(grasp_step, switch_step, between),
+                                      control_spec=spec)
+        cart = target = qfrc = None
+        if task.compliance is not None:
+            cart, tpos, tquat, qfrc = _cartesian_phase(m, q_bw7[sl], switch_step, n_steps,
+                                                       task.compliance)
+            target = (tpos, tquat)
+            models = _compliant_models(models, task.compliance, n_servo)
+        xfrc = None
+        if push is not None:
+            xfrc = np.zeros((nb, n_steps - switch_step, m.nbody, 6))
+            xfrc[:, :, needle, :3] = push[sl][:, None, :]
+            xfrc = xfrc.reshape(nb, n_steps - switch_step, -1)
+        states_c, _ = rollout.rollout(models, datas, states_b[:, -1],
+                                      controls(switch_step, n_steps, between, cart, target, xfrc, qfrc),
+                                      control_spec=spec_c)
+        states = np.concatenate([states_a, states_b, states_c], axis=1)
+        speed = np.abs(states[:, :, 1 + nq:]).max(axis=2)
+        speed = np.where(np.isfinite(speed), speed, np.inf)
+        times = states[:, :, 0]
+        reset = np.any(np.diff(times, axis=1) <= 0.0, axis=1) | ~np.isfinite(times).all(axis=1)
+        reset |= ~np.isfinite(ctrl_all[sl]).all(axis=(1, 2))
+        final = states[:, -1].copy()
+        final[reset] = np.nan
+        peaks.append(np.where(reset, np.inf, speed.max(axis=1)))
+        finals.append(final)
+        grasped.append(between)
+        if keep is not None:
+            keep.append(states[:, :, 1:1 + nq])
+
+
 @functools.lru_cache(maxsize=8)
 def _outcome_fn(task: insertion.Task):
     """Success margins and failure reason of a batch of final needle poses (one program)."""
@@ -164,7 +355,7 @@ def _outcome_fn(task: insertion.Task):
 
 def simulate_batch(m, q_bw7, hole_offsets_b3, grasp_step: int,
                    task: insertion.Task = insertion.DEFAULT_TASK, nthread: Optional[int] = None,
-                   chunk: int = 256) -> insertion.Outcome:
+                   chunk: int = 256, push_b3=None) -> insertion.Outcome:
     """C MuJoCo episodes for a batch of joint trajectories (numpy in, numpy out).
 
     Args:
@@ -172,15 +363,37 @@ def simulate_batch(m, q_bw7, hole_offsets_b3, grasp_step: int,
       q_bw7: ``(B, W, 7)`` joint targets at the 20 Hz control rate.
       hole_offsets_b3: ``(B, 3)`` displacements of the right pad (m).
       grasp_step: physics step of the grasp.
-      task: the task variant (needle size).
+      task: the task variant (needle size, clearance, compliance).  With
+        ``task.compliance`` the final descent (from its ``start_time``) runs
+        with the Cartesian impedance of
+        :class:`~tpsn_jax.sim.insertion.Compliance`; ``m`` must then be the
+        compliant model (``build_model(task).mj``).
       nthread: simulation threads (default: every CPU core).
       chunk: episodes per ``mujoco.rollout`` call (bounds memory).
+      push_b3: optional ``(B, 3)`` constant world force on the needle (N)
+        during the final descent (a test of the controller's compliance).
 
     Returns:
       :class:`~tpsn_jax.sim.insertion.Outcome` with leading axis B (numpy).
     """
+    return simulate_batch_states(m, q_bw7, hole_offsets_b3, grasp_step, task, nthread, chunk,
+                                 push_b3, keep_states=False)[0]
+
+
+def simulate_batch_states(m, q_bw7, hole_offsets_b3, grasp_step: int,
+                          task: insertion.Task = insertion.DEFAULT_TASK,
+                          nthread: Optional[int] = None, chunk: int = 256, push_b3=None,
+                          keep_states: bool = True):
+    """:func:`simulate_batch` that also returns ``qpos`` after every step, ``(B, S, nq)``.
+
+    ``S`` is ``W * STEPS_PER_WAYPOINT``; the second item is None unless ``keep_states``.
+    """
     import mujoco
 
+    n_servo = len(scene.JOINT_GAINS)
+    if task.compliance is not None and m.nu != n_servo + 6:
+        raise ValueError("task.compliance needs the compliant model (insertion.build_model(task)"
+                         f".mj, {n_servo + 6} actuators), got one with {m.nu}")
     ids = insertion._ids(m)
     q_bw7 = np.asarray(q_bw7, float)
     offsets = np.asarray(hole_offsets_b3, float)
@@ -199,8 +412,20 @@ def simulate_batch(m, q_bw7, hole_offsets_b3, grasp_step: int,
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(lambda msg: None)
     try:
-        _rollout_chunks(m, ids, datas, spec, q_bw7, holes, ctrl_all, grasp_step, chunk,
-                        finals, peaks, grasped)
+        keep = [] if keep_states else None
+        if task.compliance is None and push_b3 is None and not keep_states:
+            _rollout_chunks(m, ids, datas, spec, q_bw7, holes, ctrl_all, grasp_step, chunk,
+                            finals, peaks, grasped)
+        else:
+            start = (task.compliance or insertion.Compliance()).start_time
+            switch = int(round(start / insertion.DT))
+            if not grasp_step < switch < n_steps:
+                raise ValueError(f"the final descent's start step {switch} must lie between the "
+                                 f"grasp step {grasp_step} and the episode's end {n_steps}")
+            push = None if push_b3 is None else np.broadcast_to(
+                np.asarray(push_b3, float), (b, 3))
+            _rollout_phases(m, ids, datas, q_bw7, holes, ctrl_all, grasp_step, switch, task, push,
+                            chunk, finals, peaks, grasped, keep)
     finally:
         mujoco.set_mju_user_warning(previous)
     final = np.concatenate(finals)
@@ -216,5 +441,6 @@ def simulate_batch(m, q_bw7, hole_offsets_b3, grasp_step: int,
         outs = _outcome_fn(task)(*(jnp.asarray(pad(a)) for a in args))
     depth, lateral, angle, yaw, finite, reason = (np.asarray(a)[:b] for a in outs)
     safe = lambda a: np.where(np.isfinite(a), a, np.zeros_like(a))
-    return insertion.Outcome(reason == 0, safe(depth), safe(lateral), safe(angle), finite,
-                             grasp_ok, safe(pos), safe(rot), reason, safe(peak), safe(yaw))
+    outcome = insertion.Outcome(reason == 0, safe(depth), safe(lateral), safe(angle), finite,
+                                grasp_ok, safe(pos), safe(rot), reason, safe(peak), safe(yaw))
+    return outcome, (np.concatenate(keep) if keep_states else None)
