@@ -8,6 +8,7 @@ the grids) writes ``sweep.md``, ``sweep.json`` and the figures from every finish
 
     python -m benchmarks.insertion_clearance --clearances 2.5,5,10,1,20
     python -m benchmarks.insertion_clearance --compliant --clearances 2.5,5
+    python -m benchmarks.insertion_clearance --learned --clearances 2.5,5,10,1,20
     python -m benchmarks.insertion_clearance --summarize
 """
 
@@ -64,6 +65,55 @@ def run_one(out: str, variant: str, clearance_mm: float, mode: str = "full") -> 
     return record
 
 
+def learned_row(out: str, variant: str, clearance_mm: float, steps: int = 30,
+                lr: float = 0.05) -> dict:
+    """TPSN-RPM with learned normal weights at one clearance (held-out protocol).
+
+    Tuned by the gradient tuning of ``benchmarks/gradient_tuning.py`` (its defaults: 30 Adam
+    steps, step 0.05, rotation prior none, final temperature 1e-5) on the surrogate of this
+    clearance's tuning episodes (seeds 0-1, every offset), then simulated on the held-out
+    episodes (seeds 2-3) of the same scene variant.  Written to ``<variant>_<c>mm/learned.json``.
+    """
+    from tpsn_jax.sim import experiment, insertion, tuning
+
+    compliance = insertion.Compliance() if variant == "compliant" else None
+    task = insertion.Task(clearance=clearance_mm / 1000, compliance=compliance)
+    demo = insertion.demonstration(task)
+    offsets, seeds, tune_seeds = experiment.settings("full")
+    held = [s for s in seeds if s not in tune_seeds]
+    rows = lambda ss: [(o, s) for o in range(len(offsets)) for s in ss]
+    shifts = lambda rr: np.stack([experiment.pad_shift(s, o) for o, s in rr])
+    t_rows, h_rows = rows(tune_seeds), rows(held)
+    problem = tuning.tuning_problem(np.array([offsets[o] for o, _ in t_rows]), shifts(t_rows),
+                                    demo)
+    fixed = dict(rot_coef=experiment.ROT_PRIORS["none"], temp_final=1e-5)
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    res = tuning.tune("tpsn-rpm", problem, n_steps=steps, learning_rate=lr,
+                      learn_normal_weights=True, fixed=fixed)
+    succ, outcome, _ = tuning.evaluate("tpsn-rpm", res.hyper,
+                                       np.array([offsets[o] for o, _ in h_rows]),
+                                       shifts(h_rows), theta=res.theta, demo=demo,
+                                       backend="mujoco")
+    by = np.zeros(len(offsets))
+    for (o, _), s in zip(h_rows, np.asarray(succ)):
+        by[o] += float(s) / len(held)
+    record = dict(method="tpsn-rpm + learned normal weights", variant=variant,
+                  clearance_mm=clearance_mm, success_rate=float(np.mean(succ)),
+                  success_by_offset=by.tolist(), held_out_episodes=len(h_rows),
+                  reasons={r: int(np.sum(np.asarray(outcome.reason) == i))
+                           for i, r in enumerate(insertion.REASONS)
+                           if np.any(np.asarray(outcome.reason) == i)},
+                  hyper=res.hyper, theta=np.asarray(res.theta).tolist(), steps=steps, lr=lr,
+                  surrogate_first_best=[float(res.history[0]), float(res.history[res.best_step])],
+                  wall_s=round(time.perf_counter() - t0, 1),
+                  load_before=[round(v, 2) for v in load0], machine=experiment.machine_name())
+    where = folder(out, variant, clearance_mm)
+    os.makedirs(where, exist_ok=True)
+    _write_atomic(os.path.join(where, "learned.json"), json.dumps(record, indent=2) + "\n")
+    return record
+
+
 def _finished(out: str):
     """``{(variant, clearance_mm): folder}`` of every folder with its episodes."""
     found = {}
@@ -95,6 +145,10 @@ def summarize(out: str) -> dict:
                 grid_success=float(np.mean([r["success"] for r in recs])),
                 reasons=summ[name]["reasons"],
                 held_out_setting=summ[name]["held_out_setting"]["by_offset"])
+        learned = os.path.join(where, "learned.json")
+        if os.path.exists(learned):
+            with open(learned) as fh:
+                entry["learned"] = json.load(fh)
         run = os.path.join(where, "run.json")
         if os.path.exists(run):
             with open(run) as fh:
@@ -234,12 +288,18 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {v['clearance_mm']:g} mm | " + " | ".join(
                 " / ".join(f"{x * 100:.0f}" for x in v["methods"][m]["per_offset_by_offset"])
                 for m in methods) + " |")
-        lines += ["", "Held-out protocol by offset:", "",
-                  "| clearance | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        lines += ["", "Held-out protocol by offset (fifth column: TPSN-RPM with learned normal "
+                  "weights, tuned by gradient on this clearance's tuning seeds only; beyond the "
+                  "paper):", "",
+                  "| clearance | " + " | ".join(methods) + " | tpsn-rpm + learned weights |",
+                  "|---|" + "---|" * (len(methods) + 1)]
         for v in rows:
+            lrn = v.get("learned")
+            cell = ("-" if lrn is None else f"{lrn['success_rate'] * 100:.1f} %: " + " / ".join(
+                f"{x * 100:.0f}" for x in lrn["success_by_offset"]))
             lines.append(f"| {v['clearance_mm']:g} mm | " + " | ".join(
                 " / ".join(f"{x * 100:.0f}" for x in v["methods"][m]["held_out_by_offset"])
-                for m in methods) + " |")
+                for m in methods) + f" | {cell} |")
         lines += ["", "Grid settings succeeding in every episode at each offset (of 36 / 108 / "
                   "108 / 216):", "", "| clearance | " + " | ".join(methods) + " |",
                   "|---|" + "---|" * len(methods)]
@@ -294,9 +354,18 @@ def main(argv=None):
     ap.add_argument("--mode", default="full", choices=("full", "quick", "toy"))
     ap.add_argument("--out", default=OUT)
     ap.add_argument("--summarize", action="store_true", help="only rebuild tables and figures")
+    ap.add_argument("--learned", action="store_true",
+                    help="the learned-normal-weight TPSN-RPM held-out row at each clearance")
     args = ap.parse_args(argv)
     variant = "compliant" if args.compliant else "stiff"
-    if not args.summarize:
+    if args.learned and not args.summarize:
+        for c in (float(v) for v in args.clearances.split(",")):
+            if os.path.exists(os.path.join(folder(args.out, variant, c), "learned.json")):
+                continue
+            rec = learned_row(args.out, variant, c)
+            print(f"learned {variant} {c:g} mm: {rec['success_rate'] * 100:.1f} % "
+                  f"({rec['wall_s']} s)", flush=True)
+    elif not args.summarize:
         for c in (float(v) for v in args.clearances.split(",")):
             where = folder(args.out, variant, c)
             if os.path.exists(os.path.join(where, "episodes.json.gz")):

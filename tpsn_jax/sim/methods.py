@@ -91,6 +91,7 @@ def _weighted_tpsn_rpm(source, target, grad_mode, normal_weights, kw):
     """TPSN-RPM with per-source-normal fit weights (differentiable in them), in metres."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     import tpsn_jax as tj
     from tpsn_jax._src import normal_anneal, solve
@@ -99,11 +100,14 @@ def _weighted_tpsn_rpm(source, target, grad_mode, normal_weights, kw):
 
     config, params = _settings(tj.Config(method="tpsn-rpm", normalize=False, grad_mode=grad_mode),
                                None, kw, source.dim, source.points.dtype)
+    # checked on the value before it can be staged: a concrete array closed over by a jitted
+    # caller becomes a tracer once jnp touches it
+    if not isinstance(normal_weights, jax.core.Tracer) and bool(
+            np.any(np.asarray(normal_weights) < 0)):
+        raise ValueError("normal_weights must be >= 0")
     weights = jnp.asarray(normal_weights, source.points.dtype)
     if weights.shape != source.sites.shape[:1]:
         raise ValueError(f"normal_weights must be ({source.sites.shape[0]},), got {weights.shape}")
-    if not isinstance(weights, jax.core.Tracer) and bool(jnp.any(weights < 0)):
-        raise ValueError("normal_weights must be >= 0")
     res = normal_anneal.tpsn_rpm_core(
         source.points, target.points, source.sites, source.normals, target.sites, target.normals,
         source.mask, target.mask, source.normal_mask, target.normal_mask,

@@ -47,7 +47,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax.sim import insertion
-from tpsn_jax.sim import model as scene
 
 INSERT_TIME = 2.05  # s: the demo's descent into the hole starts here
 
@@ -137,7 +136,7 @@ def insertion_surrogate(warped_poses_w44, test_points_m3, *, grasp_index: int,
     off_w3 = at_mid_w3 - centre
     off_w3 = off_w3 - (off_w3 @ axis)[:, None] * axis
     lateral_w2 = off_w3[:, :2]
-    lateral = jnp.mean(jnp.sum((lateral_w2 / scene.HOLE_CLEARANCE) ** 2, axis=-1))
+    lateral = jnp.mean(jnp.sum((lateral_w2 / task.clearance) ** 2, axis=-1))
     sin2 = jnp.maximum(1.0 - cos_w[-1] ** 2, 0.0)
     angle = sin2 / np.sin(np.radians(insertion.MAX_ANGLE_DEG)) ** 2
     half = jnp.asarray(task.needle_half, dt)
@@ -147,7 +146,7 @@ def insertion_surrogate(warped_poses_w44, test_points_m3, *, grasp_index: int,
     depth = jnp.maximum(2.0 * insertion.MIN_DEPTH - depth_m, 0.0) ** 2 / insertion.MIN_DEPTH ** 2
     angle_rad = jnp.arccos(jnp.clip(jnp.abs(jax.lax.stop_gradient(cos_w[-1])), 0.0, 1.0))
     success = ((depth_m >= insertion.MIN_DEPTH)
-               & (jnp.max(jnp.abs(lateral_w2)) <= scene.HOLE_CLEARANCE)
+               & (jnp.max(jnp.abs(lateral_w2)) <= task.clearance)
                & (angle_rad <= np.radians(insertion.MAX_ANGLE_DEG)))
     return SurrogateTerms(lateral + angle + depth, lateral, angle, depth, lateral_w2[-1],
                           angle_rad, depth_m, success)
