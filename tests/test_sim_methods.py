@@ -54,6 +54,28 @@ def test_register_dispatches_to_the_core_calls():
         methods.register("tps-rpm", x, y, normal_weights=np.ones(12))
 
 
+def test_weighted_tpsn_rpm_takes_concrete_weights_closed_over_by_a_jitted_caller():
+    """As the learned-weight evaluation calls it: the weights are a constant of the jit."""
+    import jax
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(10, 3)).astype(np.float32) * 0.1
+    u = rng.normal(size=(10, 3)).astype(np.float32)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = jax.numpy.full((10,), 1.5, jax.numpy.float32)
+    negative = -w
+
+    def warp(weights):
+        return jax.jit(lambda y: methods.register("tpsn-rpm", x, y, x, u, y, u, n_iter=2,
+                                                  normal_weights=weights,
+                                                  grad_mode="remat")(x))
+
+    with pytest.raises(ValueError, match="normal_weights must be >= 0"):
+        warp(negative)(x)
+    out = np.asarray(warp(w)(x + 0.01))
+    assert out.shape == x.shape and np.all(np.isfinite(out))
+
+
 def test_old_underscored_names_in_result_files_are_converted_on_load():
     old = {"grids": {"tps_rpm": [{"bend_final": 1e-3}], "tpsn_rpm_x": []},
            "records": [{"method": "tps_rpm_then_tpsn", "reason": "tps_rpma"}],
