@@ -247,6 +247,7 @@ def figures(out: str, summary: dict):
                        medianprops=dict(color="k"))
             ax.set_xticks(range(len(offs)), [f"{o * 100:g}" for o in offs], fontsize=7)
             ax.set_yscale("log")
+            ax.set_ylim(bottom=0.1 if col == 0 else 0.05)
             if col == 0:
                 for c in clear:
                     ax.axhline(c, color="tab:red", lw=0.8, ls=":")
@@ -256,8 +257,9 @@ def figures(out: str, summary: dict):
             ax.set_xlabel("offset (cm)")
             if j == 0:
                 ax.set_ylabel(label)
-    fig.suptitle("Commanded entry error and tilt over the whole grid (boxes: quartiles, "
-                 "whiskers 1.5 IQR; red: the sweep's clearances)", fontsize=9)
+    fig.suptitle("Commanded entry error and final tilt over the whole grid (stiff 2.5 mm run)\n"
+                 "boxes: quartiles, whiskers 1.5 IQR; red: the sweep's clearances (mm); needles "
+                 "that never reach the pad left out", fontsize=9)
     fig.tight_layout()
     save_figure(fig, os.path.join(out, "entry_tilt.png"), dpi=110)
     plt.close(fig)

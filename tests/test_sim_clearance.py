@@ -124,3 +124,30 @@ def test_the_unwarped_demo_inserts_at_every_clearance():
                                             np.zeros((1, 3)), demo.grasp_step, task)
         assert bool(out.success[0]), (clearance, insertion.failure_reason(out))
         assert out.lateral[0] < task.lateral_tol and out.depth[0] > insertion.MIN_DEPTH
+
+
+def test_the_committed_sweep_tables_come_from_their_episodes():
+    """Every committed (variant, clearance) folder's tables recompute from its episodes."""
+    import json
+    import pathlib
+
+    from tpsn_jax.sim import experiment
+
+    root = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    folders = sorted((root / "insertion_clearance").glob("*mm"))
+    folders = [f for f in folders if (f / "episodes.json.gz").exists()]
+    if not folders:
+        pytest.skip("no committed sweep results")
+    for where in folders:
+        data = experiment.load_records(where / "episodes.json.gz")
+        c = float(where.name.rsplit("_", 1)[1][:-2]) / 1000
+        assert data["task"]["clearance"] == pytest.approx(c), where.name
+        assert ("compliance" in data["task"]) == where.name.startswith("compliant"), where.name
+        tables = experiment.tables_from_records(data)
+        for protocol in ("per-offset", "held-out"):
+            committed = json.loads((where / f"table1_{protocol}.json").read_text())
+            for name, e in committed["methods"].items():
+                got = tables[protocol]["methods"][name]
+                assert got["success_by_offset"] == e["success_by_offset"], (where.name, name)
+                assert (got["settings_succeeding_by_offset"]
+                        == e["settings_succeeding_by_offset"]), (where.name, name)
