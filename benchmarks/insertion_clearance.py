@@ -137,7 +137,14 @@ def summarize(out: str) -> dict:
         for name in tables["per-offset"]["methods"]:
             po, ho = tables["per-offset"]["methods"][name], tables["held-out"]["methods"][name]
             recs = [r for r in data["records"] if r.get("method") == name and "success" in r]
+            e_mm = np.array([r["cmd_entry_mm"] for r in recs])
+            ok = np.array([r["success"] for r in recs])
+            blocked = np.array([r["reason"].startswith("blocked") for r in recs])
             entry["methods"][name] = dict(
+                blocked_entry_above_clearance=[int(np.sum(blocked & (e_mm > c))),
+                                               int(blocked.sum())],
+                success_entry_within=[int(np.sum(ok & (e_mm <= c))),
+                                      int(np.sum(ok & (e_mm <= c + 0.5))), int(ok.sum())],
                 per_offset=po["success_rate"], held_out=ho["success_rate"],
                 per_offset_by_offset=po["success_by_offset"],
                 held_out_by_offset=ho["success_by_offset"], settings=po["settings"],
@@ -309,8 +316,10 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {v['clearance_mm']:g} mm | " + " | ".join(
                 " / ".join(str(x) for x in v["methods"][m]["settings_succeeding_by_offset"])
                 for m in methods) + " |")
-        reasons = list(dict.fromkeys(r for v in rows for m in methods
-                                     for r in v["methods"][m]["reasons"]))
+        from tpsn_jax.sim import insertion
+
+        seen = {r for v in rows for m in methods for r in v["methods"][m]["reasons"]}
+        reasons = [r for r in insertion.REASONS if r in seen]
         lines += ["", "Outcomes over the whole grid (episodes):", "",
                   "| clearance | method | " + " | ".join(reasons) + " |",
                   "|---|---|" + "---|" * len(reasons)]
@@ -318,6 +327,24 @@ def markdown(summary: dict) -> str:
             for m in methods:
                 lines.append(f"| {v['clearance_mm']:g} mm | {m} | " + " | ".join(
                     str(v["methods"][m]["reasons"].get(r, 0)) for r in reasons) + " |")
+        lines += ["", "The mechanism: blocked episodes whose commanded entry error exceeds the "
+                  "clearance (of all blocked), and successes whose entry error is within the "
+                  "clearance / within it + 0.5 mm (of all successes):", "",
+                  "| clearance | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        for v in rows:
+            cells = []
+            for m in methods:
+                b_, s_ = (v["methods"][m]["blocked_entry_above_clearance"],
+                          v["methods"][m]["success_entry_within"])
+                cells.append(f"blocked {b_[0]} of {b_[1]}; success {s_[0]} / {s_[1]} of {s_[2]}")
+            lines.append(f"| {v['clearance_mm']:g} mm | " + " | ".join(cells) + " |")
+        lines += ["", "The held-out setting's median commanded entry error (mm) by offset, and "
+                  "its success there (%):", "",
+                  "| clearance | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        for v in rows:
+            lines.append(f"| {v['clearance_mm']:g} mm | " + " | ".join(
+                " / ".join(f"{b['cmd_entry_mm']:.1f} ({b['success'] * 100:.0f})"
+                           for b in v["methods"][m]["held_out_setting"]) for m in methods) + " |")
         lines += ["", "Runs:", "", "| clearance | wall (s) | load average before / after | "
                   "machine |", "|---|---|---|---|"]
         for v in rows:
