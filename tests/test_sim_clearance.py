@@ -1,5 +1,7 @@
 """The hole clearance as a parameter of the insertion scene: walls, fit, observation, success."""
 
+import pathlib
+
 import numpy as np
 import pytest
 
@@ -126,28 +128,30 @@ def test_the_unwarped_demo_inserts_at_every_clearance():
         assert out.lateral[0] < task.lateral_tol and out.depth[0] > insertion.MIN_DEPTH
 
 
-def test_the_committed_sweep_tables_come_from_their_episodes():
-    """Every committed (variant, clearance) folder's tables recompute from its episodes."""
+_SWEEP = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results" / \
+    "insertion_clearance"
+_FOLDERS = sorted(f.name for f in _SWEEP.glob("*mm") if (f / "episodes.json.gz").exists())
+
+
+@pytest.mark.parametrize("name", [
+    n if n.endswith("_2.5mm") else pytest.param(n, marks=pytest.mark.slow) for n in _FOLDERS])
+def test_the_committed_sweep_tables_come_from_their_episodes(name):
+    """A committed (variant, clearance) folder's tables recompute from its episodes (the
+    default clearance's in the default suite, the others ``slow``)."""
     import json
-    import pathlib
 
     from tpsn_jax.sim import experiment
 
-    root = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results"
-    folders = sorted((root / "insertion_clearance").glob("*mm"))
-    folders = [f for f in folders if (f / "episodes.json.gz").exists()]
-    if not folders:
-        pytest.skip("no committed sweep results")
-    for where in folders:
-        data = experiment.load_records(where / "episodes.json.gz")
-        c = float(where.name.rsplit("_", 1)[1][:-2]) / 1000
-        assert data["task"]["clearance"] == pytest.approx(c), where.name
-        assert ("compliance" in data["task"]) == where.name.startswith("compliant"), where.name
-        tables = experiment.tables_from_records(data)
-        for protocol in ("per-offset", "held-out"):
-            committed = json.loads((where / f"table1_{protocol}.json").read_text())
-            for name, e in committed["methods"].items():
-                got = tables[protocol]["methods"][name]
-                assert got["success_by_offset"] == e["success_by_offset"], (where.name, name)
-                assert (got["settings_succeeding_by_offset"]
-                        == e["settings_succeeding_by_offset"]), (where.name, name)
+    where = _SWEEP / name
+    data = experiment.load_records(where / "episodes.json.gz")
+    c = float(name.rsplit("_", 1)[1][:-2]) / 1000
+    assert data["task"]["clearance"] == pytest.approx(c), name
+    assert ("compliance" in data["task"]) == name.startswith("compliant"), name
+    tables = experiment.tables_from_records(data)
+    for protocol in ("per-offset", "held-out"):
+        committed = json.loads((where / f"table1_{protocol}.json").read_text())
+        for method, e in committed["methods"].items():
+            got = tables[protocol]["methods"][method]
+            assert got["success_by_offset"] == e["success_by_offset"], (name, method)
+            assert (got["settings_succeeding_by_offset"]
+                    == e["settings_succeeding_by_offset"]), (name, method)
