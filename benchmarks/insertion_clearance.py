@@ -287,7 +287,8 @@ def markdown(summary: dict) -> str:
                   "|---|" + "---|" * len(methods)]
         for v in rows:
             lines.append(f"| {v['clearance_mm']:g} mm | " + " | ".join(
-                f"{v['methods'][m]['per_offset'] * 100:.1f} / {v['methods'][m]['held_out'] * 100:.1f}"
+                f"{v['methods'][m]['per_offset'] * 100:.1f} / "
+                f"{v['methods'][m]['held_out'] * 100:.1f}"
                 f" % (grid {v['methods'][m]['grid_success'] * 100:.1f} %)" for m in methods)
                 + " |")
         lines += ["", "Success by offset (" + ", ".join(f"{o:g}" for o in offs)

@@ -1,4 +1,4 @@
-"""The compliant insertion variant: Cartesian impedance of the tool in the final descent (C MuJoCo)."""
+"""The compliant insertion: Cartesian impedance of the tool in the final descent (C MuJoCo)."""
 
 import jax
 import jax.numpy as jnp

@@ -19,7 +19,8 @@ Design choices (and why):
   slip along the approach axis during the 180-degree roll and costs ~30 more
   constraint rows.  Fingers are drawn (visual capsules) but do not collide.
 * **Right pad = mocap body** built from four boxes around a square hole 2.5 mm
-  wider than the needle on each side by default (``hole_clearance``); a test offset moves it by ``mocap_pos``,
+  wider than the needle on each side by default (``hole_clearance``); a test
+  offset moves it by ``mocap_pos``,
   which is ``Data``, so every offset shares one compiled model.
 * **Contacts**: only the needle collides (with both pads and the table); the
   arm does not, which keeps ~20 contacts and ~90 constraint rows.  Contact

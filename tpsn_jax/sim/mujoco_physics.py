@@ -17,6 +17,11 @@ The same scene file, controller and success check as the MJX rollouts of
   after a blow-up of the accelerations (its time jumps back) is non-finite,
   as the same blow-up is in MJX.
 
+With ``task.compliance`` (:class:`tpsn_jax.sim.insertion.Compliance`, C
+MuJoCo only) or a ``push_b3``, an episode is three rollouts: the final descent
+runs on per-episode model copies with the compliant gains, the tool-target
+frame and the feed-forward torques in the control vector.
+
 Differences from MJX (measured in ``benchmarks/RESULTS.md``): C and MJX
 collision code produce slightly different box-box contacts, the grasp pose is
 read after the grasp step's kinematics rather than before, and the solver's
@@ -163,7 +168,7 @@ def _tool_targets(m, q_bw7, first_way=0):
             mujoco.mj_kinematics(m, d)
             pos[i, k] = d.site_xpos[site]
             mujoco.mju_mat2Quat(quat[i, k], d.site_xmat[site])
-            if k > first_way and np.dot(quat[i, k], quat[i, k - 1]) < 0:  # one hemisphere along the path
+            if k > first_way and np.dot(quat[i, k], quat[i, k - 1]) < 0:  # one hemisphere
                 quat[i, k] *= -1
     return pos, quat
 
@@ -320,7 +325,8 @@ def _rollout_phases(m, ids, datas, q_bw7, holes, ctrl_all, grasp_step, switch_st
             xfrc[:, :, needle, :3] = push[sl][:, None, :]
             xfrc = xfrc.reshape(nb, n_steps - switch_step, -1)
         states_c, _ = rollout.rollout(models, datas, states_b[:, -1],
-                                      controls(switch_step, n_steps, between, cart, target, xfrc, qfrc),
+                                      controls(switch_step, n_steps, between, cart, target,
+                                               xfrc, qfrc),
                                       control_spec=spec_c)
         states = np.concatenate([states_a, states_b, states_c], axis=1)
         speed = np.abs(states[:, :, 1 + nq:]).max(axis=2)
