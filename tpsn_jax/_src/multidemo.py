@@ -151,7 +151,8 @@ class MultiDemoResult(NamedTuple):
         ``"joint_rpm"``); ``objective <= min(start_objectives)`` holds for
         ``"multistart"`` by construction.
       descent_starts: ``(M,)`` indices into ``start_objectives`` of the starts
-        that were descended.
+        that were descended (``(M, K)`` in the ablation, where every demo
+        descends its own best starts).
       descent_objectives: ``(M,)`` the objective at the end of each descent.
     """
 
@@ -846,9 +847,12 @@ def mm_descent(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_mask_
 CONSENSUS_PULLS = (1.0,)
 
 
-def start_labels(n_demos: int) -> tuple[str, ...]:
+def start_labels(n_demos: int, mode: str = "trajectory_aware") -> tuple[str, ...]:
     """Names of the starts of ``solver="multistart"``, in the order of
-    :attr:`MultiDemoResult.start_objectives`."""
+    :attr:`MultiDemoResult.start_objectives` (in the ablation, and with one demo, a single
+    refit replaces the consensus starts)."""
+    if mode != "trajectory_aware" or n_demos == 1:
+        return ("independent", "affine", "refit")
     return ("independent", "affine") + tuple(
         f"consensus_{h}" + ("" if pull == 1 else f"_pull{pull:g}")
         for pull in CONSENSUS_PULLS for h in range(n_demos))
@@ -864,7 +868,7 @@ def multistart_starts(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_ma
       :func:`start_labels`.
     """
     n_demo = clouds_knd.shape[0]
-    use_var = mode == "trajectory_aware"
+    use_var = mode == "trajectory_aware" and n_demo > 1  # (one demo: tr Cov is 0)
     terms, weights_of = make_objective(clouds_knd, cloud_masks_kn, aligned, w_t, test_md,
                                        test_mask_m, params, mode, registration, per_demo=True,
                                        rot_d=rot_d)
@@ -879,12 +883,15 @@ def multistart_starts(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_ma
     warped0 = jax.vmap(lambda f, q: f(q))(f0, aligned)
     # the weights of objective (3.3): its variance term is eta w_t (1/K) sum_k |f^k - c|^2
     tw = params.var_coef * w_t / n_demo if use_var else jnp.zeros_like(w_t)
+    # without the variance term the refit does not depend on the consensus: one start, the
+    # same as a demo registered alone has
+    consensus = warped0 if use_var else warped0[:1]
     w_con, aff_con = [], []
-    for pull in CONSENSUS_PULLS:
+    for pull in CONSENSUS_PULLS if use_var else (1.0,):
         w_p, aff_p = consensus_refit(clouds_knd, cloud_masks_kn, aligned, targ0,
                                      params.reg_coef * wt0,
                                      jnp.broadcast_to(pull * tw, aligned.shape[:2]),
-                                     params.bend_coef, warped0, rot_d)
+                                     params.bend_coef, consensus, rot_d)
         w_con.append(w_p)
         aff_con.append(aff_p)
     # a start's kernel weights already satisfy the side conditions: Proj w = w
@@ -910,7 +917,7 @@ def _multistart_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_ma
         clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_mask_m, params, f0, corr0,
         mode=mode, registration=registration, rot_d=rot_d)
     s_final = params.bandwidth_final
-    use_var = mode == "trajectory_aware"
+    use_var = mode == "trajectory_aware" and clouds_knd.shape[0] > 1
     finite = lambda j: jnp.where(jnp.isfinite(j), j, jnp.full_like(j, jnp.inf))
 
     def per_demo_objective(theta):
@@ -921,8 +928,14 @@ def _multistart_solve(clouds_knd, cloud_masks_kn, aligned, w_t, test_md, test_ma
     j_starts = finite(jnp.sum(j_starts_k, axis=1) + var_starts)
 
     # -- descents from the best starts
-    order = jnp.argsort(j_starts)[:n_descents]  # (None: every start)
-    theta0 = jax.tree_util.tree_map(lambda a: a[order], starts)
+    if use_var:
+        order = jnp.argsort(j_starts)[:n_descents]  # (None: every start)
+        theta0 = jax.tree_util.tree_map(lambda a: a[order], starts)
+    else:  # every demo its own problem: its own best starts, (M, K)
+        order = jnp.argsort(j_starts_k, axis=0)[:n_descents]
+        theta0 = jax.tree_util.tree_map(
+            lambda a: jax.vmap(lambda a_k, o_k: a_k[o_k], in_axes=(1, 1), out_axes=1)(a, order),
+            starts)
     bandwidths = loglinspace(params.bandwidth_init, params.bandwidth_final, n_steps)
     parts_of = lambda th, s: terms(th, s)[:3]
     descend = lambda th: mm_descent(clouds_knd, cloud_masks_kn, aligned, w_t, test_md,
@@ -1058,7 +1071,7 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
     lengths = validate.lengths(demo_lengths, n_demo, t_len, "demo_lengths")
     n_steps = validate.count(n_steps, "n_steps")
     em_steps = validate.count(em_steps, "em_steps")
-    n_starts = 2 + len(CONSENSUS_PULLS) * n_demo
+    n_starts = len(start_labels(n_demo, mode))
     if solver == "multistart" and registration != "soft_chamfer":
         raise ValueError(f"solver='multistart' descends the soft-chamfer objective; registration "
                          f"must be 'soft_chamfer', got {registration!r}")
