@@ -28,6 +28,7 @@ from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from tpsn_jax._src import validate
 from tpsn_jax._src.cloud import Cloud
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
@@ -209,9 +210,7 @@ def sample_surface(mesh, n_points: int, *, seed: int = 0, even: bool = False) ->
 
     if not isinstance(mesh, trimesh.Trimesh):
         mesh = load_mesh(mesh)
-    if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 1:
-        raise ValueError(f"n_points must be a positive int, got {n_points!r}")
-    from tpsn_jax._src import validate
+    n_points = validate.count(n_points, "n_points")
 
     validate.dense_memory(96.0 * int(n_points), f"sampling n_points={int(n_points)}",
                           "ask for fewer samples")
@@ -279,9 +278,7 @@ def load_cloud(path, *, n_points: Optional[int] = None, seed: int = 0) -> Cloud:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no such file: {path}")
     if n_points is not None:
-        if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 1:
-            raise ValueError(f"n_points must be a positive int, got {n_points!r}")
-        from tpsn_jax._src import validate
+        n_points = validate.count(n_points, "n_points")
 
         validate.dense_memory(96.0 * int(n_points), f"sampling n_points={int(n_points)}",
                               "ask for fewer samples")
@@ -516,8 +513,7 @@ def estimate_normals(points, radius: float, *, orient: Optional[str] = "centroid
     rad = _positive(radius, "radius")
     if orient not in ("centroid", "viewpoint", None):
         raise ValueError(f"orient must be 'centroid', 'viewpoint' or None, got {orient!r}")
-    if isinstance(min_neighbors, bool) or not isinstance(min_neighbors, (int, np.integer)) or min_neighbors < d:
-        raise ValueError(f"min_neighbors must be an int >= {d}, got {min_neighbors!r}")
+    min_neighbors = validate.count(min_neighbors, "min_neighbors", d)
     if orient == "viewpoint":
         if viewpoint is None:
             raise ValueError("viewpoint is required with orient='viewpoint'")
@@ -593,8 +589,7 @@ def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 
     >>> bucket_size(100, buckets=(64, 256))
     256
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive int, got {n!r}")
+    n = validate.count(n, "n")
     if buckets is None:
         size = max(int(minimum), 1 << int(np.ceil(np.log2(n))))
         three_quarters = 3 * size // 4
@@ -627,9 +622,7 @@ def source_bucket_size(n: int, minimum: int = 8) -> int:
     Raises:
       ValueError: ``n`` is not a positive int.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive int, got {n!r}")
-    n, minimum = int(n), int(minimum)
+    n, minimum = validate.count(n, "n"), validate.count(minimum, "minimum")
     if n <= minimum:
         return minimum
     octave = 1 << (int(n - 1).bit_length() - 1)  # the power of two below n (n > 1)
@@ -664,7 +657,7 @@ def pad_clouds(clouds, *, size: Optional[int] = None, buckets: Optional[Sequence
     big = int(sizes.max())
     if size is None:
         size = bucket_size(big, buckets)
-    elif isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < big:
+    elif validate.count(size, "size") < big:
         raise ValueError(f"size must be an int >= the largest cloud ({big}), got {size!r}")
     out = np.empty((len(arrs), int(size), d), dtype)
     mask = np.zeros((len(arrs), int(size)), bool)

@@ -95,17 +95,17 @@ class Config:
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         object.__setattr__(self, "method", method)
-        if self.rigid_iter is not None and (isinstance(self.rigid_iter, bool) or not isinstance(
-                self.rigid_iter, int) or self.rigid_iter < 0):
-            raise ValueError(f"rigid_iter must be an integer >= 0, got {self.rigid_iter!r}")
-        for name in ("n_iter", "em_iter", "sinkhorn_iters", "implicit_iters"):
+        from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
+
+        # every integral scalar (NumPy integers too), stored as a Python int: one hash per value
+        for name, minimum, optional in (("n_iter", 1, True), ("em_iter", 1, False),
+                                        ("sinkhorn_iters", 1, False), ("implicit_iters", 1, False),
+                                        ("rigid_iter", 0, True), ("max_points", 4, True),
+                                        ("refine", 0, False)):
             value = getattr(self, name)
-            if value is None and name == "n_iter":
+            if value is None and optional:
                 continue
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise TypeError(f"{name} must be a Python int, got {type(value).__name__}")
-            if value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, validate.count(value, name, minimum))
         for name, options in (("grad_mode", GRAD_MODES), ("normal_scale", NORMAL_SCALES)):
             if getattr(self, name) not in options:
                 raise ValueError(f"{name} must be one of {options}, got {getattr(self, name)!r}")
@@ -129,12 +129,6 @@ class Config:
         if (self.fused or self.max_points is not None) and method != "tps-rpm-bij":
             raise ValueError("fused=True and max_points need method='tps-rpm-bij', got "
                              f"method={method!r}")
-        if self.max_points is not None and (isinstance(self.max_points, bool) or not isinstance(
-                self.max_points, int) or self.max_points < 4):
-            raise ValueError(f"max_points must be None or an integer >= 4, got "
-                             f"{self.max_points!r}")
-        if isinstance(self.refine, bool) or not isinstance(self.refine, int) or self.refine < 0:
-            raise ValueError(f"refine must be an integer >= 0, got {self.refine!r}")
         if self.fused and self.max_points is not None:
             raise ValueError("fused=True and max_points cannot be combined")
 

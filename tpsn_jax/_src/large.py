@@ -53,8 +53,7 @@ def farthest_point_indices(points, count: int, start: int = 0) -> np.ndarray:
         raise ValueError(f"points must be a non-empty (n, d) array, got shape {pts.shape}")
     if not np.all(np.isfinite(pts)):
         raise ValueError("points contains NaN or inf")
-    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
-        raise ValueError(f"count must be a positive int, got {count!r}")
+    count = validate.count(count, "count")
     n = pts.shape[0]
     if not 0 <= int(start) < n:
         raise ValueError(f"start must be in [0, {n}), got {start}")

@@ -65,6 +65,10 @@ class TransferConfig:
     dtw_weights: tuple = (("position", 1.0), ("rotation", 0.1), ("velocity", 1.0),
                           ("force", 1.0), ("torque", 1.0))
 
+    def __post_init__(self):
+        for name in ("n_iter", "em_iter", "sinkhorn_iters"):  # NumPy integers stored as ints
+            object.__setattr__(self, name, validate.count(getattr(self, name), f"config.{name}"))
+
 
 def _features(poses_tdd, forces_t3, torques_t3, dt):
     pos = poses_tdd[:, :3, 3]

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+import operator
 import os
 
 import jax
@@ -237,12 +238,29 @@ def rot_coef(value, d: int, dtype, name: str = "rot_coef") -> jax.Array:
 
 
 def count(value, name: str, minimum: int = 1) -> int:
-    """Checks a static integer count (iterations)."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be a Python int, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
+    """Checks a static integer count (iterations, sizes) and returns it as a Python ``int``.
+
+    Every integral scalar is accepted (``int``, NumPy integers, 0-d integer
+    arrays: anything ``operator.index`` takes); floats, bools, strings and
+    arrays of more than one value are a ``TypeError`` with one message.
+    """
+    if isinstance(value, (bool, np.bool_)) or (
+            getattr(value, "dtype", None) is not None and np.dtype(value.dtype) == np.bool_):
+        value_ok = None
+    else:
+        try:
+            value_ok = operator.index(value)
+        except TypeError:
+            value_ok = None
+    if value_ok is None:
+        got = type(value).__name__
+        if getattr(value, "dtype", None) is not None:
+            got += f" of dtype {value.dtype}"
+        raise TypeError(f"{name} must be an integer (int or NumPy integer), got {got}")
+    if value_ok < minimum:
+        bound = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{name} must be {bound}, got {value_ok}")
+    return int(value_ok)
 
 
 def schedule(init, final, name: str, dtype, *, decreasing: bool = True):

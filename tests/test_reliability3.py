@@ -1,0 +1,93 @@
+"""Reliability, third pass (the one-verb API as people use it): NumPy integer counts, batched
+cloud checks, the normals' sign report, per-point weights, unknown-argument suggestions,
+``max_points`` for every point method, and the remaining bad-input classes."""
+
+import numpy as np
+import pytest
+
+import tpsn_jax as tj
+from tpsn_jax import clouds
+from tpsn_jax._src import validate
+
+RNG = np.random.default_rng(35)
+X = (RNG.uniform(0.0, 0.3, (12, 3)) + 0.5).astype(np.float32)
+Y = (X + 0.01).astype(np.float32)
+U = np.tile(np.float32([[0.0, 0.0, 1.0]]), (12, 1))
+
+
+# ---- 1. counts: every integral scalar, never floats or bools -----------------------------------
+
+INTEGRAL = [np.int64(3), np.int32(3), np.uint8(3), np.array(3), 3]
+NOT_INTEGRAL = [3.0, np.float32(3.0), True, np.bool_(True), "3", None, np.array([3])]
+
+
+@pytest.mark.parametrize("value", INTEGRAL, ids=lambda v: type(v).__name__)
+def test_count_accepts_every_integral_scalar(value):
+    out = validate.count(value, "n_iter")
+    assert out == 3 and type(out) is int
+
+
+@pytest.mark.parametrize("value", NOT_INTEGRAL, ids=repr)
+def test_count_rejects_floats_and_bools_with_one_message(value):
+    with pytest.raises(TypeError, match=r"n_iter must be an integer \(int or NumPy integer\), got"):
+        validate.count(value, "n_iter")
+
+
+CONFIG_COUNTS = {"n_iter": 3, "em_iter": 2, "sinkhorn_iters": 4, "implicit_iters": 5,
+                 "rigid_iter": 0, "max_points": 8, "refine": 0}
+
+
+@pytest.mark.parametrize("name", sorted(CONFIG_COUNTS))
+def test_config_counts_accept_numpy_integers_and_hash_like_ints(name):
+    value = CONFIG_COUNTS[name]
+    method = "tps-rpm-bij" if name == "max_points" else "auto"
+    a = tj.Config(method=method, **{name: np.int64(value)})
+    b = tj.Config(method=method, **{name: value})
+    assert a == b and hash(a) == hash(b) and type(getattr(a, name)) is int
+
+
+@pytest.mark.parametrize("name", sorted(CONFIG_COUNTS))
+@pytest.mark.parametrize("bad", [3.0, True], ids=repr)
+def test_config_counts_reject_floats_and_bools(name, bad):
+    method = "tps-rpm-bij" if name == "max_points" else "auto"
+    with pytest.raises(TypeError, match=f"{name} must be an integer"):
+        tj.Config(method=method, **{name: bad})
+
+
+def _sinkhorn(n_iter):
+    return tj.outlier_sinkhorn(-np.ones((4, 5), np.float32), row_prior=0.1, col_prior=0.1,
+                               outlier_frac=0.01, n_iter=n_iter)
+
+
+COUNT_ARGS = {
+    "register n_iter": lambda v: tj.register(X, Y, n_iter=v),
+    "tps_rpm_bij sinkhorn_iters": lambda v: tj.tps_rpm_bij(X, Y, n_iter=2, sinkhorn_iters=v),
+    "outlier_sinkhorn n_iter": lambda v: _sinkhorn(v),
+    "farthest_point_indices": lambda v: tj.farthest_point_indices(X, v),
+    "bucket_size": lambda v: clouds.bucket_size(v),
+    "pad_clouds size": lambda v: clouds.pad_clouds([X], size=16 * v // v),
+    "TransferConfig n_iter": lambda v: tj.TransferConfig(n_iter=v),
+}
+
+
+@pytest.mark.parametrize("name", sorted(COUNT_ARGS))
+def test_count_arguments_accept_numpy_integers(name):
+    COUNT_ARGS[name](np.int64(3))
+
+
+BAD_COUNT_ARGS = {
+    "register n_iter": lambda v: tj.register(X, Y, n_iter=v),
+    "outlier_sinkhorn n_iter": lambda v: _sinkhorn(v),
+    "farthest_point_indices": lambda v: tj.farthest_point_indices(X, v),
+    "bucket_size": lambda v: clouds.bucket_size(v),
+    "sample_surface": lambda v: clouds.sample_surface(clouds.load_mesh(
+        __import__("tpsn_jax.cli").cli.sample_path("sample_source.ply")), v),
+    "TransferConfig n_iter": lambda v: tj.TransferConfig(n_iter=v),
+}
+
+
+@pytest.mark.parametrize("bad", [3.0, True], ids=repr)
+@pytest.mark.parametrize("name", sorted(BAD_COUNT_ARGS))
+def test_count_arguments_reject_floats_and_bools(name, bad):
+    with pytest.raises(TypeError, match="must be an integer"):
+        BAD_COUNT_ARGS[name](bad)
