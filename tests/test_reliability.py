@@ -32,12 +32,18 @@ def _inf(a):
 
 def _cloud(points, normals=None, sites=None, mask=None, normal_mask=None):
     """A side as a user passes it: the plain array, or a ``tj.Cloud`` when a mask or normals
-    come with it (masks and normals live in the cloud)."""
+    come with it (masks and normals live in the cloud).  The cloud is built by its constructor
+    (defaults filled in by hand), so the boundary's own checks are what this table pins;
+    ``tj.Cloud.create``'s shape checks are pinned in ``tests/test_reliability3.py``."""
     if normals is None and mask is None:
         return points
+    shape = np.shape(points)[:-1]
+    mask = np.ones(shape, bool) if mask is None else mask
     if normals is None:
-        return tj.Cloud.create(points, mask=mask)
-    return tj.Cloud.create(points, normals, sites=sites, mask=mask, normal_mask=normal_mask)
+        return tj.Cloud(points, mask)
+    sites = points if sites is None else sites
+    normal_mask = np.ones(np.shape(sites)[:-1], bool) if normal_mask is None else normal_mask
+    return tj.Cloud(points, mask, sites, normals, normal_mask)
 
 
 # entry point -> (callable taking overrides, default keyword arguments)

@@ -91,3 +91,73 @@ BAD_COUNT_ARGS = {
 def test_count_arguments_reject_floats_and_bools(name, bad):
     with pytest.raises(TypeError, match="must be an integer"):
         BAD_COUNT_ARGS[name](bad)
+
+
+# ---- 2. batched clouds: every field has the points' batch shape ---------------------------------
+
+XB = np.stack([X, X + 0.02])                 # (2, 12, 3)
+UB = np.stack([U, U])
+CREATE_BAD = {
+    "mask batch": (dict(points=XB, mask=np.ones((3, 12), bool)), "mask", "(3, 12)", "(2, 12, 3)"),
+    "mask unbatched": (dict(points=XB, mask=np.ones(12, bool)), "mask", "(12,)", "(2, 12, 3)"),
+    "mask length": (dict(points=X, mask=np.ones(11, bool)), "mask", "(11,)", "(12, 3)"),
+    "normals batch": (dict(points=XB, normals=UB[:1]), "normals", "(1, 12, 3)", "(2, 12, 3)"),
+    "sites batch": (dict(points=XB, normals=UB[:1, :4], sites=XB[:1, :4]), "sites", "(1, 4, 3)",
+                    "(2, 12, 3)"),
+    "sites dimension": (dict(points=X, normals=U[:4, :2], sites=X[:4, :2]), "sites", "(4, 2)",
+                        "(12, 3)"),
+    "normals vs sites": (dict(points=XB, normals=UB[:, :5], sites=XB[:, :4]), "normals",
+                         "(2, 5, 3)", "(2, 4, 3)"),
+    "normal_mask batch": (dict(points=XB, normals=UB, normal_mask=np.ones((1, 12), bool)),
+                          "normal_mask", "(1, 12)", "(2, 12, 3)"),
+    "normal_mask length": (dict(points=X, normals=U, normal_mask=np.ones(5, bool)),
+                           "normal_mask", "(5,)", "(12, 3)"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CREATE_BAD))
+def test_cloud_create_checks_every_field_against_the_points(name):
+    kw, field, got, ref = CREATE_BAD[name]
+    with pytest.raises(ValueError) as info:
+        tj.Cloud.create(**kw)
+    text = str(info.value)
+    assert text.startswith(field) and got in text and ref in text, text
+
+
+def _hand_built(points, mask=None, sites=None, normals=None, normal_mask=None):
+    """A Cloud built by its constructor, skipping Cloud.create's checks."""
+    return tj.Cloud(points, np.ones(points.shape[:-1], bool) if mask is None else mask, sites,
+                    normals, normal_mask)
+
+
+BOUNDARY_BAD = {
+    "sources mask": (dict(source=_hand_built(XB, mask=np.ones((3, 12), bool)), target=Y,
+                          batch="sources"), "source.mask", "(3, 12)", "(2, 12, 3)"),
+    "sources normals": (dict(source=_hand_built(XB, sites=XB, normals=UB[:1],
+                                                normal_mask=np.ones((2, 12), bool)),
+                             target=tj.Cloud.create(Y, U), batch="sources", method="tpsn-rpm"),
+                        "source.normals", "(1, 12, 3)", "(2, 12, 3)"),
+    "product target mask": (dict(source=XB, target=_hand_built(XB, mask=np.ones((2, 11), bool)),
+                                 batch="product"), "target.mask", "(2, 11)", "(2, 12, 3)"),
+    "product target mask unbatched": (dict(source=XB, target=_hand_built(XB, mask=np.ones(
+        12, bool)), batch="product"), "target.mask", "(12,)", "(2, 12, 3)"),
+    "targets normal_mask": (dict(source=tj.Cloud.create(X, U), target=_hand_built(
+        XB, sites=XB, normals=UB, normal_mask=np.ones((2, 3), bool)), batch="targets",
+        method="tpsn-rpm"), "target.normal_mask", "(2, 3)", "(2, 12)"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BOUNDARY_BAD))
+def test_register_checks_hand_built_batched_clouds(name):
+    kw, field, got, ref = BOUNDARY_BAD[name]
+    with pytest.raises(ValueError) as info:
+        tj.register(n_iter=2, **kw)
+    text = str(info.value)
+    assert field in text and got in text and ref in text, text
+
+
+def test_batched_cloud_from_create_registers_like_a_list():
+    cloud = tj.Cloud.create(XB, mask=np.stack([np.arange(12) < 10, np.ones(12, bool)]))
+    reg = tj.register(cloud, Y, batch="sources", n_iter=2)
+    one = tj.register(tj.Cloud.create(X, mask=np.arange(12) < 10), Y, n_iter=2)
+    np.testing.assert_allclose(reg[0].transform(X), one.transform(X), atol=1e-5)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax._src import clouds, large, normal_anneal, validate
-from tpsn_jax._src.cloud import Cloud
+from tpsn_jax._src.cloud import Cloud, check_fields
 from tpsn_jax._src.config import KNOWN_CORRESPONDENCE, NORMAL_METHODS, Config, Params
 from tpsn_jax._src.register import (Registration, _check_extent, _check_matched, _pad_cloud,
                                     denormalize)
@@ -155,6 +155,12 @@ def _as_items(value, name: str, batched: bool, normals_needed: bool) -> list:
         if len(lead) != 1:
             raise ValueError(f"a batched {name} Cloud must have (b, n, d) points, got shape "
                              f"{tuple(np.shape(value.points))}")
+        if (value.normals is None) != (value.sites is None) or (
+                value.normals is None) != (value.normal_mask is None):
+            raise ValueError(f"{name}: sites, normals and normal_mask go together (all None or "
+                             "all arrays)")
+        check_fields(value.points, value.mask, value.sites, value.normals, value.normal_mask,
+                     prefix=f"{name}.", lead=1)
         value = [jax.tree.map(lambda a, i=i: np.asarray(a)[i], value) for i in range(lead[0])]
     elif hasattr(value, "ndim") and getattr(value, "ndim") == 3:
         value = list(np.asarray(value))

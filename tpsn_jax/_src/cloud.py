@@ -39,7 +39,11 @@ class Cloud:
         Host inputs stay NumPy arrays with their dtypes (``tpsn_jax.register``
         validates and converts them once); JAX inputs (also traced ones)
         stay JAX.  Only the default masks (all True) and ``sites`` (the
-        points) are filled in.
+        points) are filled in.  Shapes are checked here, batched or not:
+        ``mask`` must be ``points.shape[:-1]``, ``sites`` ``(*b, k, d)`` with
+        the points' batch axes ``b`` and ``d``, ``normals`` the shape of
+        ``sites`` and ``normal_mask`` ``sites.shape[:-1]``; a mismatch is a
+        ``ValueError`` naming the field and both shapes.
         """
         xp = jnp if any(isinstance(a, jax.Array) for a in (points, normals, sites, mask,
                                                             normal_mask)) else np
@@ -47,11 +51,11 @@ class Cloud:
         if points.ndim < 2:
             raise ValueError(f"points must be (n, d) (or batched (..., n, d)), got shape "
                              f"{tuple(points.shape)}")
-        n = points.shape[-2]
         mask = xp.ones(points.shape[:-1], bool) if mask is None else _array(xp, mask, "mask")
         if normals is None:
             if sites is not None or normal_mask is not None:
                 raise ValueError("sites and normal_mask need normals")
+            check_fields(points, mask)
             return cls(points, mask)
         normals = _array(xp, normals, "normals")
         if sites is None:
@@ -62,6 +66,7 @@ class Cloud:
         sites = _array(xp, sites, "sites")
         normal_mask = (xp.ones(sites.shape[:-1], bool) if normal_mask is None
                        else _array(xp, normal_mask, "normal_mask"))
+        check_fields(points, mask, sites, normals, normal_mask)
         return cls(points, mask, sites, normals, normal_mask)
 
     @property
@@ -73,6 +78,39 @@ class Cloud:
     def has_normals(self) -> bool:
         """True when the cloud carries normal sites."""
         return self.normals is not None
+
+
+def check_fields(points, mask, sites=None, normals=None, normal_mask=None, prefix: str = "",
+                 lead=None) -> None:
+    """Raises ``ValueError`` unless every field has the shape the points imply.
+
+    ``points`` is ``(*b, n, d)``: ``mask`` must be ``(*b, n)``, ``sites``
+    ``(*b, k, d)``, ``normals`` the shape of ``sites`` and ``normal_mask``
+    ``(*b, k)``.  ``lead`` (optional) is the number of batch axes ``b`` the
+    points must have.  Messages name the field (with ``prefix``, e.g.
+    ``"source."``) and both shapes.
+    """
+    pts = tuple(np.shape(points))
+    if len(pts) < 2 or (lead is not None and len(pts) != lead + 2):
+        want = "(n, d)" if not lead else "(" + "b, " * lead + "n, d)"
+        raise ValueError(f"{prefix}points must be {want}, got shape {pts}")
+    batch, d = pts[:-2], pts[-1]
+
+    def need(field, value, shape, ref_name, ref):
+        got = tuple(np.shape(value))
+        if got != tuple(shape):
+            raise ValueError(f"{prefix}{field} must have shape {tuple(shape)} to match "
+                             f"{prefix}{ref_name} of shape {tuple(ref)}, got {got}")
+
+    need("mask", mask, pts[:-1], "points", pts)
+    if normals is None:
+        return
+    site_shape = tuple(np.shape(sites))
+    if len(site_shape) != len(pts) or site_shape[:-2] != batch or site_shape[-1] != d:
+        raise ValueError(f"{prefix}sites must have shape ({''.join(f'{b}, ' for b in batch)}k, "
+                         f"{d}) to match {prefix}points of shape {pts}, got {site_shape}")
+    need("normals", normals, site_shape, "sites", site_shape)
+    need("normal_mask", normal_mask, site_shape[:-1], "sites", site_shape)
 
 
 def _array(xp, value, name: str):
