@@ -8,6 +8,7 @@ import pytest
 import tpsn_jax as tj
 from tpsn_jax import clouds
 from tpsn_jax._src import validate
+from tpsn_jax._src.clouds import auto_normal_radius
 
 RNG = np.random.default_rng(35)
 X = (RNG.uniform(0.0, 0.3, (12, 3)) + 0.5).astype(np.float32)
@@ -161,3 +162,53 @@ def test_batched_cloud_from_create_registers_like_a_list():
     reg = tj.register(cloud, Y, batch="sources", n_iter=2)
     one = tj.register(tj.Cloud.create(X, mask=np.arange(12) < 10), Y, n_iter=2)
     np.testing.assert_allclose(reg[0].transform(X), one.transform(X), atol=1e-5)
+
+
+# ---- 3. which normals' signs are ambiguous: a public report ---------------------------------
+
+def _table_and_box():
+    """A flat table and a sphere, both centred in the plane z = 0: the table's normals are
+    perpendicular to the direction from the centroid (the rule cannot decide them), most of
+    the sphere's are not."""
+    rng = np.random.default_rng(3)
+    table = np.c_[rng.uniform(-1, 1, (80, 2)), np.zeros(80)]
+    ball = rng.normal(size=(60, 3))
+    ball = 0.3 * ball / np.linalg.norm(ball, axis=1, keepdims=True) + [3.0, 0.0, 0.0]
+    return np.concatenate([table, ball])
+
+
+def test_with_normals_reports_the_ambiguous_signs():
+    pts = _table_and_box()
+    cloud = clouds.with_normals(pts)                       # unchanged: one Cloud
+    assert isinstance(cloud, tj.Cloud)
+    again, ambiguous = clouds.with_normals(pts, return_ambiguous=True)
+    np.testing.assert_array_equal(again.normals, cloud.normals)
+    ref = clouds.estimate_normals(pts, auto_normal_radius(pts)).ambiguous
+    assert ambiguous.shape == (len(pts),) and ambiguous.dtype == bool
+    np.testing.assert_array_equal(ambiguous, ref)
+    assert ambiguous[:80].mean() > 0.9 and ambiguous[80:].mean() < 0.5
+
+
+@pytest.mark.parametrize("report", [True, False])
+def test_cli_passes_sign_invariant_from_the_public_report(report, tmp_path, monkeypatch, capsys):
+    from tpsn_jax import cli
+
+    seen = {}
+    real_register, real_with_normals = tj.register, clouds.with_normals
+
+    def spy_register(*args, **kw):
+        seen.update(kw)
+        return real_register(*args, **kw)
+
+    def reported(points, radius=None, *, viewpoint=None, return_ambiguous=False):
+        cloud, amb = real_with_normals(points, radius, viewpoint=viewpoint, return_ambiguous=True)
+        return (cloud, np.full_like(amb, report)) if return_ambiguous else cloud
+
+    monkeypatch.setattr(tj, "register", spy_register)
+    monkeypatch.setattr(clouds, "with_normals", reported)
+    src = cli.sample_path("sample_source.ply")
+    tgt = cli.sample_path("sample_target.obj")
+    code = cli.main(["register", src, tgt, "--method", "tpsn-rpm", "--n-iter", "2",
+                     "--out", str(tmp_path / "w.npz")])
+    assert code == 0, capsys.readouterr().err
+    assert seen.get("sign_invariant", False) is report

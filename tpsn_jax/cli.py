@@ -415,8 +415,10 @@ def _register(args) -> int:
                                     "(use --normals auto)")
                 normals[side] = np.asarray(cloud.normals, np.float32)
             else:
-                normals[side], ambiguous = _auto(np.asarray(cloud.points, np.float32))
-                if ambiguous and method in ("tpsn-rpm", "tps-rpm-then-tpsn"):
+                auto, ambiguous = clouds.with_normals(np.asarray(cloud.points, np.float32),
+                                                      return_ambiguous=True)
+                normals[side] = np.asarray(auto.normals, np.float32)
+                if ambiguous.any() and method in ("tpsn-rpm", "tps-rpm-then-tpsn"):
                     kw["sign_invariant"] = True  # PCA could not decide some signs
     elif args.normals == "file":
         raise UserError(f"--normals only applies to the normal methods, not {method}")
@@ -462,15 +464,6 @@ def _register(args) -> int:
     if plot_path is not None:
         print(f"  figure: {plot_path}")
     return 0
-
-
-def _auto(points):
-    """PCA normals at the points and whether any sign was ambiguous."""
-    from tpsn_jax import clouds
-    from tpsn_jax._src.clouds import auto_normal_radius
-
-    est = clouds.estimate_normals(points, auto_normal_radius(points))
-    return est.normals.astype(np.float32), bool(np.any(est.ambiguous))
 
 
 def _warp(args) -> int:

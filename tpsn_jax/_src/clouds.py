@@ -45,7 +45,8 @@ def _io_cloud(points, normals=None) -> Cloud:
     return Cloud(points, mask, points, np.asarray(normals), mask.copy())
 
 
-def with_normals(points, radius: Optional[float] = None, *, viewpoint=None) -> Cloud:
+def with_normals(points, radius: Optional[float] = None, *, viewpoint=None,
+                 return_ambiguous: bool = False):
     """A :class:`tpsn_jax.Cloud` with PCA normals at every point (for the normal methods).
 
     Args:
@@ -54,20 +55,37 @@ def with_normals(points, radius: Optional[float] = None, *, viewpoint=None) -> C
         the median nearest-neighbour spacing, a radius that sees a patch).
       viewpoint: optional ``(d,)`` point the normals face (default: away from
         the centroid; see :func:`estimate_normals`).
+      return_ambiguous: also return which normals' signs the orientation
+        rule could not decide.
 
     Returns:
-      A cloud with ``sites`` = the points and the estimated unit ``normals``.
-      Where :func:`estimate_normals` cannot decide a sign, pass
-      ``sign_invariant=True`` to the normal methods.
+      A cloud with ``sites`` = the points and the estimated unit ``normals``;
+      with ``return_ambiguous=True`` the pair ``(cloud, ambiguous)``,
+      ``ambiguous`` an ``(n,)`` bool array, True where the sign is a guess
+      (the normal is nearly perpendicular to the direction from the centroid
+      or to the viewpoint, or too few neighbours fix a plane: the
+      :attr:`Normals.ambiguous` flag of :func:`estimate_normals`).  When any
+      is True, pass ``sign_invariant=True`` to ``"tpsn-rpm"`` and
+      ``"tps-rpm-then-tpsn"`` (they then treat ``u`` and ``-u`` as one
+      normal); a flat table seen from its own centroid is the usual case.
+
+    >>> import numpy as np
+    >>> table = np.c_[np.random.default_rng(0).uniform(size=(50, 2)), np.zeros(50)]
+    >>> cloud, ambiguous = with_normals(table, return_ambiguous=True)
+    >>> bool(ambiguous.any())   # the centroid lies in the plane: no side is "outside"
+    True
     """
     pts = np.asarray(points, float)
     if pts.ndim != 2 or pts.shape[0] < 3:
         raise ValueError(f"points must be (n, d) with n >= 3, got shape {pts.shape}")
+    if not isinstance(return_ambiguous, (bool, np.bool_)):
+        raise TypeError(f"return_ambiguous must be True or False, got {return_ambiguous!r}")
     rad = auto_normal_radius(pts) if radius is None else float(radius)
     est = estimate_normals(pts, rad, orient="centroid" if viewpoint is None else "viewpoint",
                            viewpoint=viewpoint)
     dtype = np.asarray(points).dtype if np.issubdtype(np.asarray(points).dtype, np.floating) else float
-    return _io_cloud(pts.astype(dtype), est.normals.astype(dtype))
+    cloud = _io_cloud(pts.astype(dtype), est.normals.astype(dtype))
+    return (cloud, np.asarray(est.ambiguous, bool)) if return_ambiguous else cloud
 
 
 def auto_normal_radius(points) -> float:
