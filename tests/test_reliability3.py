@@ -212,3 +212,73 @@ def test_cli_passes_sign_invariant_from_the_public_report(report, tmp_path, monk
                      "--out", str(tmp_path / "w.npz")])
     assert code == 0, capsys.readouterr().err
     assert seen.get("sign_invariant", False) is report
+
+
+# ---- 4. per-point weights through the one verb ----------------------------------------------
+
+def _numpy_weighted_tps_2d(x, y, wt, bend, p):
+    """Independent float64 reference: the weighted TPS normal equations in 2-D with the
+    kernel r^2 log r, solved by numpy (side conditions P^T w = 0)."""
+    def kern(a, b):
+        r2 = np.sum((a[:, None] - b[None]) ** 2, -1)
+        return np.where(r2 > 0, 0.5 * r2 * np.log(np.where(r2 > 0, r2, 1.0)), 0.0)
+    n = len(x)
+    k = kern(x, x)
+    pm = np.c_[np.ones(n), x]
+    lhs = np.block([[wt[:, None] * k + bend * np.eye(n), wt[:, None] * pm],
+                    [pm.T, np.zeros((3, 3))]])
+    rhs = np.r_[wt[:, None] * y, np.zeros((3, 2))]
+    sol = np.linalg.solve(lhs, rhs)
+    return kern(p, x) @ sol[:n] + np.c_[np.ones(len(p)), p] @ sol[n:]
+
+
+def test_tps_weights_match_a_numpy_weighted_fit():
+    rng = np.random.default_rng(4)
+    x, y, p = rng.normal(size=(9, 2)), rng.normal(size=(9, 2)), rng.normal(size=(5, 2))
+    wt = rng.uniform(0.2, 2.0, 9)
+    import jax
+    with jax.enable_x64(True):
+        reg = tj.register(tj.Cloud.create(x, weights=wt), y, method="tps", normalize=False,
+                          bend_final=0.1, rot_coef=0.0)
+        got = np.asarray(reg.transform(p))
+    np.testing.assert_allclose(got, _numpy_weighted_tps_2d(x, y, wt, 0.1, p), rtol=1e-8,
+                               atol=1e-8)
+
+
+@pytest.mark.parametrize("method", ["tps", "tpsn"])
+def test_weight_zero_equals_removing_the_point(method):
+    rng = np.random.default_rng(5)
+    x = rng.uniform(size=(10, 3)).astype(np.float32)
+    y = (x + 0.05 * rng.normal(size=x.shape)).astype(np.float32)
+    y[3] += 0.5                                          # an outlier pair, weighted out
+    u = np.tile(np.float32([0, 0, 1]), (10, 1))
+    wt = np.ones(10, np.float32)
+    wt[3] = 0.0
+    keep = np.arange(10) != 3
+    kw = dict(method=method, bend_final=1e-2)
+    if method == "tps":
+        full = tj.register(tj.Cloud.create(x, weights=wt), y, **kw)
+        ref = tj.register(x[keep], y[keep], **kw)
+    else:
+        full = tj.register(tj.Cloud.create(x, u, weights=wt), tj.Cloud.create(y, u), **kw)
+        # the point goes, its normal site stays: point weights weigh the point term only
+        ref = tj.register(tj.Cloud.create(x[keep], u, sites=x), tj.Cloud.create(y[keep], u,
+                                                                            sites=y), **kw)
+    probe = rng.uniform(size=(7, 3)).astype(np.float32)
+    np.testing.assert_allclose(full.transform(probe), ref.transform(probe), atol=2e-5)
+    heavy = tj.register(tj.Cloud.create(x, u, weights=np.ones(10)) if method == "tpsn"
+                        else x, tj.Cloud.create(y, u) if method == "tpsn" else y, **kw)
+    assert not np.allclose(heavy.transform(probe), ref.transform(probe), atol=1e-3)
+
+
+def test_weights_are_checked_and_refused_where_the_objective_has_none():
+    with pytest.raises(ValueError, match="weights must have shape"):
+        tj.Cloud.create(X, weights=np.ones(11))
+    with pytest.raises(ValueError, match=r"source.weights must be >= 0"):
+        tj.register(tj.Cloud.create(X, weights=-np.ones(12)), Y, method="tps")
+    with pytest.raises(ValueError, match="source.weights contains NaN"):
+        tj.register(tj.Cloud.create(X, weights=np.full(12, np.nan)), Y, method="tps")
+    with pytest.raises(TypeError, match="source.weights must be real"):
+        tj.register(tj.Cloud.create(X, weights=np.ones(12) * 1j), Y, method="tps")
+    with pytest.raises(ValueError, match="correspondence mass"):
+        tj.register(tj.Cloud.create(X, weights=np.ones(12)), Y, method="tps-rpm-bij")

@@ -72,9 +72,11 @@ def _check_params(p: Params, config: Config, dtype) -> None:
 
 def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     """A validated cloud with host (numpy) arrays; plain arrays become point-only clouds."""
+    weights = None
     if isinstance(value, Cloud):
         points, mask = value.points, value.mask
         sites, normals, normal_mask = value.sites, value.normals, value.normal_mask
+        weights = value.weights
         label = f"{name}.points"
     else:
         points, mask, sites, normals, normal_mask = value, None, None, None, None
@@ -82,12 +84,17 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     pts = validate.cloud(points, label)
     n, d = pts.shape
     mask = _host_mask(mask, n, f"{name}.mask")
+    if weights is not None:
+        weights = np.asarray(validate.weights(weights, n, pts.dtype, f"{name}.weights"))
+        if not np.any(weights[mask] > 0):
+            raise ValueError(f"{name}.weights are 0 on every point the mask keeps: at least one "
+                             "point needs weight")
     if normals is None:
         if normals_needed:
             raise ValueError(f"this method needs normals on {name}: pass "
                              f"tpsn_jax.Cloud.create(points, normals) (PCA normals: "
                              "tpsn_jax.clouds.estimate_normals)")
-        return Cloud(np.asarray(pts), np.asarray(mask))
+        return Cloud(np.asarray(pts), np.asarray(mask), weights=weights)
     sites = validate.cloud(sites, f"{name}.sites", dtype=pts.dtype)
     if sites.shape[1] != d:
         raise ValueError(f"{name}.sites must be (k, {d}), got {tuple(sites.shape)}")
@@ -95,7 +102,7 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     normal_mask = _host_mask(normal_mask, sites.shape[0], f"{name}.normal_mask",
                              allow_all_false=True)
     return Cloud(np.asarray(pts), np.asarray(mask), np.asarray(sites), np.asarray(normals),
-                 np.asarray(normal_mask))
+                 np.asarray(normal_mask), weights)
 
 
 def _host_mask(value, n: int, name: str, allow_all_false: bool = False) -> np.ndarray:
@@ -113,6 +120,17 @@ def _host_mask(value, n: int, name: str, allow_all_false: bool = False) -> np.nd
     return arr
 
 
+def _check_weights_method(method, items) -> None:
+    """Per-point weights belong to the known-correspondence fits' objective only."""
+    if method not in KNOWN_CORRESPONDENCE and any(
+            getattr(c, "weights", None) is not None for c in items):
+        raise ValueError(
+            f"Cloud.weights are honoured by the known-correspondence methods 'tps' and 'tpsn' "
+            f"only, got method={method!r}: the RPM objectives weight each point by its "
+            "correspondence mass (found by the E-step), so they have no per-point weights; "
+            "drop points with Cloud.mask instead")
+
+
 def _pad_mask(mask, size):
     return np.pad(np.asarray(mask, bool), (0, size - len(mask)), constant_values=False)
 
@@ -121,11 +139,13 @@ def _padded(cloud: Cloud, n_size: int, k_size: Optional[int], dtype) -> Cloud:
     """The cloud padded to ``n_size`` points and ``k_size`` normal sites (masks False there)."""
     pts = _pad_cloud(cloud.points, n_size).astype(dtype)
     mask = _pad_mask(cloud.mask, n_size)
+    weights = None if cloud.weights is None else np.pad(
+        np.asarray(cloud.weights, dtype), (0, n_size - len(cloud.weights)))  # padding: weight 0
     if cloud.normals is None:
-        return Cloud(pts, mask)
+        return Cloud(pts, mask, weights=weights)
     return Cloud(pts, mask, _pad_cloud(cloud.sites, k_size).astype(dtype),
                  _pad_cloud(cloud.normals, k_size).astype(dtype),
-                 _pad_mask(cloud.normal_mask, k_size))
+                 _pad_mask(cloud.normal_mask, k_size), weights)
 
 
 def _size(count, pad, buckets, source=False):
@@ -144,6 +164,9 @@ def _stack(items: list, pad: bool, buckets, dtype, source: bool = False) -> Clou
     if items[0].normals is not None:
         k_size = _size(max(c.sites.shape[0] for c in items), pad, buckets)
     padded = [_padded(c, n_size, k_size, dtype) for c in items]
+    if any(c.weights is not None for c in padded):  # a batch mixing weighted and plain clouds
+        padded = [c if c.weights is not None else dataclasses.replace(
+            c, weights=np.asarray(c.mask, dtype)) for c in padded]
     return jax.tree.map(lambda *a: np.stack(a), *padded)
 
 
@@ -160,7 +183,7 @@ def _as_items(value, name: str, batched: bool, normals_needed: bool) -> list:
             raise ValueError(f"{name}: sites, normals and normal_mask go together (all None or "
                              "all arrays)")
         check_fields(value.points, value.mask, value.sites, value.normals, value.normal_mask,
-                     prefix=f"{name}.", lead=1)
+                     prefix=f"{name}.", lead=1, weights=value.weights)
         value = [jax.tree.map(lambda a, i=i: np.asarray(a)[i], value) for i in range(lead[0])]
     elif hasattr(value, "ndim") and getattr(value, "ndim") == 3:
         value = list(np.asarray(value))
@@ -218,6 +241,7 @@ def _register_traced(source, target, config, params, batch, log_prior, overrides
     needs = method in NORMAL_METHODS
     src = _traced_cloud(source, "source", needs, int(batch in ("sources", "pairs", "product")))
     tgt = _traced_cloud(target, "target", needs, int(batch in ("targets", "pairs", "product")))
+    _check_weights_method(method, (src, tgt))
     if src.points.shape[-1] != tgt.points.shape[-1]:
         raise ValueError(f"source and target must have the same dimension d, got points of "
                          f"shape {tuple(src.points.shape)} and {tuple(tgt.points.shape)}")
@@ -353,6 +377,7 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
     if batch == "pairs" and len(srcs) != len(tgts):
         raise ValueError(f"batch='pairs' needs as many sources as targets, got {len(srcs)} and "
                          f"{len(tgts)}")
+    _check_weights_method(method, srcs + tgts)
     d = srcs[0].points.shape[1]
     labels = ([f"source[{i}]" for i in range(len(srcs))] if len(srcs) > 1 else ["source"]) + (
         [f"target[{i}]" for i in range(len(tgts))] if len(tgts) > 1 else ["target"])

@@ -24,6 +24,12 @@ class Cloud:
       sites: ``(k, d)`` points where a normal is known (often the points), or None.
       normals: ``(k, d)`` unit normals at ``sites``, or None.
       normal_mask: ``(k,)`` bool, False on padded normals, or None.
+      weights: ``(n,)`` non-negative per-point weights ``omega_i`` of the
+        known-correspondence fits (``"tps"``, ``"tpsn"``: the data term is
+        ``sum_i omega_i |f(x_i) - y_i|^2``, a pair's weight is its source
+        point's times its target point's), or None (all 1).  Weight 0 is the
+        same as removing the point.  The RPM methods refuse weights: their
+        objectives weight each point by its correspondence mass.
     """
 
     points: jax.Array
@@ -31,32 +37,35 @@ class Cloud:
     sites: Optional[jax.Array] = None
     normals: Optional[jax.Array] = None
     normal_mask: Optional[jax.Array] = None
+    weights: Optional[jax.Array] = None
 
     @classmethod
-    def create(cls, points, normals=None, *, sites=None, mask=None, normal_mask=None) -> "Cloud":
+    def create(cls, points, normals=None, *, sites=None, mask=None, normal_mask=None,
+               weights=None) -> "Cloud":
         """A cloud from arrays; ``normals`` without ``sites`` are one per point.
 
         Host inputs stay NumPy arrays with their dtypes (``tpsn_jax.register``
         validates and converts them once); JAX inputs (also traced ones)
         stay JAX.  Only the default masks (all True) and ``sites`` (the
         points) are filled in.  Shapes are checked here, batched or not:
-        ``mask`` must be ``points.shape[:-1]``, ``sites`` ``(*b, k, d)`` with
+        ``mask`` (and ``weights``) must be ``points.shape[:-1]``, ``sites`` ``(*b, k, d)`` with
         the points' batch axes ``b`` and ``d``, ``normals`` the shape of
         ``sites`` and ``normal_mask`` ``sites.shape[:-1]``; a mismatch is a
         ``ValueError`` naming the field and both shapes.
         """
         xp = jnp if any(isinstance(a, jax.Array) for a in (points, normals, sites, mask,
-                                                            normal_mask)) else np
+                                                            normal_mask, weights)) else np
         points = _array(xp, points, "points")
         if points.ndim < 2:
             raise ValueError(f"points must be (n, d) (or batched (..., n, d)), got shape "
                              f"{tuple(points.shape)}")
         mask = xp.ones(points.shape[:-1], bool) if mask is None else _array(xp, mask, "mask")
+        weights = None if weights is None else _array(xp, weights, "weights")
         if normals is None:
             if sites is not None or normal_mask is not None:
                 raise ValueError("sites and normal_mask need normals")
-            check_fields(points, mask)
-            return cls(points, mask)
+            check_fields(points, mask, weights=weights)
+            return cls(points, mask, weights=weights)
         normals = _array(xp, normals, "normals")
         if sites is None:
             if normals.shape[-2:] != points.shape[-2:]:
@@ -66,8 +75,8 @@ class Cloud:
         sites = _array(xp, sites, "sites")
         normal_mask = (xp.ones(sites.shape[:-1], bool) if normal_mask is None
                        else _array(xp, normal_mask, "normal_mask"))
-        check_fields(points, mask, sites, normals, normal_mask)
-        return cls(points, mask, sites, normals, normal_mask)
+        check_fields(points, mask, sites, normals, normal_mask, weights=weights)
+        return cls(points, mask, sites, normals, normal_mask, weights)
 
     @property
     def dim(self) -> int:
@@ -81,12 +90,12 @@ class Cloud:
 
 
 def check_fields(points, mask, sites=None, normals=None, normal_mask=None, prefix: str = "",
-                 lead=None) -> None:
+                 lead=None, weights=None) -> None:
     """Raises ``ValueError`` unless every field has the shape the points imply.
 
     ``points`` is ``(*b, n, d)``: ``mask`` must be ``(*b, n)``, ``sites``
     ``(*b, k, d)``, ``normals`` the shape of ``sites`` and ``normal_mask``
-    ``(*b, k)``.  ``lead`` (optional) is the number of batch axes ``b`` the
+    ``(*b, k)`` (``weights``, if any, ``(*b, n)``).  ``lead`` (optional) is the number of batch axes ``b`` the
     points must have.  Messages name the field (with ``prefix``, e.g.
     ``"source."``) and both shapes.
     """
@@ -103,6 +112,8 @@ def check_fields(points, mask, sites=None, normals=None, normal_mask=None, prefi
                              f"{prefix}{ref_name} of shape {tuple(ref)}, got {got}")
 
     need("mask", mask, pts[:-1], "points", pts)
+    if weights is not None:
+        need("weights", weights, pts[:-1], "points", pts)
     if normals is None:
         return
     site_shape = tuple(np.shape(sites))

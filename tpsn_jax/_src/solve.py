@@ -29,12 +29,17 @@ def _normal_params(p: Params) -> normal_anneal.NormalParams:
                                       p.beta_final, p.normal_outlier_prior, p.normal_outlier_frac)
 
 
-def _known(method, x, y, xs, xu, yv, xm, nm, p: Params):
-    """Known correspondences (``tps`` / ``tpsn``): one weighted fit."""
+def _known(method, x, y, xs, xu, yv, xm, nm, p: Params, wt_n=None):
+    """Known correspondences (``tps`` / ``tpsn``): one weighted fit (``wt_n``: the pairs'
+    weights, None for all 1; padded rows get 0 from the mask)."""
     dt = x.dtype
-    wt_n = xm.astype(dt)
-    bend, rot_d = p.bend_final, p.rot_coef
     corr = jnp.where(xm[:, None], jnp.eye(x.shape[0], dtype=dt), 0.0)
+    if wt_n is None:
+        wt_n = xm.astype(dt)
+    else:  # a pair of weight 0 is a removed pair (also for the system's scaling and bend units)
+        wt_n = jnp.where(xm, wt_n.astype(dt), 0.0)
+        xm = wt_n > 0
+    bend, rot_d = p.bend_final, p.rot_coef
     if method == "tps":
         system = tps.prepare_tps_system(x, xm, rot_d)
         w_nd, aff = tps.solve_tps_system(system, y, wt_n, bend)
@@ -72,13 +77,20 @@ def solve(source: Cloud, target: Cloud, config: Config, params: Params,
     counts = dict(n_iter=config.iterations, em_iter=config.em_iter,
                   sinkhorn_iters=config.sinkhorn_iters)
     box = config.normalize and method != "auto"  # "auto" works in the unit box itself
+    wt_n = None
+    if method in KNOWN_CORRESPONDENCE:
+        weights = [c.weights for c in (source, target) if c.weights is not None]
+        wt_n = None if not weights else (weights[0] if len(weights) == 1
+                                         else weights[0] * weights[1])
     if box:
-        centre, side = anneal.unit_box(x, y, xm, ym)
+        # a pair of weight 0 is a removed pair: it does not widen the unit box either
+        keep = True if wt_n is None else wt_n > 0
+        centre, side = anneal.unit_box(x, y, xm & keep, ym & keep)
         unit = lambda p: None if p is None else (p - centre) / side  # noqa: E731
         x, y, xs, ys = unit(x), unit(y), unit(xs), unit(ys)
     remat = config.grad_mode == "remat"
     if method in KNOWN_CORRESPONDENCE:
-        f, g, corr, ncorr, cost, trace = _known(method, x, y, xs, xu, yv, xm, nm, params)
+        f, g, corr, ncorr, cost, trace = _known(method, x, y, xs, xu, yv, xm, nm, params, wt_n)
     elif method == "auto":
         hp = anneal.AutoParams(params.bend_init, params.bend_final, params.temp_init,
                                params.temp_spacing, params.rot_coef, params.outlier_prior,
