@@ -282,3 +282,32 @@ def test_weights_are_checked_and_refused_where_the_objective_has_none():
         tj.register(tj.Cloud.create(X, weights=np.ones(12) * 1j), Y, method="tps")
     with pytest.raises(ValueError, match="correspondence mass"):
         tj.register(tj.Cloud.create(X, weights=np.ones(12)), Y, method="tps-rpm-bij")
+
+
+# ---- 5. unknown arguments: the function called, and the closest name ---------------------------
+
+UNKNOWN = [
+    (lambda: tj.tps_rpm_bij(X, Y, bogus=1), "tps_rpm_bij() got an unknown argument 'bogus'", None),
+    (lambda: tj.register(X, Y, n_iters=3), "register() got an unknown argument 'n_iters'",
+     "n_iter"),
+    (lambda: tj.tps_rpm(X, Y, temp_fnal=1e-3), "tps_rpm() got an unknown argument 'temp_fnal'",
+     "temp_final"),
+    (lambda: tj.tpsn_rpm(tj.Cloud.create(X, U), tj.Cloud.create(Y, U), normal_tmp_init=0.5),
+     "tpsn_rpm() got an unknown argument 'normal_tmp_init'", "normal_temp_init"),
+    (lambda: tj.register(X, Y, batches="sources"), "register() got an unknown argument",
+     "batch"),
+    (lambda: tj.Config(method="auto").replace(sinkhorn_iter=3), "Config has no such field",
+     "sinkhorn_iters"),
+    (lambda: tj.Params.default().replace(bend_fnal=1.0), "Params has no such field", "bend_final"),
+]
+
+
+@pytest.mark.parametrize("call,text,closest", UNKNOWN, ids=[u[1][:30] for u in UNKNOWN])
+def test_unknown_arguments_name_the_function_and_the_closest_field(call, text, closest):
+    with pytest.raises(TypeError) as info:
+        call()
+    msg = str(info.value)
+    assert text in msg, msg
+    if closest is not None:
+        assert f"did you mean '{closest}'" in msg, msg
+    assert "rigid_temp_init" not in msg and len(msg) < 300, msg   # no wall of field names

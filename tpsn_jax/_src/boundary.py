@@ -22,16 +22,26 @@ _CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
 _PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
 
 
-def _settings(config, params, overrides, d, dtype):
+_CALL_ARGS = ("config", "params", "batch", "pad", "buckets", "log_prior", "mesh")
+
+
+def check_overrides(overrides, caller: str = "register", call_args=_CALL_ARGS) -> None:
+    """``TypeError`` for a keyword that is neither an argument of ``caller`` nor a
+    :class:`Config` / :class:`Params` field, naming ``caller`` and the closest name."""
+    validate.unknown_names(
+        overrides, list(call_args) + list(_CONFIG_FIELDS) + list(_PARAM_FIELDS), f"{caller}()",
+        "; the settings are the fields of tpsn_jax.Config and tpsn_jax.Params")
+
+
+def _settings(config, params, overrides, d, dtype, caller="register"):
     """``(config, params)`` with the keyword overrides applied (unknown names raise)."""
     if config is not None and not isinstance(config, Config):
         raise TypeError(f"config must be a tpsn_jax.Config or None, got {type(config).__name__}")
     if params is not None and not isinstance(params, Params):
         raise TypeError(f"params must be a tpsn_jax.Params or None, got {type(params).__name__}")
-    unknown = sorted(set(overrides) - set(_CONFIG_FIELDS) - set(_PARAM_FIELDS))
-    if unknown:
-        raise TypeError(f"register() got unknown argument(s) {unknown}; Config fields: "
-                        f"{', '.join(_CONFIG_FIELDS)}; Params fields: {', '.join(_PARAM_FIELDS)}")
+    validate.unknown_names(overrides, list(_CONFIG_FIELDS) + list(_PARAM_FIELDS), f"{caller}()",
+                           "; the settings are the fields of tpsn_jax.Config and "
+                           "tpsn_jax.Params")
     config = (config or Config()).replace(
         **{k: v for k, v in overrides.items() if k in _CONFIG_FIELDS})
     base = Params.default(config.method, d, dtype) if params is None else params
@@ -362,6 +372,7 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
     >>> reg.transform(np.zeros((2, 3))).shape
     (2, 3)
     """
+    check_overrides(overrides)
     if batch not in BATCHES:
         raise ValueError(f"batch must be one of {BATCHES}, got {batch!r}")
     method = (config or Config()).method if "method" not in overrides else (

@@ -154,9 +154,10 @@ class Config:
 
     def replace(self, **changes) -> "Config":
         """A copy with ``changes`` (unknown names raise ``TypeError``)."""
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
-        if unknown:
-            raise TypeError(f"Config has no field(s) {sorted(unknown)}")
+        from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
+
+        validate.unknown_names(changes, [f.name for f in dataclasses.fields(self)],
+                               "Config.replace()", "; Config has no such field")
         return dataclasses.replace(self, **changes)
 
 
@@ -231,10 +232,10 @@ class Params:
     def replace(self, **changes) -> "Params":
         """A copy with ``changes`` (unknown names raise ``TypeError``; ``rot_coef``
         may be a scalar, broadcast to ``(d,)``)."""
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
-        if unknown:
-            raise TypeError(f"Params has no field(s) {sorted(unknown)}")
         from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
+
+        validate.unknown_names(changes, [f.name for f in dataclasses.fields(self)],
+                               "Params.replace()", "; Params has no such field")
 
         out = {}
         for key, value in changes.items():

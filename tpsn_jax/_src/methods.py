@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Optional
 
-from tpsn_jax._src.boundary import register
+from tpsn_jax._src.boundary import check_overrides, register
 from tpsn_jax._src.config import Config, Params
 from tpsn_jax._src.register import Registration
 
@@ -38,6 +38,10 @@ _ARGS = r"""
 
 
 def _run(method, source, target, params, config, overrides, **kw) -> Registration:
+    caller = method.replace("-", "_")
+    call_args = ("params", "config", "batch", "pad", "buckets", "mesh") + (
+        ("log_prior",) if "log_prior" in kw else ())
+    check_overrides(overrides, caller, call_args)
     if "method" in overrides:
         raise TypeError(f"this function runs method {method!r}; use tpsn_jax.register(method=...) "
                         "for another")

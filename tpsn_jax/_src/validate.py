@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+import difflib
 import operator
 import os
 
@@ -367,6 +368,20 @@ def enough_points(mask_n, d: int, rot_d, name: str, extra: int = 0) -> None:
         raise ValueError(
             f"{name} has {count} usable points: an affine fit in {d}-D needs at least {d + 1} "
             f"(or a positive rot_coef on every axis)")
+
+
+def unknown_names(names, known, owner: str, extra: str = "") -> None:
+    """Raises ``TypeError`` for names not in ``known``: ``owner`` (e.g. ``"register()"``)
+    and the closest known name (``difflib``) are in the message."""
+    bad = [n for n in names if n not in set(known)]
+    if not bad:
+        return
+    parts = []
+    for name in bad:
+        close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=0.6)
+        parts.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    noun = "an unknown argument" if len(bad) == 1 else "unknown arguments"
+    raise TypeError(f"{owner} got {noun} {', '.join(parts)}{extra}")
 
 
 def choice(value, options, name: str):
