@@ -296,9 +296,9 @@ UNKNOWN = [
      "tpsn_rpm() got an unknown argument 'normal_tmp_init'", "normal_temp_init"),
     (lambda: tj.register(X, Y, batches="sources"), "register() got an unknown argument",
      "batch"),
-    (lambda: tj.Config(method="auto").replace(sinkhorn_iter=3), "Config has no such field",
+    (lambda: tj.Config(method="auto").replace(sinkhorn_iter=3), "Config has no field",
      "sinkhorn_iters"),
-    (lambda: tj.Params.default().replace(bend_fnal=1.0), "Params has no such field", "bend_final"),
+    (lambda: tj.Params.default().replace(bend_fnal=1.0), "Params has no field", "bend_final"),
 ]
 
 

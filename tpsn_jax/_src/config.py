@@ -157,7 +157,7 @@ class Config:
         from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
 
         validate.unknown_names(changes, [f.name for f in dataclasses.fields(self)],
-                               "Config.replace()", "; Config has no such field")
+                               "Config.replace()", "; Config has no field of that name")
         return dataclasses.replace(self, **changes)
 
 
@@ -235,7 +235,7 @@ class Params:
         from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
 
         validate.unknown_names(changes, [f.name for f in dataclasses.fields(self)],
-                               "Params.replace()", "; Params has no such field")
+                               "Params.replace()", "; Params has no field of that name")
 
         out = {}
         for key, value in changes.items():
