@@ -311,3 +311,27 @@ def test_unknown_arguments_name_the_function_and_the_closest_field(call, text, c
     if closest is not None:
         assert f"did you mean '{closest}'" in msg, msg
     assert "rigid_temp_init" not in msg and len(msg) < 300, msg   # no wall of field names
+
+
+# ---- 6. max_points for every point method ----------------------------------------------------
+
+@pytest.mark.parametrize("method", ["auto", "tps-rpm", "tps-rpm-bij"])
+def test_max_points_works_for_every_point_method(method):
+    rng = np.random.default_rng(6)
+    x = rng.uniform(size=(60, 3)).astype(np.float32)
+    y = (x + [0.05, 0.0, 0.0]).astype(np.float32)
+    kw = dict(method=method, n_iter=6)
+    whole = tj.register(x, y, max_points=60, **kw)      # subsets are the clouds: no refit
+    np.testing.assert_allclose(whole.transform(x), tj.register(x, y, **kw).transform(x),
+                               atol=1e-4)
+    sub = tj.register(x, y, max_points=20, **kw)
+    assert len(sub.source_index) == 20 and len(sub.target_index) == 20
+    assert sub.correspondence.shape == (20, 20)
+    err = np.abs(np.asarray(sub.transform(x)) - y).mean()
+    assert np.isfinite(err) and err < 0.5 * np.abs(x - y).mean(), err
+
+
+@pytest.mark.parametrize("method", ["tps", "tpsn-rpm"])
+def test_max_points_is_refused_for_methods_without_dense_point_assignment(method):
+    with pytest.raises(ValueError, match="max_points"):
+        tj.Config(method=method, max_points=20)

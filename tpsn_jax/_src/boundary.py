@@ -287,7 +287,8 @@ def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dt
     x, y = x.astype(dtype), y.astype(dtype)
     x_idx = large.farthest_point_indices(x, config.max_points)
     y_idx = large.farthest_point_indices(y, config.max_points)
-    inner = config.replace(max_points=None, normalize=False)
+    # the clouds are in their unit box already ("auto" always works in one: it finds the same)
+    inner = config.replace(max_points=None, normalize=config.method == "auto")
     reg = _run(Cloud(x[x_idx], np.ones(len(x_idx), bool)), Cloud(y[y_idx], np.ones(len(y_idx), bool)),
                inner, params, None, None)
     f, g = reg.warp, reg.inverse
@@ -295,8 +296,10 @@ def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dt
         validate.dense_memory(8.0 * len(x) * len(y) * np.dtype(dtype).itemsize,
                               f"refine on the full {len(x)} x {len(y)} clouds",
                               "use refine=0 (the subsets' fit) or voxel_downsample the clouds")
+        # the anneal's last temperature and bend ("auto" derives its own schedule)
+        temp, bend = reg.trace.temp[-1], reg.trace.bend[-1]
         for _ in range(config.refine):
-            f = _refit(f, x, y, temp=params.temp_final, bend=params.bend_final,
+            f = _refit(f, x, y, temp=temp, bend=bend,
                        outlier_prior=params.outlier_prior, outlier_frac=params.outlier_frac,
                        sinkhorn_iters=config.sinkhorn_iters)
     if config.normalize:
@@ -435,8 +438,8 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
             np.dtype(dtype).itemsize * (8.0 * n_max * m_max + 4.0 * (n_max + d + 1) ** 2
                                         + 4.0 * (m_max + d + 1) ** 2),
             f"registering {n_max} onto {m_max} points",
-            "use max_points (farthest-point subsets, method 'tps-rpm-bij') or "
-            "tpsn_jax.clouds.voxel_downsample the clouds first")
+            "use max_points= (farthest-point subsets; methods 'auto', 'tps-rpm', "
+            "'tps-rpm-bij') or tpsn_jax.clouds.voxel_downsample the clouds first")
     if batch is None:
         src = _stack(srcs, pad, buckets, dtype, source=True)
         tgt = _stack(tgts, pad, buckets, dtype)

@@ -20,6 +20,7 @@ METHODS = ("auto", "tps", "tps-rpm", "tps-rpm-bij", "tpsn", "tpsn-rpm", "tps-rpm
            "tps-rpma")
 NORMAL_METHODS = ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
 KNOWN_CORRESPONDENCE = ("tps", "tpsn")
+POINT_METHODS = ("auto", "tps-rpm", "tps-rpm-bij")  # annealed, points only: max_points applies
 GRAD_MODES = ("unroll", "remat", "implicit")
 INITS = ("median_scale", "translation")
 NORMAL_SCALES = ("point_fit", "previous_warp")
@@ -64,13 +65,16 @@ class Config:
       fused: run ``"tps-rpm-bij"`` on the fused Pallas kernels (float32, at
         most 256 points a cloud; interpret mode off a GPU: correct, slow);
         gradients go through the pure-JAX loop.
-      max_points: ``"tps-rpm-bij"`` on farthest-point subsets of at most
-        this many points of each cloud (None: the whole clouds); the warp
-        applies to any points, ``correspondence`` is between the subsets
+      max_points: the point methods (``"auto"``, ``"tps-rpm"``,
+        ``"tps-rpm-bij"``) on farthest-point subsets of at most this many
+        points of each cloud (None: the whole clouds); the warp applies to
+        any points, ``correspondence`` is between the subsets
         (``Registration.source_index`` / ``target_index``).  Host-side: not
         available under ``jit``.
       refine: with ``max_points``, E/M steps of the forward warp on the full
-        clouds at the final temperature and bend (0: the subsets' fit).
+        clouds at the anneal's final temperature and bend (0: the subsets'
+        fit); it needs the dense full ``n x m`` block (``MemoryError`` up
+        front where that does not fit).
     """
 
     method: str = "auto"
@@ -126,9 +130,11 @@ class Config:
             value = getattr(self, name)
             if not isinstance(value, bool) and not (value is None and name == "rigid_select"):
                 raise TypeError(f"{name} must be True or False, got {value!r}")
-        if (self.fused or self.max_points is not None) and method != "tps-rpm-bij":
-            raise ValueError("fused=True and max_points need method='tps-rpm-bij', got "
-                             f"method={method!r}")
+        if self.fused and method != "tps-rpm-bij":
+            raise ValueError(f"fused=True needs method='tps-rpm-bij', got method={method!r}")
+        if self.max_points is not None and method not in POINT_METHODS:
+            raise ValueError(f"max_points needs one of the point methods {POINT_METHODS} (dense "
+                             f"point assignments), got method={method!r}")
         if self.fused and self.max_points is not None:
             raise ValueError("fused=True and max_points cannot be combined")
 
