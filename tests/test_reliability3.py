@@ -335,3 +335,20 @@ def test_max_points_works_for_every_point_method(method):
 def test_max_points_is_refused_for_methods_without_dense_point_assignment(method):
     with pytest.raises(ValueError, match="max_points"):
         tj.Config(method=method, max_points=20)
+
+
+# ---- 7. the version and the migration table ---------------------------------------------------
+
+def test_version_is_0_2_0_everywhere_and_the_changelog_has_its_migration_table():
+    import pathlib
+    import re
+    root = pathlib.Path(__file__).resolve().parents[1]
+    pyproject = (root / "pyproject.toml").read_text()
+    assert re.search(r'^version = "0\.2\.0"$', pyproject, re.M)
+    assert tj.__version__ == "0.2.0"
+    log = (root / "CHANGELOG.md").read_text()
+    section = log.split("## 0.2.0", 1)[1].split("\n## ", 1)[0]
+    assert "| 0.1 | 0.2 |" in section
+    for old in ("tps_rpm_bij_subsampled", "register_batch", "normalize=True", "transform_normals",
+                "fit_tpsn", "weights=w"):
+        assert old in section, old

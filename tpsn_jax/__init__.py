@@ -75,4 +75,4 @@ from tpsn_jax._src.sharding import sharded_vmap as sharded_vmap
 from tpsn_jax import clouds as clouds  # noqa: E402
 from tpsn_jax import datasets as datasets  # noqa: E402
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
