@@ -102,3 +102,20 @@ def test_toy2d_prints_corner_errors_and_writes_the_figure(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "vase           TPS-RPM   corner error" in text and "TPSN-RPM" in text
     assert out.stat().st_size > 20_000
+
+
+@pytest.mark.parametrize("argv", [
+    ["demo", "--repeat", "0"], ["demo", "--n-iter", "-3"], ["demo", "--repeat", "2.5"],
+    ["register", "a.ply", "b.ply", "--voxel", "nan"], ["register", "a.ply", "b.ply", "--voxel", "-1"],
+    ["register", "a.ply", "b.ply", "--n-points", "0"], ["register", "a.ply", "b.ply", "--method", "cpd"],
+    ["toy2d", "--n-iter", "0"], ["insertion", "--chunk", "-1"], ["register", "a.ply"],
+    ["bogus-command"],
+])
+def test_bad_option_values_are_one_line_and_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "usage:" not in err and lines[0].startswith("tpsn-jax"), err
+    assert "error:" in lines[0]

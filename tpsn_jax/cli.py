@@ -655,8 +655,17 @@ def _run_reporting_user_errors(fn, args) -> int:
 # ---- end register / warp / toy2d ----------------------------------------------------------------
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's rule for bad input: one line on stderr and exit status 2
+    (no usage block; ``--help`` still prints it).  Subcommand parsers inherit the class."""
+
+    def error(self, message):
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        sys.exit(2)
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="tpsn-jax", description=__doc__.split("\n\n")[0])
+    parser = _Parser(prog="tpsn-jax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="register the shipped demo scene and plot it")
     demo.add_argument("--data", help=".npz with 'source' and 'target' (default: shipped scene)")
