@@ -307,7 +307,7 @@ TRANSFER_BAD = [
     (dict(demo_cloud_masks=np.ones((2, 11), bool)), ValueError, "demo_cloud_masks"),
     (dict(config=dict(n_iter=2)), TypeError, "config"),
     (dict(config=tj.TransferConfig(band=2.0)), ValueError, "band"),
-    (dict(config=tj.TransferConfig(n_iter=0)), ValueError, "n_iter"),
+    # TransferConfig(n_iter=0) raises when it is built: tests/test_reliability3.py
     (dict(config=tj.TransferConfig(dtw_weights=(("position", -1.0),))), ValueError, "dtw_weights"),
     (dict(config=tj.TransferConfig(dtw_weights={"position": 1.0})), TypeError, "dtw_weights"),
     (dict(demo_poses=np.stack([POSES[:1], POSES[:1]])), ValueError, "T >= 2"),

@@ -87,6 +87,12 @@ BAD_COUNT_ARGS = {
 }
 
 
+def test_transfer_config_counts_are_checked_when_built():
+    with pytest.raises(ValueError, match="config.n_iter must be a positive integer"):
+        tj.TransferConfig(n_iter=0)
+    assert tj.TransferConfig(sinkhorn_iters=np.int32(4)) == tj.TransferConfig(sinkhorn_iters=4)
+
+
 @pytest.mark.parametrize("bad", [3.0, True], ids=repr)
 @pytest.mark.parametrize("name", sorted(BAD_COUNT_ARGS))
 def test_count_arguments_reject_floats_and_bools(name, bad):
