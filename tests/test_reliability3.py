@@ -358,3 +358,90 @@ def test_version_is_0_2_0_everywhere_and_the_changelog_has_its_migration_table()
     for old in ("tps_rpm_bij_subsampled", "register_batch", "normalize=True", "transform_normals",
                 "fit_tpsn", "weights=w"):
         assert old in section, old
+
+
+# ---- complex values are refused in every array argument ---------------------------------------
+
+def _complex_cases(tmp):
+    C = lambda a: np.asarray(a).astype(complex)  # noqa: E731
+    rng = np.random.default_rng(0)
+    sp = tj.fit_tps(X, Y, bend_coef=0.1)
+    reg = tj.register(X, Y, method="tps")
+    P4 = np.tile(np.eye(4, dtype=np.float32), (5, 1, 1))
+    LP = -np.ones((12, 12), np.float32)
+    COST = rng.uniform(size=(5, 6))
+    cases = {
+     "sinkhorn log_p": lambda: tj.outlier_sinkhorn(C(LP), row_prior=0.1, col_prior=0.1, outlier_frac=0.01),
+     "sinkhorn row_prior vec": lambda: tj.outlier_sinkhorn(LP, row_prior=C(np.full(12, 0.1)), col_prior=0.1, outlier_frac=0.01),
+     "sinkhorn col_prior vec": lambda: tj.outlier_sinkhorn(LP, row_prior=0.1, col_prior=C(np.full(12, 0.1)), outlier_frac=0.01),
+     "sinkhorn row_prior": lambda: tj.outlier_sinkhorn(LP, row_prior=0.1+0j, col_prior=0.1, outlier_frac=0.01),
+     "sinkhorn frac": lambda: tj.outlier_sinkhorn(LP, row_prior=0.1, col_prior=0.1, outlier_frac=0.01+0j),
+     "sinkhorn row_mask": lambda: tj.outlier_sinkhorn(LP, row_prior=0.1, col_prior=0.1, outlier_frac=0.01, row_mask=C(np.ones(12))),
+     "fit_tps weights": lambda: tj.fit_tps(X, Y, bend_coef=0.1, weights=C(np.ones(12))),
+     "fit_tps mask": lambda: tj.fit_tps(X, Y, bend_coef=0.1, mask=C(np.ones(12))),
+     "fit_tpsn normals": lambda: tj.fit_tpsn(X, Y, X, C(U), U, bend_coef=0.1),
+     "fit_tpsn target_normals": lambda: tj.fit_tpsn(X, Y, X, U, C(U), bend_coef=0.1),
+     "fit_tpsn sites": lambda: tj.fit_tpsn(X, Y, C(X), U, U, bend_coef=0.1),
+     "fit_tpsn normal_weights": lambda: tj.fit_tpsn(X, Y, X, U, U, bend_coef=0.1, normal_weights=C(np.ones(12))),
+     "fit_tpsn normal_coef": lambda: tj.fit_tpsn(X, Y, X, U, U, bend_coef=0.1, normal_coef=1+0j),
+     "register source": lambda: tj.register(C(X), Y),
+     "register mask": lambda: tj.register(tj.Cloud(X, C(np.ones(12))), Y),
+     "register normals": lambda: tj.register(tj.Cloud.create(X, C(U)), tj.Cloud.create(Y, U), method="tpsn-rpm", n_iter=2),
+     "register normal_mask": lambda: tj.register(tj.Cloud(X, np.ones(12, bool), X, U, C(np.ones(12))), tj.Cloud.create(Y, U), method="tpsn-rpm", n_iter=2),
+     "register weights": lambda: tj.register(tj.Cloud.create(X, weights=C(np.ones(12))), Y, method="tps"),
+     "register temp_init": lambda: tj.register(X, Y, temp_init=1+0j),
+     "register log_prior": lambda: tj.tps_rpm(X, Y, log_prior=C(LP), n_iter=2),
+     "Params.replace": lambda: tj.Params.default().replace(bend_init=1j),
+     "transform points": lambda: reg.transform(C(X)),
+     "transform_vectors": lambda: reg.transform_vectors(X, C(U)),
+     "transform_normals": lambda: reg.transform_normals(X, C(U)),
+     "transform_poses": lambda: reg.transform_poses(C(P4)),
+     "jacobian": lambda: reg.jacobian(C(X)),
+     "warp_points": lambda: tj.warp_points(sp, C(X)),
+     "warp_vectors pts": lambda: tj.warp_vectors(sp, C(X), U),
+     "warp_vectors vec": lambda: tj.warp_vectors(sp, X, C(U)),
+     "warp_poses": lambda: tj.warp_poses(sp, C(P4)),
+     "warp_jacobian": lambda: tj.warp_jacobian(sp, C(X)),
+     "dtw": lambda: tj.dtw(C(COST)),
+     "soft_dtw": lambda: tj.soft_dtw(C(COST), 0.1),
+     "soft_dtw gamma": lambda: tj.soft_dtw(COST, 0.1+0j),
+     "dtw len_a": lambda: tj.dtw(COST, len_a=np.complex64(3)),
+     "trajectory_cost_matrix": lambda: tj.trajectory_cost_matrix({"position": C(X[:5])}, {"position": X[:6]}),
+     "trajectory_cost_matrix w": lambda: tj.trajectory_cost_matrix({"position": X[:5]}, {"position": X[:6]}, {"position": 1+0j}),
+     "nearest_rotation": lambda: tj.nearest_rotation(C(np.eye(3))),
+     "farthest": lambda: tj.farthest_point_indices(C(X), 3),
+     "voxel": lambda: clouds.voxel_downsample(C(X), 0.1),
+     "voxel size": lambda: clouds.voxel_downsample(X, 0.1+0j),
+     "estimate_normals": lambda: clouds.estimate_normals(C(X), 0.5),
+     "estimate_normals viewpoint": lambda: clouds.estimate_normals(X, 0.5, orient="viewpoint", viewpoint=C(np.zeros(3))),
+     "with_normals": lambda: clouds.with_normals(C(X)),
+     "with_normals radius": lambda: clouds.with_normals(X, 0.5+0j),
+     "select_normal_sites": lambda: clouds.select_normal_sites(C(X), Y),
+     "select_normal_sites near": lambda: clouds.select_normal_sites(X, C(Y)),
+     "pad_clouds": lambda: clouds.pad_clouds([C(X)]),
+     "save_cloud": lambda: clouds.save_cloud(str(tmp), C(X)),
+     "save_cloud normals": lambda: clouds.save_cloud(str(tmp), X, C(U)),
+     "Cloud.create+register sites": lambda: tj.register(tj.Cloud.create(X, U, sites=C(X)), tj.Cloud.create(Y, U), method="tpsn-rpm", n_iter=2),
+     "kernel_matrix": lambda: tj.kernel_matrix(C(X), X, "tps"),
+     "pairwise_sqdist": lambda: tj.pairwise_sqdist(C(X), X),
+     "kernel_value": lambda: tj.kernel_value(C(np.ones(3)), 3),
+     "affine_spline": lambda: tj.affine_spline(C(X), np.eye(3), np.zeros(3)),
+     "AffineMap": lambda: tj.warp_points(tj.AffineMap(C(np.eye(3)), np.zeros(3)), X),
+     "impedance q": lambda: tj.learn_impedance(C(rng.normal(size=(2, 6, 3))), rng.normal(size=(2, 6, 3)), dt=0.1, kp0=np.eye(3), kv0=np.eye(3)),
+     "impedance_torque": lambda: tj.impedance_torque(C(np.eye(7)), np.eye(7), np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(7), np.zeros((6, 7)), np.zeros(6)),
+     "joint_space_gains": lambda: tj.joint_space_gains(C(np.zeros((4, 6, 7))), np.zeros((4, 6, 6)), np.eye(7)),
+     "compose": lambda: tj.warp_points(tj.compose(sp, tj.AffineMap(np.eye(3) * (1+0j), np.zeros(3))), X),
+    }
+    return cases
+
+
+COMPLEX_NAMES = sorted(_complex_cases("unused.npy"))
+
+
+@pytest.mark.parametrize("name", COMPLEX_NAMES)
+def test_complex_input_is_refused(name, tmp_path):
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # the extent / match warnings of the valid argument
+        with pytest.raises(TypeError, match="real|complex"):
+            _complex_cases(tmp_path / "c.npy")[name]()

@@ -245,6 +245,7 @@ def _prior(value, n: int, dtype, name: str) -> jax.Array:
         return jnp.full((n,), out, dtype)
     if tuple(arr.shape) != (n,):
         raise ValueError(f"{name} must be a scalar or have shape ({n},), got {tuple(arr.shape)}")
+    validate.float_dtype(arr, name)  # complex priors are refused before any cast
     out = jnp.asarray(arr, dtype)
     if validate.is_concrete(out) and not bool(jnp.all(out > 0) & jnp.all(jnp.isfinite(out))):
         raise ValueError(f"{name} must be finite and > 0")

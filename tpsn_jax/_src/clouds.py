@@ -75,8 +75,8 @@ def with_normals(points, radius: Optional[float] = None, *, viewpoint=None,
     >>> bool(ambiguous.any())   # the centroid lies in the plane: no side is "outside"
     True
     """
-    pts = np.asarray(points, float)
-    if pts.ndim != 2 or pts.shape[0] < 3:
+    pts = _points_array(points, "points")
+    if pts.shape[0] < 3:
         raise ValueError(f"points must be (n, d) with n >= 3, got shape {pts.shape}")
     if not isinstance(return_ambiguous, (bool, np.bool_)):
         raise TypeError(f"return_ambiguous must be True or False, got {return_ambiguous!r}")
@@ -535,6 +535,8 @@ def estimate_normals(points, radius: float, *, orient: Optional[str] = "centroid
     if orient == "viewpoint":
         if viewpoint is None:
             raise ValueError("viewpoint is required with orient='viewpoint'")
+        if np.iscomplexobj(viewpoint):
+            raise TypeError("viewpoint must be real, got complex values")
         vp = np.asarray(viewpoint, float)
         if vp.shape != (d,) or not np.all(np.isfinite(vp)):
             raise ValueError(f"viewpoint must be a finite ({d},) point, got shape {vp.shape}")

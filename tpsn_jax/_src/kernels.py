@@ -30,6 +30,16 @@ import jax.numpy as jnp
 KERNELS = ("tps", "cubic")
 
 
+def _real(*named) -> None:
+    """``TypeError`` for complex input (dtypes only: free at trace time)."""
+    for name, value in named:
+        dt = getattr(value, "dtype", None)
+        if dt is None:
+            dt = jnp.asarray(value).dtype
+        if jnp.issubdtype(dt, jnp.complexfloating):
+            raise TypeError(f"{name} must be real, got dtype {dt}")
+
+
 def pairwise_sqdist(a_md: jax.Array, b_nd: jax.Array) -> jax.Array:
     """Squared Euclidean distances ``|a_i - b_j|^2``: ``(m, d), (n, d) -> (m, n)``.
 
@@ -37,6 +47,7 @@ def pairwise_sqdist(a_md: jax.Array, b_nd: jax.Array) -> jax.Array:
     expansion), so it is exact to rounding, never negative, exactly 0 for
     coincident points, and unaffected by TF32 matmuls on GPUs.
     """
+    _real(("a_md", a_md), ("b_nd", b_nd))
     diff_mnd = a_md[:, None, :] - b_nd[None, :, :]
     return jnp.sum(diff_mnd * diff_mnd, axis=-1)
 
@@ -65,6 +76,7 @@ def kernel_value(r2: jax.Array, dim: int, kind: str = "tps") -> jax.Array:
     [0.0, -2.0]
     """
     _check_kernel(kind, dim)
+    _real(("r2", r2))
     pos = r2 > 0
     safe = jnp.where(pos, r2, jnp.ones_like(r2))
     if kind == "cubic":
@@ -87,6 +99,7 @@ def kernel_grad(u_nd: jax.Array, kind: str = "tps") -> jax.Array:
     """
     dim = u_nd.shape[-1]
     _check_kernel(kind, dim)
+    _real(("u_nd", u_nd))
     r2 = jnp.sum(u_nd * u_nd, axis=-1, keepdims=True)
     pos = r2 > 0
     safe = jnp.where(pos, r2, jnp.ones_like(r2))
@@ -110,6 +123,7 @@ def kernel_hessian(u_nd: jax.Array, kind: str = "tps") -> jax.Array:
     """
     dim = u_nd.shape[-1]
     _check_kernel(kind, dim)
+    _real(("u_nd", u_nd))
     r2 = jnp.sum(u_nd * u_nd, axis=-1)[..., None, None]
     pos = r2 > 0
     safe = jnp.where(pos, r2, jnp.ones_like(r2))

@@ -128,6 +128,10 @@ def affine_spline(ctrl_nd: jax.Array, linear_dd: Optional[jax.Array] = None,
       linear_dd: ``(d, d)`` matrix ``B`` (identity if None).
       translation_d: ``(d,)`` translation (zero if None).
     """
+    for name, value in (("ctrl_nd", ctrl_nd), ("linear_dd", linear_dd),
+                        ("translation_d", translation_d)):
+        if value is not None and jnp.iscomplexobj(value):
+            raise TypeError(f"{name} must be real, got dtype {jnp.asarray(value).dtype}")
     n, d = ctrl_nd.shape
     dt = ctrl_nd.dtype
     lin = jnp.eye(d, dtype=dt) if linear_dd is None else jnp.asarray(linear_dd, dt)

@@ -141,7 +141,8 @@ def cloud(value, name: str, dtype=None, dims=(2, 3), allow_empty: bool = False) 
         raise ValueError(f"{name} must be (n, d) with d in {dims}, got shape {tuple(arr.shape)}")
     if n == 0 and not allow_empty:
         raise ValueError(f"{name} is empty: got shape {tuple(arr.shape)}")
-    dt = float_dtype(arr, name) if dtype is None else dtype
+    dt = float_dtype(arr, name)  # complex and non-numeric input are refused even with a dtype
+    dt = dt if dtype is None else dtype
     _check_finite(arr, name, dt)
     return jnp.asarray(arr, dt)
 
@@ -446,6 +447,9 @@ def warp(value, d: int, dtype, name: str = "warp") -> None:
     if value is None or not callable(value):
         raise TypeError(f"{name} must be a warp (a spline or a callable on (m, d) points), got "
                         f"{type(value).__name__}")
+    for leaf in jax.tree_util.tree_leaves(value):
+        if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.complexfloating):
+            raise TypeError(f"{name} must be real: it has {leaf.dtype} coefficients")
     parts = getattr(value, "warps", None)
     if parts is not None and isinstance(parts, (tuple, list)):  # a Composition
         for i, part in enumerate(parts):
