@@ -445,3 +445,42 @@ def test_complex_input_is_refused(name, tmp_path):
         warnings.simplefilter("ignore")   # the extent / match warnings of the valid argument
         with pytest.raises(TypeError, match="real|complex"):
             _complex_cases(tmp_path / "c.npy")[name]()
+
+
+# ---- errors name the argument the user got wrong ----------------------------------------------
+
+def _spline():
+    return tj.fit_tps(X, Y, bend_coef=0.1)
+
+
+def _multidemo(**kw):
+    trajs = np.stack([X[:6], X[:6] + 0.01])
+    return tj.trajectory_aware_registration(np.stack([X, X]), trajs, Y, n_steps=2, **kw)
+
+
+NAMING = [
+    (lambda: tj.tps_rpm(X, Y, temp_final=-1.0), "temp_final"),
+    (lambda: tj.tps_rpm(X, Y, temp_init=np.nan), "temp_init"),
+    (lambda: tj.tps_rpm(X, Y, bend_final=0.0), "bend_final"),
+    (lambda: tj.tpsn_rpm(tj.Cloud.create(X, U), tj.Cloud.create(Y, U), normal_temp_final=-1.0),
+     "normal_temp_final"),
+    (lambda: tj.tpsn_rpm(tj.Cloud.create(X, U), tj.Cloud.create(Y, U), beta_init=-1.0),
+     "beta_init"),
+    (lambda: _multidemo(init_bend=(0.1, -1.0)), "init_bend[1]"),
+    (lambda: _multidemo(init_temp=(np.nan, 1e-4)), "init_temp[0]"),
+    (lambda: _multidemo(init_temp=(1e-4, 1e-2)), "init_temp"),
+    (lambda: tj.warp_poses(_spline(), np.tile(np.eye(3), (4, 1, 1))), "poses"),
+    (lambda: tj.register(X, Y, method="tps").transform_poses(np.tile(np.eye(3), (4, 1, 1))),
+     "poses"),
+    (lambda: tj.warp_poses(_spline(), np.tile(np.eye(5), (4, 1, 1))), "poses"),
+    (lambda: tj.register(X, Y, method="tps").transform_normals(X, U[:5]), "normals"),
+    (lambda: tj.warp_vectors(_spline(), X, U[:5]), "vectors"),
+]
+
+
+@pytest.mark.parametrize("call,name", NAMING, ids=[f"{n}-{i}" for i, (_, n) in enumerate(NAMING)])
+def test_the_message_names_the_argument_that_is_wrong(call, name):
+    with pytest.raises(ValueError) as info:
+        call()
+    first = str(info.value).split()[0]
+    assert first == name or first.startswith(name + "[") or first.startswith(name), str(info.value)

@@ -115,7 +115,8 @@ class Registration:
     def transform_normals(self, points, normals, *, unit_length: bool = True) -> jax.Array:
         """Normals at ``points`` mapped as in the paper (eq. 9): ``J_f(p) u``, rescaled to
         unit length if ``unit_length`` (``(..., d)``)."""
-        out = self.transform_vectors(points, normals)
+        out = self._map(lambda w, p, u: trajectory.push_forward(w, p, u, "normals"),
+                        self._points(points), normals)
         if unit_length:
             norm = jnp.linalg.norm(out, axis=-1, keepdims=True)
             out = out / jnp.maximum(norm, jnp.finfo(out.dtype).tiny)

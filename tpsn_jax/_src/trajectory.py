@@ -128,13 +128,19 @@ def warp_vectors(warp, points, vectors) -> jax.Array:
     Returns:
       ``(..., d)`` warped vectors (not normalised).
     """
+    return push_forward(warp, points, vectors, "vectors")
+
+
+def push_forward(warp, points, vectors, name: str = "vectors") -> jax.Array:
+    """:func:`warp_vectors` with the vectors' argument called ``name`` in its messages
+    (``Registration.transform_normals`` calls them ``normals``)."""
     from tpsn_jax._src import validate
 
     points = _points(points, warp=warp)
-    vectors = validate.array(vectors, "vectors", dtype=points.dtype)
+    vectors = validate.array(vectors, name, dtype=points.dtype)
     if points.shape != vectors.shape:
-        raise ValueError(f"points and vectors must have the same shape, got {points.shape} "
-                         f"and {vectors.shape}")
+        raise ValueError(f"{name} must have the same shape as points {points.shape}, got "
+                         f"{vectors.shape}")
     flat = points.reshape(-1, points.shape[-1])
     jac = warp_jacobian(warp, flat)
     out = einsum("mga,ma->mg", jac, vectors.reshape(flat.shape))
@@ -235,7 +241,12 @@ def warp_poses(warp, poses, *, orthogonalize: Optional[str] = "cross") -> jax.Ar
     if poses.ndim < 2 or poses.shape[-1] != poses.shape[-2] or poses.shape[-1] not in (3, 4):
         raise ValueError(f"poses must be (..., 4, 4) or (..., 3, 3), got {poses.shape}")
     d = poses.shape[-1] - 1
-    validate.warp(warp, d, poses.dtype)
+    try:
+        validate.warp(warp, d, poses.dtype)
+    except ValueError as err:  # the poses' size is what disagrees with the warp: name them
+        raise ValueError(f"poses of shape {tuple(poses.shape)} are {d}-D poses "
+                         f"({d + 1} x {d + 1} homogeneous), which do not fit the warp: {err}"
+                         ) from None
     rot = poses[..., :d, :d]
     pos = poses[..., :d, d]
     new_pos = warp_points(warp, pos)

@@ -396,11 +396,28 @@ def choice(value, options, name: str):
     return value
 
 
-def pair(value, name: str):
-    """Checks a ``(start, end)`` pair of scalars (schedules given as tuples)."""
+def pair(value, name: str, *, decreasing: bool = True):
+    """Checks a ``(start, end)`` schedule of two real scalars ``> 0`` (``start >= end`` if
+    ``decreasing``); a bad element is named ``name[0]`` (start) or ``name[1]`` (end)."""
     if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__len__") or len(value) != 2:
         raise TypeError(f"{name} must be a pair (start, end), got {value!r}")
-    return tuple(value)
+    start, end = tuple(value)
+    host = []
+    for i, v in enumerate((start, end)):
+        label = f"{name}[{i}] ({'start' if i == 0 else 'end'})"
+        arr = _as_array(v, label)
+        if arr.ndim != 0:
+            raise ValueError(f"{label} must be a scalar, got shape {tuple(arr.shape)}")
+        float_dtype(arr, label)
+        if is_concrete(arr):
+            x = float(np.asarray(arr, np.float64))
+            if not np.isfinite(x) or x <= 0:
+                raise ValueError(f"{label} must be finite and > 0, got {x}")
+            host.append(x)
+    if decreasing and len(host) == 2 and host[0] < host[1]:
+        raise ValueError(f"{name} is an annealing schedule (start, end): start must be >= end, "
+                         f"got {name}=({host[0]}, {host[1]})")
+    return (start, end)
 
 
 def lengths(value, count_k: int, maximum: int, name: str) -> jax.Array:
