@@ -484,3 +484,27 @@ def test_the_message_names_the_argument_that_is_wrong(call, name):
         call()
     first = str(info.value).split()[0]
     assert first == name or first.startswith(name + "[") or first.startswith(name), str(info.value)
+
+
+# ---- memory: the documented MemoryError before allocating, under the process's own cap -------
+
+@pytest.mark.parametrize("call", ["dtw", "soft_dtw", "register", "cost_matrix"])
+def test_a_process_memory_cap_gives_the_documented_memory_error(call, monkeypatch):
+    import resource
+    real = resource.getrlimit
+    cap = 150 * 2 ** 20                                   # ulimit -v of 150 MiB
+
+    def capped(which):
+        return (cap, resource.RLIM_INFINITY) if which == resource.RLIMIT_AS else real(which)
+
+    monkeypatch.delenv("TPSN_JAX_MEMORY_LIMIT", raising=False)
+    monkeypatch.setattr(resource, "getrlimit", capped)
+    assert validate.memory_limit() <= cap
+    cost = np.ones((3000, 3000), np.float32)              # DTW needs about 0.4 GiB
+    big = np.random.default_rng(0).uniform(size=(3000, 3)).astype(np.float32)
+    calls = {"dtw": lambda: tj.dtw(cost), "soft_dtw": lambda: tj.soft_dtw(cost, 0.1),
+             "register": lambda: tj.register(big, big),
+             "cost_matrix": lambda: tj.trajectory_cost_matrix({"position": np.zeros((3000, 3))},
+                                                              {"position": np.zeros((3000, 3))})}
+    with pytest.raises(MemoryError, match="GiB"):
+        calls[call]()

@@ -227,6 +227,14 @@ def dtw(cost_ab, *, len_a=None, len_b=None, band=None) -> DTWResult:
     len_b = validate.length(len_b, t2, "len_b")
     band = validate.band(band)
     _check_band_feasible(t1, t2, len_a, len_b, band)
+    # one compiled program: op by op, the skewing's index arrays and copies would need about
+    # three times the memory validate.dense_memory budgets (the fused program needs exactly it)
+    return _dtw_jit(cost_ab, jnp.asarray(len_a, jnp.int32), jnp.asarray(len_b, jnp.int32),
+                    band)
+
+
+def _dtw_core(cost_ab, len_a, len_b, band) -> DTWResult:
+    t1, t2 = cost_ab.shape
     allowed = _band_mask(t1, t2, len_a, len_b, band)
     acc_ki, choice_ki = _accumulate(cost_ab, allowed, _hard_combine)
     end_i, end_j = len_a - 1, len_b - 1
@@ -270,6 +278,12 @@ def soft_dtw(cost_ab, gamma, *, len_a=None, len_b=None, band=None) -> jax.Array:
     band = validate.band(band)
     _check_band_feasible(t1, t2, len_a, len_b, band)
     gamma = validate.positive_scalar(gamma, "gamma", cost_ab.dtype)
+    return _soft_dtw_jit(cost_ab, gamma, jnp.asarray(len_a, jnp.int32),
+                         jnp.asarray(len_b, jnp.int32), band)
+
+
+def _soft_dtw_core(cost_ab, gamma, len_a, len_b, band):
+    t1, t2 = cost_ab.shape
     allowed = _band_mask(t1, t2, len_a, len_b, band)
 
     def combine(left, up, diag):
@@ -278,6 +292,10 @@ def soft_dtw(cost_ab, gamma, *, len_a=None, len_b=None, band=None) -> jax.Array:
 
     acc_ki, _ = _accumulate(cost_ab, allowed, combine)
     return acc_ki[len_a - 1 + len_b - 1, len_a - 1]
+
+
+_dtw_jit = jax.jit(_dtw_core, static_argnames=("band",))
+_soft_dtw_jit = jax.jit(_soft_dtw_core, static_argnames=("band",))
 
 
 def alignment_index(result: DTWResult, t_ref: int) -> jax.Array:

@@ -493,7 +493,9 @@ def warp(value, d: int, dtype, name: str = "warp") -> None:
 
 def memory_limit() -> int:
     """Bytes one dense request may use: ``TPSN_JAX_MEMORY_LIMIT`` if set, else the device's
-    memory (accelerators: XLA's ``bytes_limit``; CPU: the host's physical memory)."""
+    memory (accelerators: XLA's ``bytes_limit``; CPU: the host's physical memory, lowered to
+    the process's address-space / data limits (``ulimit -v`` / ``-d``) and the cgroup's
+    memory limit (containers) where those are smaller)."""
     env = os.environ.get("TPSN_JAX_MEMORY_LIMIT")
     if env:
         try:
@@ -507,9 +509,36 @@ def memory_limit() -> int:
     except Exception:  # noqa: BLE001 - CPU devices have no stats
         pass
     try:
-        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+        limit = int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
-        return 1 << 62
+        limit = 1 << 62
+    return min([limit] + _process_caps())
+
+
+_CGROUP_FILES = ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes")
+
+
+def _process_caps() -> list:
+    """The soft address-space and data rlimits and the cgroup memory limit, where set."""
+    caps = []
+    try:
+        import resource  # noqa: PLC0415 (POSIX only)
+
+        for which in ("RLIMIT_AS", "RLIMIT_DATA"):
+            soft = resource.getrlimit(getattr(resource, which))[0]
+            if soft not in (resource.RLIM_INFINITY, -1) and soft > 0:
+                caps.append(int(soft))
+    except (ImportError, AttributeError, ValueError, OSError):  # pragma: no cover
+        pass
+    for path in _CGROUP_FILES:
+        try:
+            with open(path) as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit() and 0 < int(text) < (1 << 60):
+            caps.append(int(text))
+    return caps
 
 
 def dense_memory(nbytes: float, what: str, hint: str) -> None:
