@@ -72,7 +72,8 @@ def _multidemo(**over):
                                             base.pop("test_cloud"), **base)
 
 
-OVERFLOW = {  # name -> call with one value of magnitude v
+OVERFLOW = {  # name -> call with one value of magnitude v (log-domain values -- priors,
+    # log_prior, log_p -- and soft-DTW's gamma have their own edges: tests/test_reliability3.py)
     "fit_tps x": lambda v, s: tj.fit_tps(_big(X, v), Y, bend_coef=0.1),
     "fit_tps y": lambda v, s: tj.fit_tps(X, _big(Y, v), bend_coef=0.1),
     "fit_tps bend_coef": lambda v, s: tj.fit_tps(X, Y, bend_coef=v),
@@ -84,8 +85,6 @@ OVERFLOW = {  # name -> call with one value of magnitude v
     "tps_rpm_bij normalize": lambda v, s: tj.tps_rpm_bij(_big(X, v), Y, normalize=True, **FAST),
     "tps_rpm_bij temp_init": lambda v, s: tj.tps_rpm_bij(X, Y, temp_init=v, **FAST),
     "tps_rpm_bij rot_coef": lambda v, s: tj.tps_rpm_bij(X, Y, rot_coef=v, **FAST),
-    "tps_rpm_bij outlier_prior": lambda v, s: tj.tps_rpm_bij(X, Y, outlier_prior=v, **FAST),
-    "tps_rpm_bij log_prior": lambda v, s: tj.tps_rpm_bij(X, Y, log_prior=_big(np.zeros((12, 12)), v), **FAST),
     "tpsn_rpm normals": lambda v, s: tj.tpsn_rpm(tj.Cloud.create(X, _big(U, v)),
                                                  tj.Cloud.create(Y, U), **FAST),
     "tps_rpma eps": lambda v, s: tj.tps_rpma(tj.Cloud.create(X, U), tj.Cloud.create(Y, U), eps=v,
@@ -103,7 +102,6 @@ OVERFLOW = {  # name -> call with one value of magnitude v
     "warp_vectors": lambda v, s: tj.warp_vectors(s["f"], X, _big(U, v)),
     "warp_jacobian": lambda v, s: tj.warp_jacobian(s["f"], _big(X, v)),
     "dtw cost": lambda v, s: tj.dtw(_big(COST, v)),
-    "soft_dtw gamma": lambda v, s: tj.soft_dtw(COST, v),
     "trajectory_cost_matrix": lambda v, s: tj.trajectory_cost_matrix(
         {"position": _big(X, v)}, {"position": X}),
     "learn_impedance q": lambda v, s: tj.learn_impedance(
@@ -117,9 +115,6 @@ OVERFLOW = {  # name -> call with one value of magnitude v
     "trajectory_aware clouds": lambda v, s: _multidemo(demo_clouds=np.stack([_big(X, v), X])),
     "trajectory_aware trajectories": lambda v, s: _multidemo(
         demo_trajectories=np.stack([_big(X[:6], v), X[:6]])),
-    "outlier_sinkhorn log_p": lambda v, s: tj.outlier_sinkhorn(
-        _big(np.zeros((4, 5)), v), row_prior=np.full(4, 0.1), col_prior=np.full(5, 0.1),
-        outlier_frac=0.01),
 }
 
 
@@ -165,7 +160,6 @@ def test_float64_has_its_own_wider_range():
 FLOOR_CASES = {
     "temp_final": lambda v: tj.tps_rpm_bij(X, Y, temp_final=v, **FAST),
     "bend_final": lambda v: tj.tps_rpm(X, Y, bend_final=v, **FAST),
-    "outlier_frac": lambda v: tj.tps_rpm(X, Y, outlier_frac=v, **FAST),
     "normal_temp_final": lambda v: tj.tpsn_rpm(tj.Cloud.create(X, U), tj.Cloud.create(Y, U),
                                                normal_temp_final=v, **FAST),
     "beta_init": lambda v: tj.tpsn_rpm(tj.Cloud.create(X, U), tj.Cloud.create(Y, U), beta_init=v,

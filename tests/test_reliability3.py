@@ -508,3 +508,95 @@ def test_a_process_memory_cap_gives_the_documented_memory_error(call, monkeypatc
                                                               {"position": np.zeros((3000, 3))})}
     with pytest.raises(MemoryError, match="GiB"):
         calls[call]()
+
+
+# ---- the range rule: refuse what overflows or cannot be represented, accept the rest ---------
+
+MAX32, TINY32 = float(np.finfo(np.float32).max), float(np.finfo(np.float32).tiny)
+LOGITS = np.random.default_rng(8).normal(size=(6, 7)).astype(np.float32)
+
+
+def _rows_are_distributions(corr_nm):
+    corr = np.asarray(corr_nm, np.float64)
+    return bool(np.all(np.isfinite(corr)) and np.all(corr >= 0)
+                and np.all(corr.sum(axis=1) <= 1 + 1e-5))
+
+
+def _soft_dtw_numpy(cost, gamma):
+    """Independent float64 soft-DTW (Cuturi and Blondel's recursion)."""
+    t1, t2 = cost.shape
+    r = np.full((t1 + 1, t2 + 1), np.inf)
+    r[0, 0] = 0.0
+    for i in range(1, t1 + 1):
+        for j in range(1, t2 + 1):
+            prev = np.array([r[i - 1, j - 1], r[i - 1, j], r[i, j - 1]])
+            lo = prev.min()
+            soft = lo - gamma * np.log(np.sum(np.exp(-(prev - lo) / gamma)))
+            r[i, j] = cost[i - 1, j - 1] + soft
+    return r[t1, t2]
+
+
+EDGES_OK = {  # finite and meaningful results the old blanket magnitude refused
+    "sinkhorn logits 1e36": lambda: _rows_are_distributions(tj.outlier_sinkhorn(
+        LOGITS * 1e36, row_prior=0.1, col_prior=0.1, outlier_frac=0.01)),
+    "sinkhorn logits max/32": lambda: _rows_are_distributions(tj.outlier_sinkhorn(
+        LOGITS / np.abs(LOGITS).max() * (MAX32 / 32), row_prior=0.1, col_prior=0.1,
+        outlier_frac=0.01)),
+    "sinkhorn priors 2 tiny": lambda: _rows_are_distributions(tj.outlier_sinkhorn(
+        LOGITS, row_prior=np.full(6, 2 * TINY32), col_prior=2 * TINY32, outlier_frac=2 * TINY32)),
+    "tps_rpm outlier_prior 1e-30": lambda: np.isfinite(np.asarray(tj.tps_rpm(
+        X, Y, outlier_prior=1e-30, outlier_frac=1e-30, n_iter=3).transform(X))).all(),
+    "tps_rpm_bij log_prior 1e20": lambda: np.isfinite(np.asarray(tj.tps_rpm_bij(
+        X, Y, log_prior=np.eye(12) * 1e20, n_iter=3).transform(X))).all(),
+    "tpsn_rpm normal_outlier_prior 1e-30": lambda: np.isfinite(np.asarray(tj.tpsn_rpm(
+        tj.Cloud.create(X, U), tj.Cloud.create(Y, U), normal_outlier_prior=1e-30,
+        n_iter=3).transform(X))).all(),
+    "then_tpsn normal_gate 1e30": lambda: np.isfinite(np.asarray(tj.tps_rpm_then_tpsn(
+        tj.Cloud.create(X, U), tj.Cloud.create(Y, U), normal_gate=1e30,
+        n_iter=3).transform(X))).all(),
+    "elongated 1e9 auto": lambda: np.isfinite(np.asarray(tj.register(
+        ELONG, ELONG + [1e5, 0, 0], n_iter=4).transform(ELONG))).all(),
+    "elongated 1e9 fit_tps": lambda: np.isfinite(np.asarray(tj.fit_tps(
+        ELONG, ELONG * 1.01, bend_coef=1e-3)(ELONG))).all(),
+}
+ELONG = np.c_[1e7 * RNG.uniform(size=30), 1e-2 * RNG.uniform(size=(30, 2))].astype(np.float32)
+
+
+@pytest.mark.parametrize("name", sorted(EDGES_OK))
+def test_values_the_computation_can_represent_are_accepted(name):
+    assert EDGES_OK[name]()
+
+
+@pytest.mark.parametrize("gamma", [1e-3, 1.0, 1e10, 1e30])
+def test_soft_dtw_matches_numpy_up_to_large_gamma(gamma):
+    cost = np.random.default_rng(9).uniform(size=(7, 9))
+    got = float(tj.soft_dtw(cost.astype(np.float32), gamma))
+    np.testing.assert_allclose(got, _soft_dtw_numpy(cost, gamma), rtol=2e-5)
+
+
+EDGES_REFUSED = {  # (call, argument named, words of the message)
+    "sinkhorn logits max/8": (lambda: tj.outlier_sinkhorn(
+        LOGITS / np.abs(LOGITS).max() * (MAX32 / 8), row_prior=0.1, col_prior=0.1,
+        outlier_frac=0.01), "log_p", "overflow"),
+    "sinkhorn prior subnormal": (lambda: tj.outlier_sinkhorn(
+        LOGITS, row_prior=1e-40, col_prior=0.1, outlier_frac=0.01), "row_prior", "floor"),
+    "sinkhorn prior vector subnormal": (lambda: tj.outlier_sinkhorn(
+        LOGITS, row_prior=np.full(6, 1e-40), col_prior=0.1, outlier_frac=0.01), "row_prior",
+        "floor"),
+    "outlier_frac subnormal": (lambda: tj.tps_rpm(X, Y, outlier_frac=1e-40, n_iter=2),
+                               "outlier_frac", "floor"),
+    "outlier_prior near max": (lambda: tj.tps_rpm(X, Y, outlier_prior=1e36, n_iter=2),
+                               "outlier_prior", "range"),
+    "soft_dtw gamma beyond the sum": (lambda: tj.soft_dtw(np.ones((7, 9), np.float32), 1e37),
+                                      "gamma", "represent"),
+    "soft_dtw gamma below floor": (lambda: tj.soft_dtw(np.ones((7, 9), np.float32), 1e-30),
+                                   "gamma", "floor"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EDGES_REFUSED))
+def test_values_that_would_overflow_or_flush_are_refused(name):
+    call, arg, word = EDGES_REFUSED[name]
+    with pytest.raises(ValueError) as info:
+        call()
+    assert arg in str(info.value) and word in str(info.value), str(info.value)

@@ -340,8 +340,9 @@ def validate_rpm_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fin
     temp_init, temp_final = validate.schedule(temp_init, temp_final, "temp", dt)
     rot_d = validate.rot_coef(default_rot(d) if rot_coef is None else rot_coef, d, dt)
     params = RPMParams(bend_init, bend_final, temp_init, temp_final, rot_d,
-                       validate.positive_scalar(outlier_prior, "outlier_prior", dt),
-                       validate.positive_scalar(outlier_frac, "outlier_frac", dt))
+                       validate.positive_scalar(outlier_prior, "outlier_prior", dt,
+                                                log_domain=True),
+                       validate.positive_scalar(outlier_frac, "outlier_frac", dt, log_domain=True))
     return x_nd, y_md, x_mask_n, y_mask_m, params, counts
 
 
@@ -607,9 +608,10 @@ def validate_auto_args(x, y, x_mask, y_mask, n_iter, em_iter, bend_init, bend_fi
                     validate.positive_scalar(temp_init, "temp_init", dt),
                     validate.positive_scalar(temp_spacing, "temp_spacing", dt),
                     validate.rot_coef(rot_coef, d, dt),
-                    validate.positive_scalar(outlier_prior, "outlier_prior", dt),
+                    validate.positive_scalar(outlier_prior, "outlier_prior", dt,
+                                             log_domain=True),
                     validate.scalar(prior_power, "prior_power", dt, positive=False),
-                    validate.positive_scalar(outlier_frac, "outlier_frac", dt),
+                    validate.positive_scalar(outlier_frac, "outlier_frac", dt, log_domain=True),
                     validate.positive_scalar(temp_ratio, "temp_ratio", dt),
                     validate.positive_scalar(RIGID_DEFAULTS["rigid_temp_init"] if rigid_temp_init
                                              is None else rigid_temp_init, "rigid_temp_init", dt),

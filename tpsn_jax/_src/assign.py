@@ -233,7 +233,7 @@ def outlier_sinkhorn(log_p, *, row_prior, col_prior, outlier_frac, n_iter=10, ro
     col_mask_m = validate.mask(col_mask, m, "col_mask")
     row_prior_n = _prior(row_prior, n, dt, "row_prior")
     col_prior_m = _prior(col_prior, m, dt, "col_prior")
-    frac = validate.positive_scalar(outlier_frac, "outlier_frac", dt)
+    frac = validate.positive_scalar(outlier_frac, "outlier_frac", dt, log_domain=True)
     return _sinkhorn_jit(log_p_nm, row_prior_n, col_prior_m, frac, n_iter, row_mask_n,
                          col_mask_m).corr_nm
 
@@ -241,14 +241,18 @@ def outlier_sinkhorn(log_p, *, row_prior, col_prior, outlier_frac, n_iter=10, ro
 def _prior(value, n: int, dtype, name: str) -> jax.Array:
     arr = validate._as_array(value, name)
     if arr.ndim == 0:
-        out = validate.positive_scalar(arr, name, dtype)
+        out = validate.positive_scalar(arr, name, dtype, log_domain=True)
         return jnp.full((n,), out, dtype)
     if tuple(arr.shape) != (n,):
         raise ValueError(f"{name} must be a scalar or have shape ({n},), got {tuple(arr.shape)}")
     validate.float_dtype(arr, name)  # complex priors are refused before any cast
     out = jnp.asarray(arr, dtype)
-    if validate.is_concrete(out) and not bool(jnp.all(out > 0) & jnp.all(jnp.isfinite(out))):
-        raise ValueError(f"{name} must be finite and > 0")
+    if validate.is_concrete(out):
+        host = np.asarray(arr, np.float64)
+        if not (np.all(host > 0) and np.all(np.isfinite(host))):
+            raise ValueError(f"{name} must be finite and > 0")
+        for v in (float(host.min()), float(host.max())):
+            validate._check_scalar_range(v, name, dtype, log_domain=True)
     return out
 
 

@@ -63,8 +63,8 @@ def _check_params(p: Params, config: Config, dtype) -> None:
             validate.scalar(p.normal_coef, "normal_coef", dtype, allow_zero=True)
         return
     validate.schedule(p.temp_init, p.temp_final, "temp", dtype)
-    for name in ("outlier_prior", "outlier_frac"):
-        validate.positive_scalar(getattr(p, name), name, dtype)
+    for name in ("outlier_prior", "outlier_frac"):  # used through their logarithms
+        validate.positive_scalar(getattr(p, name), name, dtype, log_domain=True)
     if method == "auto":
         for name in ("temp_spacing", "temp_ratio", "rigid_temp_init", "rigid_temp_end"):
             validate.positive_scalar(getattr(p, name), name, dtype)
@@ -75,7 +75,8 @@ def _check_params(p: Params, config: Config, dtype) -> None:
                                              p.normal_outlier_frac, dtype)
     elif method == "tps-rpm-then-tpsn":
         validate.positive_scalar(p.beta, "beta", dtype)
-        validate.scalar(p.normal_gate, "normal_gate", dtype, positive=False)
+        validate.scalar(p.normal_gate, "normal_gate", dtype, positive=False,
+                        log_domain=True)  # only compared with cosines
     elif method == "tps-rpma":
         validate.positive_scalar(p.eps, "eps", dtype)
 

@@ -95,8 +95,8 @@ def check_fields(points, mask, sites=None, normals=None, normal_mask=None, prefi
 
     ``points`` is ``(*b, n, d)``: ``mask`` must be ``(*b, n)``, ``sites``
     ``(*b, k, d)``, ``normals`` the shape of ``sites`` and ``normal_mask``
-    ``(*b, k)`` (``weights``, if any, ``(*b, n)``).  ``lead`` (optional) is the number of batch axes ``b`` the
-    points must have.  Messages name the field (with ``prefix``, e.g.
+    ``(*b, k)`` (``weights``, if any, ``(*b, n)``).  ``lead`` (optional) is the number of
+    batch axes ``b`` the points must have.  Messages name the field (with ``prefix``, e.g.
     ``"source."``) and both shapes.
     """
     pts = tuple(np.shape(points))

@@ -277,9 +277,33 @@ def soft_dtw(cost_ab, gamma, *, len_a=None, len_b=None, band=None) -> jax.Array:
     len_b = validate.length(len_b, t2, "len_b")
     band = validate.band(band)
     _check_band_feasible(t1, t2, len_a, len_b, band)
-    gamma = validate.positive_scalar(gamma, "gamma", cost_ab.dtype)
+    gamma = _check_gamma(gamma, cost_ab.dtype, t1 + t2)
     return _soft_dtw_jit(cost_ab, gamma, jnp.asarray(len_a, jnp.int32),
                          jnp.asarray(len_b, jnp.int32), band)
+
+
+def _check_gamma(gamma, dtype, steps: int):
+    """``gamma > 0`` from the range rule's floor (``cost / gamma`` must not overflow) up to
+    what the accumulation can represent: each of the ``T1 + T2 - 1`` anti-diagonals adds at
+    most ``gamma log 3`` below the hard minimum, so ``gamma <= max / (8 (T1 + T2))``."""
+    arr = validate._as_array(gamma, "gamma")
+    if arr.ndim != 0:
+        raise ValueError(f"gamma must be a scalar, got shape {tuple(arr.shape)}")
+    validate.float_dtype(arr, "gamma")
+    out = jnp.asarray(arr, dtype)
+    if validate.is_concrete(out):
+        v = float(np.asarray(arr, np.float64))
+        if not np.isfinite(v) or v <= 0:
+            raise ValueError(f"gamma must be finite and > 0, got {v}")
+        _, floor = validate.safe_range(dtype)
+        top = float(jnp.finfo(dtype).max) / (8.0 * steps)
+        if v < floor:
+            raise ValueError(f"gamma={v:.3g} is below the floor {floor:.0e} of "
+                             f"{jnp.dtype(dtype).name} (cost / gamma would overflow)")
+        if v > top:
+            raise ValueError(f"gamma={v:.3g} is above {top:.3g}, the largest value whose soft "
+                             f"minimum over {steps} steps {jnp.dtype(dtype).name} can represent")
+    return out
 
 
 def _soft_dtw_core(cost_ab, gamma, len_a, len_b, band):

@@ -332,5 +332,7 @@ def validate_normal_params(normal_temp_init, normal_temp_final, beta_init, beta_
         raise ValueError(f"beta_init must be <= beta_final (beta increases), got "
                          f"beta_init={float(beta_init)} > beta_final={float(beta_final)}")
     return NormalParams(ntemp_init, ntemp_final, beta_init, beta_final,
-                        validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt),
-                        validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt))
+                        validate.positive_scalar(normal_outlier_prior, "normal_outlier_prior", dt,
+                                                 log_domain=True),
+                        validate.positive_scalar(normal_outlier_frac, "normal_outlier_frac", dt,
+                                                 log_domain=True))

@@ -112,8 +112,17 @@ def _check_finite(arr, name: str, dtype=None) -> None:
                 f"(e.g. to metres) or use float64 (jax.enable_x64)")
 
 
-def _check_scalar_range(v: float, name: str, dtype) -> None:
-    limit, floor = safe_range(dtype)
+def log_domain_range(dtype):
+    """``(limit, floor)`` for scalars the computation only uses through their logarithm or
+    compares (outlier priors and fractions, gates): ``floor`` the smallest normal number
+    (below it XLA's CPU flushes to 0 and the log is ``-inf``), ``limit`` ``max / 2^24`` (a sum
+    over 16 million points stays finite)."""
+    info = jnp.finfo(dtype)
+    return float(info.max) / 2.0 ** 24, float(info.tiny)
+
+
+def _check_scalar_range(v: float, name: str, dtype, log_domain: bool = False) -> None:
+    limit, floor = log_domain_range(dtype) if log_domain else safe_range(dtype)
     if abs(v) > limit:
         raise ValueError(f"{name}={v:.3g} is outside the safe range |v| <= {limit:.0e} of "
                          f"{jnp.dtype(dtype).name}")
@@ -198,8 +207,11 @@ def weights(value, n: int, dtype, name: str, allow_all_zero: bool = False) -> ja
     return out
 
 
-def scalar(value, name: str, dtype, *, positive: bool = True, allow_zero: bool = False) -> jax.Array:
-    """Checks a real scalar hyper-parameter (``> 0``, or ``>= 0`` with ``allow_zero``)."""
+def scalar(value, name: str, dtype, *, positive: bool = True, allow_zero: bool = False,
+           log_domain: bool = False) -> jax.Array:
+    """Checks a real scalar hyper-parameter (``> 0``, or ``>= 0`` with ``allow_zero``);
+    ``log_domain``: one used only through its logarithm or in comparisons
+    (:func:`log_domain_range` instead of the range rule's :func:`safe_range`)."""
     arr = _as_array(value, name)
     if arr.ndim != 0:
         raise ValueError(f"{name} must be a scalar, got shape {tuple(arr.shape)}")
@@ -212,13 +224,13 @@ def scalar(value, name: str, dtype, *, positive: bool = True, allow_zero: bool =
         if positive and (v < 0 or (v == 0 and not allow_zero)):
             bound = ">= 0" if allow_zero else "> 0"
             raise ValueError(f"{name} must be {bound}, got {v}")
-        _check_scalar_range(v, name, dtype)
+        _check_scalar_range(v, name, dtype, log_domain)
     return out
 
 
-def positive_scalar(value, name: str, dtype) -> jax.Array:
+def positive_scalar(value, name: str, dtype, *, log_domain: bool = False) -> jax.Array:
     """Checks a scalar ``> 0``."""
-    return scalar(value, name, dtype)
+    return scalar(value, name, dtype, log_domain=log_domain)
 
 
 def rot_coef(value, d: int, dtype, name: str = "rot_coef") -> jax.Array:
@@ -294,12 +306,14 @@ def log_prior(value, n: int, m: int, dtype, name: str = "log_prior") -> Optional
 
 
 def log_upper(host, name: str) -> None:
-    """Log-domain inputs: any negative value (it acts like ``-inf``), at most ``limit`` above 0."""
-    limit, _ = safe_range(host.dtype)
+    """Log-domain inputs (log-probabilities, logits): any finite value of magnitude at most
+    ``max / 16`` of the dtype (the log-domain Sinkhorn adds a few such terms), and ``-inf``."""
+    limit = float(jnp.finfo(host.dtype).max) / 16.0
     finite = host[np.isfinite(host)]
-    if finite.size and float(finite.max()) > limit:
-        raise ValueError(f"{name} has a value {float(finite.max()):.3g} above the safe range "
-                         f"<= {limit:.0e} of {host.dtype} for log-probabilities")
+    if finite.size and float(np.max(np.abs(finite))) > limit:
+        raise ValueError(f"{name} has a value of magnitude {float(np.max(np.abs(finite))):.3g}, "
+                         f"above {limit:.3g} (max / 16 of {host.dtype}): sums of such "
+                         "log-probabilities would overflow")
 
 
 def directions(value, shape, dtype, name: str, nonzero: bool = True) -> jax.Array:
