@@ -15,6 +15,7 @@ FUNCTIONS = {
     "fit_tpsn": tj.fit_tpsn,
     "dtw": tj.dtw,
     "clouds.bucket_size": clouds.bucket_size,
+    "clouds.with_normals": clouds.with_normals,
     "datasets.perturbed_copy": datasets.perturbed_copy,
 }
 
