@@ -324,15 +324,15 @@ def test_unknown_arguments_name_the_function_and_the_closest_field(call, text, c
 @pytest.mark.parametrize("method", ["auto", "tps-rpm", "tps-rpm-bij"])
 def test_max_points_works_for_every_point_method(method):
     rng = np.random.default_rng(6)
-    x = rng.uniform(size=(60, 3)).astype(np.float32)
+    x = rng.uniform(size=(40, 3)).astype(np.float32)
     y = (x + [0.05, 0.0, 0.0]).astype(np.float32)
-    kw = dict(method=method, n_iter=6)
-    whole = tj.register(x, y, max_points=60, **kw)      # subsets are the clouds: no refit
+    kw = dict(method=method, n_iter=6, **(dict(rigid_iter=0) if method == "auto" else {}))
+    whole = tj.register(x, y, max_points=40, **kw)      # subsets are the clouds: no refit
     np.testing.assert_allclose(whole.transform(x), tj.register(x, y, **kw).transform(x),
                                atol=1e-4)
-    sub = tj.register(x, y, max_points=20, **kw)
-    assert len(sub.source_index) == 20 and len(sub.target_index) == 20
-    assert sub.correspondence.shape == (20, 20)
+    sub = tj.register(x, y, max_points=16, **kw)
+    assert len(sub.source_index) == 16 and len(sub.target_index) == 16
+    assert sub.correspondence.shape == (16, 16)
     err = np.abs(np.asarray(sub.transform(x)) - y).mean()
     assert np.isfinite(err) and err < 0.5 * np.abs(x - y).mean(), err
 

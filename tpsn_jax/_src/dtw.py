@@ -293,8 +293,10 @@ def _check_gamma(gamma, dtype, steps: int):
     out = jnp.asarray(arr, dtype)
     if validate.is_concrete(out):
         v = float(np.asarray(arr, np.float64))
-        if not np.isfinite(v) or v <= 0:
-            raise ValueError(f"gamma must be finite and > 0, got {v}")
+        if not np.isfinite(v):
+            raise ValueError(f"gamma must be finite, got {v}")
+        if v <= 0:
+            raise ValueError(f"gamma must be > 0, got {v}")
         _, floor = validate.safe_range(dtype)
         top = float(jnp.finfo(dtype).max) / (8.0 * steps)
         if v < floor:
