@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tpsn_jax._src import clouds, large, normal_anneal, validate
-from tpsn_jax._src.cloud import Cloud
+from tpsn_jax._src.cloud import Cloud, check_fields
 from tpsn_jax._src.config import KNOWN_CORRESPONDENCE, NORMAL_METHODS, Config, Params
 from tpsn_jax._src.register import (Registration, _check_extent, _check_matched, _pad_cloud,
                                     denormalize)
@@ -22,16 +22,26 @@ _CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
 _PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
 
 
-def _settings(config, params, overrides, d, dtype):
+_CALL_ARGS = ("config", "params", "batch", "pad", "buckets", "log_prior", "mesh")
+
+
+def check_overrides(overrides, caller: str = "register", call_args=_CALL_ARGS) -> None:
+    """``TypeError`` for a keyword that is neither an argument of ``caller`` nor a
+    :class:`Config` / :class:`Params` field, naming ``caller`` and the closest name."""
+    validate.unknown_names(
+        overrides, list(call_args) + list(_CONFIG_FIELDS) + list(_PARAM_FIELDS), f"{caller}()",
+        "; the settings are the fields of tpsn_jax.Config and tpsn_jax.Params")
+
+
+def _settings(config, params, overrides, d, dtype, caller="register"):
     """``(config, params)`` with the keyword overrides applied (unknown names raise)."""
     if config is not None and not isinstance(config, Config):
         raise TypeError(f"config must be a tpsn_jax.Config or None, got {type(config).__name__}")
     if params is not None and not isinstance(params, Params):
         raise TypeError(f"params must be a tpsn_jax.Params or None, got {type(params).__name__}")
-    unknown = sorted(set(overrides) - set(_CONFIG_FIELDS) - set(_PARAM_FIELDS))
-    if unknown:
-        raise TypeError(f"register() got unknown argument(s) {unknown}; Config fields: "
-                        f"{', '.join(_CONFIG_FIELDS)}; Params fields: {', '.join(_PARAM_FIELDS)}")
+    validate.unknown_names(overrides, list(_CONFIG_FIELDS) + list(_PARAM_FIELDS), f"{caller}()",
+                           "; the settings are the fields of tpsn_jax.Config and "
+                           "tpsn_jax.Params")
     config = (config or Config()).replace(
         **{k: v for k, v in overrides.items() if k in _CONFIG_FIELDS})
     base = Params.default(config.method, d, dtype) if params is None else params
@@ -53,8 +63,8 @@ def _check_params(p: Params, config: Config, dtype) -> None:
             validate.scalar(p.normal_coef, "normal_coef", dtype, allow_zero=True)
         return
     validate.schedule(p.temp_init, p.temp_final, "temp", dtype)
-    for name in ("outlier_prior", "outlier_frac"):
-        validate.positive_scalar(getattr(p, name), name, dtype)
+    for name in ("outlier_prior", "outlier_frac"):  # used through their logarithms
+        validate.positive_scalar(getattr(p, name), name, dtype, log_domain=True)
     if method == "auto":
         for name in ("temp_spacing", "temp_ratio", "rigid_temp_init", "rigid_temp_end"):
             validate.positive_scalar(getattr(p, name), name, dtype)
@@ -65,16 +75,19 @@ def _check_params(p: Params, config: Config, dtype) -> None:
                                              p.normal_outlier_frac, dtype)
     elif method == "tps-rpm-then-tpsn":
         validate.positive_scalar(p.beta, "beta", dtype)
-        validate.scalar(p.normal_gate, "normal_gate", dtype, positive=False)
+        validate.scalar(p.normal_gate, "normal_gate", dtype, positive=False,
+                        log_domain=True)  # only compared with cosines
     elif method == "tps-rpma":
         validate.positive_scalar(p.eps, "eps", dtype)
 
 
 def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     """A validated cloud with host (numpy) arrays; plain arrays become point-only clouds."""
+    weights = None
     if isinstance(value, Cloud):
         points, mask = value.points, value.mask
         sites, normals, normal_mask = value.sites, value.normals, value.normal_mask
+        weights = value.weights
         label = f"{name}.points"
     else:
         points, mask, sites, normals, normal_mask = value, None, None, None, None
@@ -82,12 +95,17 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     pts = validate.cloud(points, label)
     n, d = pts.shape
     mask = _host_mask(mask, n, f"{name}.mask")
+    if weights is not None:
+        weights = np.asarray(validate.weights(weights, n, pts.dtype, f"{name}.weights"))
+        if not np.any(weights[mask] > 0):
+            raise ValueError(f"{name}.weights are 0 on every point the mask keeps: at least one "
+                             "point needs weight")
     if normals is None:
         if normals_needed:
             raise ValueError(f"this method needs normals on {name}: pass "
                              f"tpsn_jax.Cloud.create(points, normals) (PCA normals: "
                              "tpsn_jax.clouds.estimate_normals)")
-        return Cloud(np.asarray(pts), np.asarray(mask))
+        return Cloud(np.asarray(pts), np.asarray(mask), weights=weights)
     sites = validate.cloud(sites, f"{name}.sites", dtype=pts.dtype)
     if sites.shape[1] != d:
         raise ValueError(f"{name}.sites must be (k, {d}), got {tuple(sites.shape)}")
@@ -95,7 +113,7 @@ def _host_cloud(value, name: str, normals_needed: bool) -> Cloud:
     normal_mask = _host_mask(normal_mask, sites.shape[0], f"{name}.normal_mask",
                              allow_all_false=True)
     return Cloud(np.asarray(pts), np.asarray(mask), np.asarray(sites), np.asarray(normals),
-                 np.asarray(normal_mask))
+                 np.asarray(normal_mask), weights)
 
 
 def _host_mask(value, n: int, name: str, allow_all_false: bool = False) -> np.ndarray:
@@ -113,6 +131,17 @@ def _host_mask(value, n: int, name: str, allow_all_false: bool = False) -> np.nd
     return arr
 
 
+def _check_weights_method(method, items) -> None:
+    """Per-point weights belong to the known-correspondence fits' objective only."""
+    if method not in KNOWN_CORRESPONDENCE and any(
+            getattr(c, "weights", None) is not None for c in items):
+        raise ValueError(
+            f"Cloud.weights are honoured by the known-correspondence methods 'tps' and 'tpsn' "
+            f"only, got method={method!r}: the RPM objectives weight each point by its "
+            "correspondence mass (found by the E-step), so they have no per-point weights; "
+            "drop points with Cloud.mask instead")
+
+
 def _pad_mask(mask, size):
     return np.pad(np.asarray(mask, bool), (0, size - len(mask)), constant_values=False)
 
@@ -121,11 +150,13 @@ def _padded(cloud: Cloud, n_size: int, k_size: Optional[int], dtype) -> Cloud:
     """The cloud padded to ``n_size`` points and ``k_size`` normal sites (masks False there)."""
     pts = _pad_cloud(cloud.points, n_size).astype(dtype)
     mask = _pad_mask(cloud.mask, n_size)
+    weights = None if cloud.weights is None else np.pad(
+        np.asarray(cloud.weights, dtype), (0, n_size - len(cloud.weights)))  # padding: weight 0
     if cloud.normals is None:
-        return Cloud(pts, mask)
+        return Cloud(pts, mask, weights=weights)
     return Cloud(pts, mask, _pad_cloud(cloud.sites, k_size).astype(dtype),
                  _pad_cloud(cloud.normals, k_size).astype(dtype),
-                 _pad_mask(cloud.normal_mask, k_size))
+                 _pad_mask(cloud.normal_mask, k_size), weights)
 
 
 def _size(count, pad, buckets, source=False):
@@ -144,6 +175,9 @@ def _stack(items: list, pad: bool, buckets, dtype, source: bool = False) -> Clou
     if items[0].normals is not None:
         k_size = _size(max(c.sites.shape[0] for c in items), pad, buckets)
     padded = [_padded(c, n_size, k_size, dtype) for c in items]
+    if any(c.weights is not None for c in padded):  # a batch mixing weighted and plain clouds
+        padded = [c if c.weights is not None else dataclasses.replace(
+            c, weights=np.asarray(c.mask, dtype)) for c in padded]
     return jax.tree.map(lambda *a: np.stack(a), *padded)
 
 
@@ -155,6 +189,12 @@ def _as_items(value, name: str, batched: bool, normals_needed: bool) -> list:
         if len(lead) != 1:
             raise ValueError(f"a batched {name} Cloud must have (b, n, d) points, got shape "
                              f"{tuple(np.shape(value.points))}")
+        if (value.normals is None) != (value.sites is None) or (
+                value.normals is None) != (value.normal_mask is None):
+            raise ValueError(f"{name}: sites, normals and normal_mask go together (all None or "
+                             "all arrays)")
+        check_fields(value.points, value.mask, value.sites, value.normals, value.normal_mask,
+                     prefix=f"{name}.", lead=1, weights=value.weights)
         value = [jax.tree.map(lambda a, i=i: np.asarray(a)[i], value) for i in range(lead[0])]
     elif hasattr(value, "ndim") and getattr(value, "ndim") == 3:
         value = list(np.asarray(value))
@@ -212,6 +252,7 @@ def _register_traced(source, target, config, params, batch, log_prior, overrides
     needs = method in NORMAL_METHODS
     src = _traced_cloud(source, "source", needs, int(batch in ("sources", "pairs", "product")))
     tgt = _traced_cloud(target, "target", needs, int(batch in ("targets", "pairs", "product")))
+    _check_weights_method(method, (src, tgt))
     if src.points.shape[-1] != tgt.points.shape[-1]:
         raise ValueError(f"source and target must have the same dimension d, got points of "
                          f"shape {tuple(src.points.shape)} and {tuple(tgt.points.shape)}")
@@ -247,7 +288,8 @@ def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dt
     x, y = x.astype(dtype), y.astype(dtype)
     x_idx = large.farthest_point_indices(x, config.max_points)
     y_idx = large.farthest_point_indices(y, config.max_points)
-    inner = config.replace(max_points=None, normalize=False)
+    # the clouds are in their unit box already ("auto" always works in one: it finds the same)
+    inner = config.replace(max_points=None, normalize=config.method == "auto")
     reg = _run(Cloud(x[x_idx], np.ones(len(x_idx), bool)), Cloud(y[y_idx], np.ones(len(y_idx), bool)),
                inner, params, None, None)
     f, g = reg.warp, reg.inverse
@@ -255,8 +297,10 @@ def _register_subsets(src: Cloud, tgt: Cloud, config: Config, params: Params, dt
         validate.dense_memory(8.0 * len(x) * len(y) * np.dtype(dtype).itemsize,
                               f"refine on the full {len(x)} x {len(y)} clouds",
                               "use refine=0 (the subsets' fit) or voxel_downsample the clouds")
+        # the anneal's last temperature and bend ("auto" derives its own schedule)
+        temp, bend = reg.trace.temp[-1], reg.trace.bend[-1]
         for _ in range(config.refine):
-            f = _refit(f, x, y, temp=params.temp_final, bend=params.bend_final,
+            f = _refit(f, x, y, temp=temp, bend=bend,
                        outlier_prior=params.outlier_prior, outlier_frac=params.outlier_frac,
                        sinkhorn_iters=config.sinkhorn_iters)
     if config.normalize:
@@ -332,6 +376,7 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
     >>> reg.transform(np.zeros((2, 3))).shape
     (2, 3)
     """
+    check_overrides(overrides)
     if batch not in BATCHES:
         raise ValueError(f"batch must be one of {BATCHES}, got {batch!r}")
     method = (config or Config()).method if "method" not in overrides else (
@@ -347,6 +392,7 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
     if batch == "pairs" and len(srcs) != len(tgts):
         raise ValueError(f"batch='pairs' needs as many sources as targets, got {len(srcs)} and "
                          f"{len(tgts)}")
+    _check_weights_method(method, srcs + tgts)
     d = srcs[0].points.shape[1]
     labels = ([f"source[{i}]" for i in range(len(srcs))] if len(srcs) > 1 else ["source"]) + (
         [f"target[{i}]" for i in range(len(tgts))] if len(tgts) > 1 else ["target"])
@@ -393,8 +439,8 @@ def register(source, target, config: Optional[Config] = None, params: Optional[P
             np.dtype(dtype).itemsize * (8.0 * n_max * m_max + 4.0 * (n_max + d + 1) ** 2
                                         + 4.0 * (m_max + d + 1) ** 2),
             f"registering {n_max} onto {m_max} points",
-            "use max_points (farthest-point subsets, method 'tps-rpm-bij') or "
-            "tpsn_jax.clouds.voxel_downsample the clouds first")
+            "use max_points= (farthest-point subsets; methods 'auto', 'tps-rpm', "
+            "'tps-rpm-bij') or tpsn_jax.clouds.voxel_downsample the clouds first")
     if batch is None:
         src = _stack(srcs, pad, buckets, dtype, source=True)
         tgt = _stack(tgts, pad, buckets, dtype)

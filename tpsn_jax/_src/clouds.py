@@ -28,6 +28,7 @@ from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from tpsn_jax._src import validate
 from tpsn_jax._src.cloud import Cloud
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
@@ -44,7 +45,8 @@ def _io_cloud(points, normals=None) -> Cloud:
     return Cloud(points, mask, points, np.asarray(normals), mask.copy())
 
 
-def with_normals(points, radius: Optional[float] = None, *, viewpoint=None) -> Cloud:
+def with_normals(points, radius: Optional[float] = None, *, viewpoint=None,
+                 return_ambiguous: bool = False):
     """A :class:`tpsn_jax.Cloud` with PCA normals at every point (for the normal methods).
 
     Args:
@@ -53,20 +55,37 @@ def with_normals(points, radius: Optional[float] = None, *, viewpoint=None) -> C
         the median nearest-neighbour spacing, a radius that sees a patch).
       viewpoint: optional ``(d,)`` point the normals face (default: away from
         the centroid; see :func:`estimate_normals`).
+      return_ambiguous: also return which normals' signs the orientation
+        rule could not decide.
 
     Returns:
-      A cloud with ``sites`` = the points and the estimated unit ``normals``.
-      Where :func:`estimate_normals` cannot decide a sign, pass
-      ``sign_invariant=True`` to the normal methods.
+      A cloud with ``sites`` = the points and the estimated unit ``normals``;
+      with ``return_ambiguous=True`` the pair ``(cloud, ambiguous)``,
+      ``ambiguous`` an ``(n,)`` bool array, True where the sign is a guess
+      (the normal is nearly perpendicular to the direction from the centroid
+      or to the viewpoint, or too few neighbours fix a plane: the
+      :attr:`Normals.ambiguous` flag of :func:`estimate_normals`).  When any
+      is True, pass ``sign_invariant=True`` to ``"tpsn-rpm"`` and
+      ``"tps-rpm-then-tpsn"`` (they then treat ``u`` and ``-u`` as one
+      normal); a flat table seen from its own centroid is the usual case.
+
+    >>> import numpy as np
+    >>> table = np.c_[np.random.default_rng(0).uniform(size=(50, 2)), np.zeros(50)]
+    >>> cloud, ambiguous = with_normals(table, return_ambiguous=True)
+    >>> bool(ambiguous.any())   # the centroid lies in the plane: no side is "outside"
+    True
     """
-    pts = np.asarray(points, float)
-    if pts.ndim != 2 or pts.shape[0] < 3:
+    pts = _points_array(points, "points")
+    if pts.shape[0] < 3:
         raise ValueError(f"points must be (n, d) with n >= 3, got shape {pts.shape}")
+    if not isinstance(return_ambiguous, (bool, np.bool_)):
+        raise TypeError(f"return_ambiguous must be True or False, got {return_ambiguous!r}")
     rad = auto_normal_radius(pts) if radius is None else float(radius)
     est = estimate_normals(pts, rad, orient="centroid" if viewpoint is None else "viewpoint",
                            viewpoint=viewpoint)
     dtype = np.asarray(points).dtype if np.issubdtype(np.asarray(points).dtype, np.floating) else float
-    return _io_cloud(pts.astype(dtype), est.normals.astype(dtype))
+    cloud = _io_cloud(pts.astype(dtype), est.normals.astype(dtype))
+    return (cloud, np.asarray(est.ambiguous, bool)) if return_ambiguous else cloud
 
 
 def auto_normal_radius(points) -> float:
@@ -209,9 +228,7 @@ def sample_surface(mesh, n_points: int, *, seed: int = 0, even: bool = False) ->
 
     if not isinstance(mesh, trimesh.Trimesh):
         mesh = load_mesh(mesh)
-    if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 1:
-        raise ValueError(f"n_points must be a positive int, got {n_points!r}")
-    from tpsn_jax._src import validate
+    n_points = validate.count(n_points, "n_points")
 
     validate.dense_memory(96.0 * int(n_points), f"sampling n_points={int(n_points)}",
                           "ask for fewer samples")
@@ -279,9 +296,7 @@ def load_cloud(path, *, n_points: Optional[int] = None, seed: int = 0) -> Cloud:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no such file: {path}")
     if n_points is not None:
-        if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 1:
-            raise ValueError(f"n_points must be a positive int, got {n_points!r}")
-        from tpsn_jax._src import validate
+        n_points = validate.count(n_points, "n_points")
 
         validate.dense_memory(96.0 * int(n_points), f"sampling n_points={int(n_points)}",
                               "ask for fewer samples")
@@ -516,11 +531,12 @@ def estimate_normals(points, radius: float, *, orient: Optional[str] = "centroid
     rad = _positive(radius, "radius")
     if orient not in ("centroid", "viewpoint", None):
         raise ValueError(f"orient must be 'centroid', 'viewpoint' or None, got {orient!r}")
-    if isinstance(min_neighbors, bool) or not isinstance(min_neighbors, (int, np.integer)) or min_neighbors < d:
-        raise ValueError(f"min_neighbors must be an int >= {d}, got {min_neighbors!r}")
+    min_neighbors = validate.count(min_neighbors, "min_neighbors", d)
     if orient == "viewpoint":
         if viewpoint is None:
             raise ValueError("viewpoint is required with orient='viewpoint'")
+        if np.iscomplexobj(viewpoint):
+            raise TypeError("viewpoint must be real, got complex values")
         vp = np.asarray(viewpoint, float)
         if vp.shape != (d,) or not np.all(np.isfinite(vp)):
             raise ValueError(f"viewpoint must be a finite ({d},) point, got shape {vp.shape}")
@@ -593,8 +609,7 @@ def bucket_size(n: int, buckets: Optional[Sequence[int]] = None, minimum: int = 
     >>> bucket_size(100, buckets=(64, 256))
     256
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive int, got {n!r}")
+    n = validate.count(n, "n")
     if buckets is None:
         size = max(int(minimum), 1 << int(np.ceil(np.log2(n))))
         three_quarters = 3 * size // 4
@@ -627,9 +642,7 @@ def source_bucket_size(n: int, minimum: int = 8) -> int:
     Raises:
       ValueError: ``n`` is not a positive int.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive int, got {n!r}")
-    n, minimum = int(n), int(minimum)
+    n, minimum = validate.count(n, "n"), validate.count(minimum, "minimum")
     if n <= minimum:
         return minimum
     octave = 1 << (int(n - 1).bit_length() - 1)  # the power of two below n (n > 1)
@@ -664,7 +677,7 @@ def pad_clouds(clouds, *, size: Optional[int] = None, buckets: Optional[Sequence
     big = int(sizes.max())
     if size is None:
         size = bucket_size(big, buckets)
-    elif isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < big:
+    elif validate.count(size, "size") < big:
         raise ValueError(f"size must be an int >= the largest cloud ({big}), got {size!r}")
     out = np.empty((len(arrs), int(size), d), dtype)
     mask = np.zeros((len(arrs), int(size)), bool)

@@ -20,6 +20,7 @@ METHODS = ("auto", "tps", "tps-rpm", "tps-rpm-bij", "tpsn", "tpsn-rpm", "tps-rpm
            "tps-rpma")
 NORMAL_METHODS = ("tpsn", "tpsn-rpm", "tps-rpm-then-tpsn", "tps-rpma")
 KNOWN_CORRESPONDENCE = ("tps", "tpsn")
+POINT_METHODS = ("auto", "tps-rpm", "tps-rpm-bij")  # annealed, points only: max_points applies
 GRAD_MODES = ("unroll", "remat", "implicit")
 INITS = ("median_scale", "translation")
 NORMAL_SCALES = ("point_fit", "previous_warp")
@@ -64,13 +65,16 @@ class Config:
       fused: run ``"tps-rpm-bij"`` on the fused Pallas kernels (float32, at
         most 256 points a cloud; interpret mode off a GPU: correct, slow);
         gradients go through the pure-JAX loop.
-      max_points: ``"tps-rpm-bij"`` on farthest-point subsets of at most
-        this many points of each cloud (None: the whole clouds); the warp
-        applies to any points, ``correspondence`` is between the subsets
+      max_points: the point methods (``"auto"``, ``"tps-rpm"``,
+        ``"tps-rpm-bij"``) on farthest-point subsets of at most this many
+        points of each cloud (None: the whole clouds); the warp applies to
+        any points, ``correspondence`` is between the subsets
         (``Registration.source_index`` / ``target_index``).  Host-side: not
         available under ``jit``.
       refine: with ``max_points``, E/M steps of the forward warp on the full
-        clouds at the final temperature and bend (0: the subsets' fit).
+        clouds at the anneal's final temperature and bend (0: the subsets'
+        fit); it needs the dense full ``n x m`` block (``MemoryError`` up
+        front where that does not fit).
     """
 
     method: str = "auto"
@@ -95,17 +99,17 @@ class Config:
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         object.__setattr__(self, "method", method)
-        if self.rigid_iter is not None and (isinstance(self.rigid_iter, bool) or not isinstance(
-                self.rigid_iter, int) or self.rigid_iter < 0):
-            raise ValueError(f"rigid_iter must be an integer >= 0, got {self.rigid_iter!r}")
-        for name in ("n_iter", "em_iter", "sinkhorn_iters", "implicit_iters"):
+        from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
+
+        # every integral scalar (NumPy integers too), stored as a Python int: one hash per value
+        for name, minimum, optional in (("n_iter", 1, True), ("em_iter", 1, False),
+                                        ("sinkhorn_iters", 1, False), ("implicit_iters", 1, False),
+                                        ("rigid_iter", 0, True), ("max_points", 4, True),
+                                        ("refine", 0, False)):
             value = getattr(self, name)
-            if value is None and name == "n_iter":
+            if value is None and optional:
                 continue
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise TypeError(f"{name} must be a Python int, got {type(value).__name__}")
-            if value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, validate.count(value, name, minimum))
         for name, options in (("grad_mode", GRAD_MODES), ("normal_scale", NORMAL_SCALES)):
             if getattr(self, name) not in options:
                 raise ValueError(f"{name} must be one of {options}, got {getattr(self, name)!r}")
@@ -126,15 +130,11 @@ class Config:
             value = getattr(self, name)
             if not isinstance(value, bool) and not (value is None and name == "rigid_select"):
                 raise TypeError(f"{name} must be True or False, got {value!r}")
-        if (self.fused or self.max_points is not None) and method != "tps-rpm-bij":
-            raise ValueError("fused=True and max_points need method='tps-rpm-bij', got "
-                             f"method={method!r}")
-        if self.max_points is not None and (isinstance(self.max_points, bool) or not isinstance(
-                self.max_points, int) or self.max_points < 4):
-            raise ValueError(f"max_points must be None or an integer >= 4, got "
-                             f"{self.max_points!r}")
-        if isinstance(self.refine, bool) or not isinstance(self.refine, int) or self.refine < 0:
-            raise ValueError(f"refine must be an integer >= 0, got {self.refine!r}")
+        if self.fused and method != "tps-rpm-bij":
+            raise ValueError(f"fused=True needs method='tps-rpm-bij', got method={method!r}")
+        if self.max_points is not None and method not in POINT_METHODS:
+            raise ValueError(f"max_points needs one of the point methods {POINT_METHODS} (dense "
+                             f"point assignments), got method={method!r}")
         if self.fused and self.max_points is not None:
             raise ValueError("fused=True and max_points cannot be combined")
 
@@ -160,9 +160,10 @@ class Config:
 
     def replace(self, **changes) -> "Config":
         """A copy with ``changes`` (unknown names raise ``TypeError``)."""
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
-        if unknown:
-            raise TypeError(f"Config has no field(s) {sorted(unknown)}")
+        from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
+
+        validate.unknown_names(changes, [f.name for f in dataclasses.fields(self)],
+                               "Config.replace()", "; Config has no field of that name")
         return dataclasses.replace(self, **changes)
 
 
@@ -237,10 +238,10 @@ class Params:
     def replace(self, **changes) -> "Params":
         """A copy with ``changes`` (unknown names raise ``TypeError``; ``rot_coef``
         may be a scalar, broadcast to ``(d,)``)."""
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
-        if unknown:
-            raise TypeError(f"Params has no field(s) {sorted(unknown)}")
         from tpsn_jax._src import validate  # noqa: PLC0415 (config stays free of the checks)
+
+        validate.unknown_names(changes, [f.name for f in dataclasses.fields(self)],
+                               "Params.replace()", "; Params has no field of that name")
 
         out = {}
         for key, value in changes.items():

@@ -32,6 +32,8 @@ from __future__ import annotations
 
 from typing import Optional
 
+import difflib
+import operator
 import os
 
 import jax
@@ -110,8 +112,17 @@ def _check_finite(arr, name: str, dtype=None) -> None:
                 f"(e.g. to metres) or use float64 (jax.enable_x64)")
 
 
-def _check_scalar_range(v: float, name: str, dtype) -> None:
-    limit, floor = safe_range(dtype)
+def log_domain_range(dtype):
+    """``(limit, floor)`` for scalars the computation only uses through their logarithm or
+    compares (outlier priors and fractions, gates): ``floor`` the smallest normal number
+    (below it XLA's CPU flushes to 0 and the log is ``-inf``), ``limit`` ``max / 2^24`` (a sum
+    over 16 million points stays finite)."""
+    info = jnp.finfo(dtype)
+    return float(info.max) / 2.0 ** 24, float(info.tiny)
+
+
+def _check_scalar_range(v: float, name: str, dtype, log_domain: bool = False) -> None:
+    limit, floor = log_domain_range(dtype) if log_domain else safe_range(dtype)
     if abs(v) > limit:
         raise ValueError(f"{name}={v:.3g} is outside the safe range |v| <= {limit:.0e} of "
                          f"{jnp.dtype(dtype).name}")
@@ -139,7 +150,8 @@ def cloud(value, name: str, dtype=None, dims=(2, 3), allow_empty: bool = False) 
         raise ValueError(f"{name} must be (n, d) with d in {dims}, got shape {tuple(arr.shape)}")
     if n == 0 and not allow_empty:
         raise ValueError(f"{name} is empty: got shape {tuple(arr.shape)}")
-    dt = float_dtype(arr, name) if dtype is None else dtype
+    dt = float_dtype(arr, name)  # complex and non-numeric input are refused even with a dtype
+    dt = dt if dtype is None else dtype
     _check_finite(arr, name, dt)
     return jnp.asarray(arr, dt)
 
@@ -195,8 +207,11 @@ def weights(value, n: int, dtype, name: str, allow_all_zero: bool = False) -> ja
     return out
 
 
-def scalar(value, name: str, dtype, *, positive: bool = True, allow_zero: bool = False) -> jax.Array:
-    """Checks a real scalar hyper-parameter (``> 0``, or ``>= 0`` with ``allow_zero``)."""
+def scalar(value, name: str, dtype, *, positive: bool = True, allow_zero: bool = False,
+           log_domain: bool = False) -> jax.Array:
+    """Checks a real scalar hyper-parameter (``> 0``, or ``>= 0`` with ``allow_zero``);
+    ``log_domain``: one used only through its logarithm or in comparisons
+    (:func:`log_domain_range` instead of the range rule's :func:`safe_range`)."""
     arr = _as_array(value, name)
     if arr.ndim != 0:
         raise ValueError(f"{name} must be a scalar, got shape {tuple(arr.shape)}")
@@ -209,13 +224,13 @@ def scalar(value, name: str, dtype, *, positive: bool = True, allow_zero: bool =
         if positive and (v < 0 or (v == 0 and not allow_zero)):
             bound = ">= 0" if allow_zero else "> 0"
             raise ValueError(f"{name} must be {bound}, got {v}")
-        _check_scalar_range(v, name, dtype)
+        _check_scalar_range(v, name, dtype, log_domain)
     return out
 
 
-def positive_scalar(value, name: str, dtype) -> jax.Array:
+def positive_scalar(value, name: str, dtype, *, log_domain: bool = False) -> jax.Array:
     """Checks a scalar ``> 0``."""
-    return scalar(value, name, dtype)
+    return scalar(value, name, dtype, log_domain=log_domain)
 
 
 def rot_coef(value, d: int, dtype, name: str = "rot_coef") -> jax.Array:
@@ -237,12 +252,29 @@ def rot_coef(value, d: int, dtype, name: str = "rot_coef") -> jax.Array:
 
 
 def count(value, name: str, minimum: int = 1) -> int:
-    """Checks a static integer count (iterations)."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be a Python int, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
+    """Checks a static integer count (iterations, sizes) and returns it as a Python ``int``.
+
+    Every integral scalar is accepted (``int``, NumPy integers, 0-d integer
+    arrays: anything ``operator.index`` takes); floats, bools, strings and
+    arrays of more than one value are a ``TypeError`` with one message.
+    """
+    if isinstance(value, (bool, np.bool_)) or (
+            getattr(value, "dtype", None) is not None and np.dtype(value.dtype) == np.bool_):
+        value_ok = None
+    else:
+        try:
+            value_ok = operator.index(value)
+        except TypeError:
+            value_ok = None
+    if value_ok is None:
+        got = type(value).__name__
+        if getattr(value, "dtype", None) is not None:
+            got += f" of dtype {value.dtype}"
+        raise TypeError(f"{name} must be an integer (int or NumPy integer), got {got}")
+    if value_ok < minimum:
+        bound = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{name} must be {bound}, got {value_ok}")
+    return int(value_ok)
 
 
 def schedule(init, final, name: str, dtype, *, decreasing: bool = True):
@@ -274,12 +306,14 @@ def log_prior(value, n: int, m: int, dtype, name: str = "log_prior") -> Optional
 
 
 def log_upper(host, name: str) -> None:
-    """Log-domain inputs: any negative value (it acts like ``-inf``), at most ``limit`` above 0."""
-    limit, _ = safe_range(host.dtype)
+    """Log-domain inputs (log-probabilities, logits): any finite value of magnitude at most
+    ``max / 16`` of the dtype (the log-domain Sinkhorn adds a few such terms), and ``-inf``."""
+    limit = float(jnp.finfo(host.dtype).max) / 16.0
     finite = host[np.isfinite(host)]
-    if finite.size and float(finite.max()) > limit:
-        raise ValueError(f"{name} has a value {float(finite.max()):.3g} above the safe range "
-                         f"<= {limit:.0e} of {host.dtype} for log-probabilities")
+    if finite.size and float(np.max(np.abs(finite))) > limit:
+        raise ValueError(f"{name} has a value of magnitude {float(np.max(np.abs(finite))):.3g}, "
+                         f"above {limit:.3g} (max / 16 of {host.dtype}): sums of such "
+                         "log-probabilities would overflow")
 
 
 def directions(value, shape, dtype, name: str, nonzero: bool = True) -> jax.Array:
@@ -351,6 +385,20 @@ def enough_points(mask_n, d: int, rot_d, name: str, extra: int = 0) -> None:
             f"(or a positive rot_coef on every axis)")
 
 
+def unknown_names(names, known, owner: str, extra: str = "") -> None:
+    """Raises ``TypeError`` for names not in ``known``: ``owner`` (e.g. ``"register()"``)
+    and the closest known name (``difflib``) are in the message."""
+    bad = [n for n in names if n not in set(known)]
+    if not bad:
+        return
+    parts = []
+    for name in bad:
+        close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=0.6)
+        parts.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    noun = "an unknown argument" if len(bad) == 1 else "unknown arguments"
+    raise TypeError(f"{owner} got {noun} {', '.join(parts)}{extra}")
+
+
 def choice(value, options, name: str):
     """Checks that ``value`` is one of ``options`` (names of methods, solvers, modes)."""
     try:
@@ -362,11 +410,28 @@ def choice(value, options, name: str):
     return value
 
 
-def pair(value, name: str):
-    """Checks a ``(start, end)`` pair of scalars (schedules given as tuples)."""
+def pair(value, name: str, *, decreasing: bool = True):
+    """Checks a ``(start, end)`` schedule of two real scalars ``> 0`` (``start >= end`` if
+    ``decreasing``); a bad element is named ``name[0]`` (start) or ``name[1]`` (end)."""
     if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__len__") or len(value) != 2:
         raise TypeError(f"{name} must be a pair (start, end), got {value!r}")
-    return tuple(value)
+    start, end = tuple(value)
+    host = []
+    for i, v in enumerate((start, end)):
+        label = f"{name}[{i}] ({'start' if i == 0 else 'end'})"
+        arr = _as_array(v, label)
+        if arr.ndim != 0:
+            raise ValueError(f"{label} must be a scalar, got shape {tuple(arr.shape)}")
+        float_dtype(arr, label)
+        if is_concrete(arr):
+            x = float(np.asarray(arr, np.float64))
+            if not np.isfinite(x) or x <= 0:
+                raise ValueError(f"{label} must be finite and > 0, got {x}")
+            host.append(x)
+    if decreasing and len(host) == 2 and host[0] < host[1]:
+        raise ValueError(f"{name} is an annealing schedule (start, end): start must be >= end, "
+                         f"got {name}=({host[0]}, {host[1]})")
+    return (start, end)
 
 
 def lengths(value, count_k: int, maximum: int, name: str) -> jax.Array:
@@ -413,6 +478,9 @@ def warp(value, d: int, dtype, name: str = "warp") -> None:
     if value is None or not callable(value):
         raise TypeError(f"{name} must be a warp (a spline or a callable on (m, d) points), got "
                         f"{type(value).__name__}")
+    for leaf in jax.tree_util.tree_leaves(value):
+        if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.complexfloating):
+            raise TypeError(f"{name} must be real: it has {leaf.dtype} coefficients")
     parts = getattr(value, "warps", None)
     if parts is not None and isinstance(parts, (tuple, list)):  # a Composition
         for i, part in enumerate(parts):
@@ -439,7 +507,9 @@ def warp(value, d: int, dtype, name: str = "warp") -> None:
 
 def memory_limit() -> int:
     """Bytes one dense request may use: ``TPSN_JAX_MEMORY_LIMIT`` if set, else the device's
-    memory (accelerators: XLA's ``bytes_limit``; CPU: the host's physical memory)."""
+    memory (accelerators: XLA's ``bytes_limit``; CPU: the host's physical memory, lowered to
+    the process's address-space / data limits (``ulimit -v`` / ``-d``) and the cgroup's
+    memory limit (containers) where those are smaller)."""
     env = os.environ.get("TPSN_JAX_MEMORY_LIMIT")
     if env:
         try:
@@ -453,9 +523,36 @@ def memory_limit() -> int:
     except Exception:  # noqa: BLE001 - CPU devices have no stats
         pass
     try:
-        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+        limit = int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
-        return 1 << 62
+        limit = 1 << 62
+    return min([limit] + _process_caps())
+
+
+_CGROUP_FILES = ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes")
+
+
+def _process_caps() -> list:
+    """The soft address-space and data rlimits and the cgroup memory limit, where set."""
+    caps = []
+    try:
+        import resource  # noqa: PLC0415 (POSIX only)
+
+        for which in ("RLIMIT_AS", "RLIMIT_DATA"):
+            soft = resource.getrlimit(getattr(resource, which))[0]
+            if soft not in (resource.RLIM_INFINITY, -1) and soft > 0:
+                caps.append(int(soft))
+    except (ImportError, AttributeError, ValueError, OSError):  # pragma: no cover
+        pass
+    for path in _CGROUP_FILES:
+        try:
+            with open(path) as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit() and 0 < int(text) < (1 << 60):
+            caps.append(int(text))
+    return caps
 
 
 def dense_memory(nbytes: float, what: str, hint: str) -> None:
