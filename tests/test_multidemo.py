@@ -57,9 +57,11 @@ def test_without_the_variance_term_the_joint_solve_is_k_independent_solves():
                        demo_masks=task["demo_masks"][k:k + 1],
                        demo_trajectories=task["demo_trajectories"][k:k + 1])
             alone = _run(sub, dtype=np.float64, mode="ablated", n_steps=30)
-            np.testing.assert_allclose(joint.warps.w_nd[k], alone.warps.w_nd[0], rtol=1e-7,
-                                       atol=1e-9)
-            np.testing.assert_allclose(joint.warps.aff_Dd[k], alone.warps.aff_Dd[0], atol=1e-9)
+            # (the descents solve normal equations of condition ~1e9: float64 rounding of the
+            # batched and the single solve differ by ~1e-7 relative)
+            np.testing.assert_allclose(joint.warps.w_nd[k], alone.warps.w_nd[0], rtol=1e-6,
+                                       atol=1e-7)
+            np.testing.assert_allclose(joint.warps.aff_Dd[k], alone.warps.aff_Dd[0], atol=1e-7)
 
 
 def test_permuting_the_demos_permutes_the_result():
