@@ -298,6 +298,17 @@ def test_bad_solver_arguments():
         _run(task, solver="consensus", em_steps=0)
     with pytest.raises(ValueError, match="registration"):
         _run(task, registration="l1")
+    # the independent registrations' arguments are named as the caller wrote them
+    with pytest.raises(ValueError, match="init_n_iter"):
+        _run(task, init_n_iter=0)
+    with pytest.raises(ValueError, match="init_rot_coef"):
+        _run(task, init_rot_coef=-1.0)
+    with pytest.raises(ValueError, match="n_descents"):
+        _run(task, n_descents=0)
+    with pytest.raises(ValueError, match="n_descents"):
+        _run(task, n_descents=7)  # 2 + K = 5 starts for K = 3
+    with pytest.raises(ValueError, match="soft_chamfer"):
+        _run(task, registration="gmm_l2")  # the multi-start descent is soft-chamfer's
 
 
 def _box_2d(bottle, hammer, yaw):

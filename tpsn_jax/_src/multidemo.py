@@ -1056,6 +1056,10 @@ def trajectory_aware_registration(demo_clouds, demo_trajectories, test_cloud, *,
             or clouds.shape[1] < 1:
         raise ValueError(f"demo_clouds must be (K, n, d) with d in (2, 3), got {tuple(clouds.shape)}")
     n_demo, n, d = clouds.shape
+    # checked under their own names first (validate_rpm_args knows them as n_iter / rot_coef)
+    init_n_iter = validate.count(init_n_iter, "init_n_iter")
+    if init_rot_coef is not None:
+        validate.rot_coef(init_rot_coef, d, jnp.float32, "init_rot_coef")
     x0, y_md, _, test_mask_m, rpm, counts = anneal.validate_rpm_args(
         clouds[0], test_cloud, None, test_mask, init_n_iter, 1, init_bend[0], init_bend[1],
         init_temp[0], init_temp[1], init_rot_coef, 0.1, 1e-2, 10)
