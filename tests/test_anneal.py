@@ -142,6 +142,7 @@ def test_unit_box_result_is_the_same_in_millimetres_and_metres(bidirectional):
 def test_bad_input(kwargs, match):
     x = np.random.default_rng(0).uniform(size=(10, 3))
     kwargs = dict(kwargs)
-    source = tj.Cloud.create(x, mask=kwargs.pop("mask")) if "mask" in kwargs else x
+    # (a mask of the wrong length is refused by Cloud.create itself, naming the field)
     with pytest.raises((ValueError, TypeError), match=match):
+        source = tj.Cloud.create(x, mask=kwargs.pop("mask")) if "mask" in kwargs else x
         tj.tps_rpm_bij(source, x, **kwargs)

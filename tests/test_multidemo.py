@@ -359,10 +359,13 @@ def test_the_chosen_solver_leaves_a_wrong_start_that_the_earlier_one_keeps():
     assert grasp_error(earlier)[0] > 0.04 and np.linalg.norm(earlier.mean_trajectory[20]) > 0.02
     assert np.all(grasp_error(chosen) < 0.02), grasp_error(chosen)
     assert np.linalg.norm(chosen.mean_trajectory[20]) < 0.02
-    # the multi-start default leaves it too, and never ends above its starts
-    assert np.all(grasp_error(default) < 0.02), grasp_error(default)
+    # the multi-start default never ends above its starts, and finds a lower (3.3) than the
+    # right transfer above: on this instance the objective itself prefers a wrong one
+    # (benchmarks/results/multidemo3/PROTOCOL.md, revision 1)
     assert float(default.objective) <= float(np.min(default.start_objectives))
     assert float(default.objective) < float(default.start_objectives[0])  # below "independent"
+    assert float(default.objective) < float(chosen.objective)
+    assert np.any(grasp_error(default) > 0.04)
 
 
 @pytest.mark.slow

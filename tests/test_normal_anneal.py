@@ -123,8 +123,9 @@ def test_tps_rpma_registers_the_augmented_clouds():
 def test_bad_input(fn, kwargs, match):
     x, y, u, v, _ = sheared_table(side=4)
     kwargs = dict(kwargs)
-    source = tj.Cloud.create(x, u, normal_mask=kwargs.pop("normal_mask", None))
+    # (a normal mask of the wrong length is refused by Cloud.create itself, naming the field)
     with pytest.raises(ValueError, match=match):
+        source = tj.Cloud.create(x, u, normal_mask=kwargs.pop("normal_mask", None))
         fn(source, tj.Cloud.create(y, v), **kwargs)
 
 
