@@ -254,6 +254,12 @@ def align_to_first(traj_ktd, lengths_k):
     return aligned, jnp.arange(t_len) < lengths_k[0]
 
 
+def _rotation_term(aff_kDd, rot_d):
+    """TPS-RPM's rotation term of each warp, ``sum_a r_a sum_g (B_ga - delta_ga)^2``: ``(K,)``."""
+    lin_dev = aff_kDd[:, 1:] - jnp.eye(aff_kDd.shape[-1], dtype=aff_kDd.dtype)
+    return jnp.sum(rot_d[None, :, None] * lin_dev * lin_dev, axis=(1, 2))
+
+
 def make_objective(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_mask_m,
                    params: MultiDemoParams, mode: str, registration: str,
                    per_demo: bool = False, rot_d=None):
@@ -289,9 +295,7 @@ def make_objective(clouds_knd, cloud_masks_kn, aligned_ktd, w_t, test_md, test_m
             warped_cloud, cloud_masks_kn, test_md, test_mask_m, bandwidth)
         bend = jnp.einsum("kid,kij,kjd->k", w, k_knn, w, precision=hp)
         if rot_d is not None:
-            lin_dev = aff[:, 1:] - jnp.eye(aff.shape[-1], dtype=dt)
-            bend = bend + jnp.sum(rot_d[None, :, None] * lin_dev * lin_dev,
-                                  axis=(1, 2)) / params.bend_coef
+            bend = bend + _rotation_term(aff, rot_d) / params.bend_coef
         warped_traj = (jnp.einsum("ktn,knd->ktd", k_ktn, w, precision=hp)
                        + jnp.einsum("ktD,kDd->ktd", hom_ktD, aff, precision=hp))
         dev = warped_traj - jnp.mean(warped_traj, axis=0, keepdims=True)
@@ -647,9 +651,7 @@ def make_centre_objective(js: JointSystems, n_cloud: int, cloud_masks_kn, w_t, t
             warped_cloud, cloud_masks_kn, test_md, test_mask_m, bandwidth)
         bend = jnp.einsum("kid,kij,kjd->k", w, k_kNN, w, precision=hp)
         if rot_d is not None:  # (as in make_objective)
-            lin_dev = aff[:, 1:] - jnp.eye(aff.shape[-1], dtype=dt)
-            bend = bend + jnp.sum(rot_d[None, :, None] * lin_dev * lin_dev,
-                                  axis=(1, 2)) / params.bend_coef
+            bend = bend + _rotation_term(aff, rot_d) / params.bend_coef
         dev = warped_traj - jnp.mean(warped_traj, axis=0, keepdims=True)
         var_t = jnp.sum(jnp.mean(dev * dev, axis=0), axis=-1)
         reg_term = params.reg_coef * jnp.sum(reg)
