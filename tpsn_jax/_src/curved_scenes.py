@@ -1,4 +1,4 @@
-r"""Curved-table scenes of seed 000 §V-C: a rope and a towel on a flat or sinusoidal table.
+r"""Curved-table scenes of the TPSN-RPM paper (Lee, Goldstein, Barratt, Abbeel, ICRA 2015) §V-C: a rope and a towel on a flat or sinusoidal table.
 
 Pure NumPy geometry (no simulator): the table surface, object layouts that
 lie on it, the observation a camera and the paper's preprocessing would give,

@@ -1,4 +1,4 @@
-r"""Variable-impedance control learned from several aligned demonstrations (seed 001 §2.5).
+r"""Variable-impedance control learned from several aligned demonstrations ("Learning Manipulation of Deformable Objects from Multiple Demonstrations", H. Lu, §2.5).
 
 Model (eq. 2.5): at each time step the force is a linear-Gaussian function of
 the state, ``u ~ N(K_p (q̄ - q) + K_v (q̄d - qd) + ū, C)``.  From the mean

@@ -1,4 +1,4 @@
-"""Procedural scenes of the trajectory-aware registration experiments (seed 001 §3.4).
+"""Procedural scenes of the trajectory-aware registration experiments ("Learning Manipulation of Deformable Objects from Multiple Demonstrations", H. Lu, §3.4).
 
 Both generators are deterministic in ``seed`` and return float64 NumPy arrays
 in metres.  Clouds are padded to a common size with masks.
@@ -186,9 +186,9 @@ def towel_fold_task(n_demos=5, n_tests=50, seed=0, t_len=50, tape_range=(0.2, 0.
 
 
 # --------------------------------------------------------------------------------------------
-# The "varied" row: the test distribution of seed 001 §3.4, fixed before any run.
+# The "varied" row: the test distribution of the multiple-demonstrations document (H. Lu) §3.4, fixed before any run.
 #
-# Every choice below is written next to the sentence of seed 001 it comes from (quoted), or
+# Every choice below is written next to the sentence of that document it comes from (quoted), or
 # marked "physical sense" where the document is silent.
 #
 # Observation (physical sense; "real-world scenes exhibit high variation in shape and color",
